@@ -1,0 +1,36 @@
+"""granjax: the flux model of vibrated granular gas in N connected compartments, in JAX.
+
+granjax computes in float64 and never switches JAX's precision itself: call
+``jax.config.update("jax_enable_x64", True)`` before creating arrays. Entry points
+check it and raise a `TypeError` naming the argument otherwise.
+"""
+
+from importlib.metadata import PackageNotFoundError, version as _version
+
+from ._drive import B_from_experiment as B_from_experiment, FrequencyMap as FrequencyMap
+from ._equilibria import (
+    Equilibrium as Equilibrium,
+    Stability as Stability,
+    equilibrium as equilibrium,
+    stability as stability,
+    stability_label as stability_label,
+)
+from ._flux import (
+    AbstractFlux as AbstractFlux,
+    EggersFlux as EggersFlux,
+    PowerFlux as PowerFlux,
+    flux_derivative as flux_derivative,
+)
+from ._model import (
+    GranularModel as GranularModel,
+    mass_residual as mass_residual,
+    tangent_basis as tangent_basis,
+    tangent_jacobian as tangent_jacobian,
+)
+from ._topology import Topology as Topology
+
+
+try:
+    __version__ = _version("granjax")
+except PackageNotFoundError:  # running from a source tree without installation
+    __version__ = "0.0.0"
