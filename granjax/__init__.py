@@ -34,3 +34,16 @@ try:
     __version__ = _version("granjax")
 except PackageNotFoundError:  # running from a source tree without installation
     __version__ = "0.0.0"
+
+from ._integrate import (
+    STATUS_NAMES as STATUS_NAMES,
+    Settled as Settled,
+    settle as settle,
+    trajectory as trajectory,
+)
+from ._sweep import (
+    STARTS as STARTS,
+    initial_state as initial_state,
+    largest_fraction as largest_fraction,
+    sweep as sweep,
+)

@@ -31,14 +31,22 @@ class GranularModel(eqx.Module):
 
     def vector_field(self, n, B):
         """dn/dt at state `n` (shape (N,)) and drive `B` (scalar). Pure; jit/vmap/grad safe."""
-        N = self.topology.n_boxes
-        walls = np.asarray(self.topology.walls)
-        B_wall = B * self.topology.wall_factors
-        out_src = self.flux(n[walls[:, 0]], B_wall, N)
-        out_dst = self.flux(n[walls[:, 1]], B_wall, N)
+        out_src, out_dst = self.wall_fluxes(n, B)
         # Net transfer over each wall, from its first box to its second.
         net = out_src - out_dst
         return -jnp.asarray(self.topology.incidence) @ net
+
+    def wall_fluxes(self, n, B):
+        """(F over each wall out of its first box, F out of its second box), shape (W,) each."""
+        N = self.topology.n_boxes
+        walls = np.asarray(self.topology.walls)
+        B_wall = B * self.topology.wall_factors
+        return self.flux(n[walls[:, 0]], B_wall, N), self.flux(n[walls[:, 1]], B_wall, N)
+
+    def flux_scale(self, n, B):
+        """Largest one-wall flux at `n`: the scale against which 'at rest' is judged."""
+        out_src, out_dst = self.wall_fluxes(n, B)
+        return jnp.maximum(jnp.max(out_src), jnp.max(out_dst))
 
     def uniform_state(self):
         N = self.topology.n_boxes

@@ -1,0 +1,4 @@
+from granjax._cli import main
+
+
+raise SystemExit(main())

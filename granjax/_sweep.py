@@ -1,0 +1,116 @@
+"""Batched sweeps: many (B, start) pairs settled in one compiled, vmapped call.
+
+The batch is cut into equal chunks (one compilation serves them all, and progress can
+be reported between chunks); when several JAX devices are present each chunk is split
+across them with `jax.sharding`. Nothing here assumes a CPU.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ._checks import as_float64, check_fractions, check_positive_B, require_x64
+from ._integrate import Settled, settle
+from ._model import GranularModel
+
+
+STARTS = ("uniform", "clustered")
+UNIFORM_PERTURBATION = 1e-6
+
+
+def initial_state(model: GranularModel, start, *, key=None, perturbation: float = UNIFORM_PERTURBATION):
+    """A start state on the simplex.
+
+    - `"uniform"`: 1/N plus a seeded perturbation of size `perturbation` (default 1e-6)
+      with zero sum: δ = perturbation · (ξ - mean ξ)/max|ξ - mean ξ|, ξ ~ Normal(0, 1)
+      from `key` (needed, so that the start is reproducible). Without it, the exactly
+      uniform state never leaves an unstable uniform equilibrium.
+    - `"clustered"`: all beads in box 1, (1, 0, ..., 0).
+    - an array: used as given after validation (length N, non-negative, sum 1).
+    """
+    require_x64("initial_state")
+    N = model.n_boxes
+    if isinstance(start, str):
+        if start == "clustered":
+            return model.clustered_state()
+        if start == "uniform":
+            if key is None:
+                raise ValueError("`initial_state('uniform')` needs `key=` (a jax.random key) for its perturbation.")
+            xi = jax.random.normal(key, (N,), dtype=jnp.float64)
+            xi = xi - jnp.mean(xi)
+            return model.uniform_state() + perturbation * xi / jnp.max(jnp.abs(xi))
+        raise ValueError(f"unknown start {start!r}; choose one of {', '.join(STARTS)} or pass a state.")
+    return check_fractions("initial_state", "start", start, N, atol=1e-9)
+
+
+@functools.partial(jax.jit, static_argnames=("options",))
+def _settle_batch(model, B, n0, options):
+    return jax.vmap(lambda b, y: settle(model, b, y, **dict(options)))(B, n0)
+
+
+def _shard(batch_arrays, n_devices):
+    mesh = Mesh(np.asarray(jax.devices()[:n_devices]), ("batch",))
+    sharding = NamedSharding(mesh, PartitionSpec("batch"))
+    return [jax.device_put(x, sharding) for x in batch_arrays]
+
+
+def sweep(
+    model: GranularModel,
+    B,
+    n0,
+    *,
+    chunk_size: int = 2048,
+    progress: Callable[[int], None] | None = None,
+    **settle_options,
+) -> Settled:
+    """Settle every pair (B[i], n0[i]) to its attractor; see `settle` for the options.
+
+    **Arguments:** `B` — shape (M,) (or a scalar, broadcast); `n0` — shape (M, N) or
+    (N,) (broadcast); `chunk_size` — elements per compiled call; `progress` — called
+    with the number of elements done after each chunk.
+
+    **Returns:** `Settled` with a leading axis of length M (host-side numpy-backed
+    arrays). Errors for one element never stop the others: read `status`.
+    """
+    require_x64("sweep")
+    N = model.n_boxes
+    B = check_positive_B("sweep", jnp.atleast_1d(as_float64("sweep", "B", B)))
+    n0 = as_float64("sweep", "n0", n0)
+    n0 = check_fractions("sweep", "n0", n0, N, atol=1e-9)
+    M = max(B.shape[0], n0.shape[0] if n0.ndim == 2 else 1)
+    B = jnp.broadcast_to(B, (M,))
+    n0 = jnp.broadcast_to(n0, (M, N))
+    options = tuple(sorted(settle_options.items()))
+    n_devices = jax.device_count()
+    chunk = min(chunk_size, M)
+    chunk = -(-chunk // n_devices) * n_devices  # a multiple of the device count
+    pieces = []
+    for start in range(0, M, chunk):
+        stop = min(start + chunk, M)
+        Bc, nc = B[start:stop], n0[start:stop]
+        pad = chunk - (stop - start)
+        if pad:
+            # Pad with copies of the last element so every chunk has one compiled shape.
+            Bc = jnp.concatenate([Bc, jnp.repeat(Bc[-1:], pad)])
+            nc = jnp.concatenate([nc, jnp.repeat(nc[-1:], pad, axis=0)])
+        if n_devices > 1:
+            Bc, nc = _shard([Bc, nc], n_devices)
+        out = _settle_batch(model, Bc, nc, options)
+        out = jax.tree_util.tree_map(lambda x: np.asarray(x)[: stop - start], out)
+        pieces.append(out)
+        if progress is not None:
+            progress(stop)
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *pieces)
+
+
+def largest_fraction(states) -> np.ndarray:
+    """max_k n_k per state: the order parameter of the seed's Figs. 1 and 2."""
+    return np.max(np.asarray(states), axis=-1)
+
+
