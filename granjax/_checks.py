@@ -85,13 +85,13 @@ def check_fractions(where: str, name: str, n, N: int, *, atol: float = 1e-12):
             raise ValueError(f"`{where}({name}=...)` has non-finite entries: {arr.tolist()}.")
         if np.any(arr < 0):
             raise ValueError(
-                f"`{where}({name}=...)` has negative fractions: min {arr.min()!r} in {arr.tolist()}."
+                f"`{where}({name}=...)` has negative fractions: min {float(arr.min())!r} in {arr.tolist()}."
             )
         total = arr.sum(axis=-1)
         if np.any(np.abs(total - 1.0) > atol):
             worst = total.reshape(-1)[np.argmax(np.abs(total - 1.0).reshape(-1))]
             raise ValueError(
-                f"`{where}({name}=...)` fractions must sum to 1 (to {atol:g}), got sum {worst!r}; "
+                f"`{where}({name}=...)` fractions must sum to 1 (to {atol:g}), got sum {float(worst)!r}; "
                 "granjax does not renormalise."
             )
         return n

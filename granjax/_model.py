@@ -23,7 +23,7 @@ class GranularModel(eqx.Module):
     """
 
     topology: Topology
-    flux: AbstractFlux | eqx.Module = EggersFlux()
+    flux: AbstractFlux | eqx.Module = eqx.field(default_factory=EggersFlux)
 
     @property
     def n_boxes(self) -> int:

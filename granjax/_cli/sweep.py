@@ -1,0 +1,87 @@
+"""`granjax sweep`: settle many B values from the chosen starts to their attractors."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from ._common import Progress, add_model_arguments, emit_json, model_from_arguments, parse_range, CLIError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "sweep",
+        help="integrate to the attractor for many B values (vmapped diffrax)",
+        description="Integrate dn/dt from each start at each B until it rests at a stable "
+        "equilibrium (unstable rest points are left with a small kick), in one compiled call.",
+    )
+    add_model_arguments(p)
+    p.add_argument("--B", required=True, help="B values: a number or START:STOP:COUNT (both ends included)")
+    p.add_argument("--start", default="uniform",
+                   help="uniform, clustered, or both comma-separated (uniform,clustered)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the uniform start's 1e-6 perturbation")
+    p.add_argument("--rtol", type=float, default=1e-8, help="ODE relative tolerance")
+    p.add_argument("--atol", type=float, default=1e-10, help="ODE absolute tolerance")
+    p.add_argument("--t-max", type=float, default=1e7, help="longest integration time (model units)")
+    p.add_argument("--chunk-size", type=int, default=2048, help="elements per compiled call")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--plot", metavar="FILE", help="draw the largest fraction against B to FILE (PNG)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import jax
+
+    import granjax as gj
+
+    B = parse_range(args.B, "--B")
+    if np.any(B <= 0):
+        raise CLIError(f"--B values must be > 0, got min {float(B.min())!r} from {args.B!r}")
+    starts = [s.strip() for s in args.start.split(",") if s.strip()]
+    for s in starts:
+        if s not in gj.STARTS:
+            raise CLIError(f"--start {s!r} is unknown; choose from {', '.join(gj.STARTS)}")
+    if args.chunk_size < 1:
+        raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    model = model_from_arguments(args)
+    key = jax.random.key(args.seed)
+    all_B = np.concatenate([B] * len(starts))
+    n0 = np.concatenate([
+        np.repeat(np.asarray(gj.initial_state(model, s, key=key))[None], len(B), axis=0) for s in starts
+    ])
+    start_of = sum(([s] * len(B) for s in starts), [])
+    show = (not args.quiet) and len(all_B) > args.chunk_size
+    progress = Progress("granjax sweep", len(all_B), enabled=show)
+    result = gj.sweep(model, all_B, n0, chunk_size=args.chunk_size, progress=progress,
+                      rtol=args.rtol, atol=args.atol, t_max=args.t_max)
+    converged = result.converged & result.stable
+    if args.plot:
+        import granjax.plots as gp
+
+        ax = gp.plot_sweep(all_B, result.final, start_of, converged,
+                           title=f"N={model.n_boxes} {model.topology.name}")
+        gp.save(ax, args.plot)
+    n_bad = int((~converged).sum())
+    if n_bad:
+        print(f"granjax sweep: {n_bad} of {len(all_B)} elements did not reach a stable equilibrium "
+              "(see 'status' in --json)", file=sys.stderr)
+    if args.json:
+        emit_json({
+            "boxes": model.n_boxes,
+            "topology": model.topology.name,
+            "B": all_B,
+            "start": start_of,
+            "final": result.final,
+            "stable": result.stable,
+            "converged": result.converged,
+            "status": [gj.STATUS_NAMES[int(s)] for s in result.status],
+            "time": result.time,
+            "kicks": result.kicks,
+        })
+    elif not args.plot:
+        peak = result.final.max(axis=-1)
+        for b, s, p, ok in zip(all_B, start_of, peak, converged):
+            print(f"B={b:.6g} start={s} largest_fraction={p:.10f} {'ok' if ok else 'NOT CONVERGED'}")
+    return 0

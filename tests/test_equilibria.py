@@ -1,0 +1,110 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+import granjax as gj
+from helpers import central_difference, eggers_np
+
+
+def depleted_fraction_on_symmetry_line(B, lo, hi):
+    """Independent 1-D root of seed eq. (6), F(1-2n) = F(n), with scipy's brentq."""
+    return brentq(lambda n: eggers_np(1 - 2 * n, B, 3) - eggers_np(n, B, 3), lo, hi, xtol=1e-15, rtol=1e-15)
+
+
+@pytest.mark.parametrize("name", ["cyclic", "row"])
+@pytest.mark.parametrize("N", range(2, 9))
+def test_uniform_state_loses_stability_at_B_equal_1(name, N):
+    model = gj.GranularModel(gj.Topology.from_name(name, N))
+    uniform = model.uniform_state()
+    L = model.topology.laplacian
+    laplacian_modes = np.sort(np.linalg.eigvalsh(L))[1:]  # drop the zero mode (mass)
+    for B in (0.9, 0.99, 1.01, 1.2):
+        assert float(jnp.max(jnp.abs(model.vector_field(uniform, B)))) < 1e-16
+        # Analytic: J = -L F'(1/N) with F'(1/N) = (2/N) e^{-B} (1 - B).
+        Fprime = 2.0 / N * np.exp(-B) * (1 - B)
+        expected = np.sort(-laplacian_modes * Fprime)
+        st = gj.stability(model, uniform, B)
+        np.testing.assert_allclose(np.sort(st.eigenvalues.real), expected, rtol=1e-10, atol=1e-15)
+        assert bool(st.stable) == (B < 1)
+        assert int(st.n_unstable) == (N - 1 if B > 1 else 0)
+
+
+def test_clustered_equilibrium_matches_independent_1d_root():
+    model = gj.GranularModel(gj.Topology.cyclic(3))
+    for B in (0.75, 0.9, 1.3):
+        eq = gj.equilibrium(model, B, jnp.array([0.9, 0.05, 0.05]))
+        assert bool(eq.converged)
+        x = depleted_fraction_on_symmetry_line(B, 1e-6, 0.124)
+        np.testing.assert_allclose(eq.n, [1 - 2 * x, x, x], atol=1e-13)
+        assert bool(gj.stability(model, eq.n, B).stable)
+        # The partner root on the same line (between the fold value and 1/3) is a saddle.
+        xs = depleted_fraction_on_symmetry_line(B, 0.1256, 1 / 3 - 1e-9) if B < 1 else None
+        if xs is not None:
+            sad = gj.equilibrium(model, B, jnp.array([1 - 2 * xs + 1e-3, xs - 5e-4, xs - 5e-4]))
+            np.testing.assert_allclose(sad.n, [1 - 2 * xs, xs, xs], atol=1e-12)
+            st = gj.stability(model, sad.n, B)
+            assert int(st.n_unstable) == 1 and not bool(st.stable)
+
+
+@pytest.mark.parametrize("param", ["B", "alpha", "beta", "A"])
+def test_implicit_gradients_match_central_differences(param):
+    guess = jnp.array([0.8, 0.1, 0.1])
+
+    def n_star(value):
+        kw = {"B": 0.85, "alpha": 1.9, "beta": 2.1, "A": 1.3}
+        kw[param] = value
+        model = gj.GranularModel(gj.Topology.cyclic(3), gj.PowerFlux(A=kw["A"], alpha=kw["alpha"], beta=kw["beta"]))
+        return gj.equilibrium(model, kw["B"], guess).n
+
+    x0 = {"B": 0.85, "alpha": 1.9, "beta": 2.1, "A": 1.3}[param]
+    forward = jax.jacfwd(n_star)(x0)
+    reverse = jax.jacrev(n_star)(x0)
+    fd = central_difference(n_star, x0, rel_step=1e-5)
+    np.testing.assert_allclose(forward, fd, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(reverse, forward, rtol=1e-12, atol=1e-15)
+    if param == "A":  # A only sets the time scale: equilibria do not depend on it.
+        assert float(jnp.max(jnp.abs(forward))) < 1e-12
+
+
+def test_equilibria_depend_on_B_through_B_over_alpha():
+    guess = jnp.array([0.85, 0.1, 0.05])
+    a = gj.equilibrium(gj.GranularModel(gj.Topology.cyclic(3), gj.PowerFlux(alpha=2.0)), 0.9, guess)
+    b = gj.equilibrium(gj.GranularModel(gj.Topology.cyclic(3), gj.PowerFlux(alpha=3.0)), 1.35, guess)
+    np.testing.assert_allclose(a.n, b.n, atol=1e-13)
+
+
+def test_vmap_and_jit_match_loop_and_failures_are_flagged():
+    model = gj.GranularModel(gj.Topology.cyclic(3))
+    Bs = jnp.array([0.8, 0.9, 1.1, 1.4])
+    guess = jnp.array([0.9, 0.05, 0.05])
+    solve = jax.jit(jax.vmap(lambda b: gj.equilibrium(model, b, guess)))
+    batched = solve(Bs)
+    for i, b in enumerate(Bs):
+        single = gj.equilibrium(model, b, guess)
+        np.testing.assert_allclose(batched.n[i], single.n, rtol=1e-14)
+        assert bool(batched.converged[i])
+    # A guess on the sterile corner (F' = 0 in two boxes) is a singular start: flagged, not hidden.
+    bad = gj.equilibrium(model, 5.0, jnp.array([1.0, 0.0, 0.0]), max_steps=5)
+    assert not bool(bad.converged)
+
+
+def test_bad_inputs_are_named():
+    model = gj.GranularModel(gj.Topology.cyclic(3))
+    with pytest.raises(ValueError, match="needs B > 0, got B=0.0"):
+        gj.equilibrium(model, 0.0, jnp.array([0.4, 0.3, 0.3]))
+    with pytest.raises(ValueError, match="needs B > 0, got B=-2.0"):
+        gj.sweep(model, jnp.array([0.5, -2.0]), model.uniform_state())
+    with pytest.raises(ValueError, match=r"must have shape \(3,\), got \(4,\)"):
+        gj.equilibrium(model, 0.8, jnp.array([0.25, 0.25, 0.25, 0.25]))
+    with pytest.raises(TypeError, match=r"n_guess=...\)` has dtype float32"):
+        gj.equilibrium(model, 0.8, np.array([0.4, 0.3, 0.3], dtype=np.float32))
+    with pytest.raises(ValueError, match=r"fractions must sum to 1 .* got sum 1.1"):
+        gj.settle(model, 0.8, jnp.array([0.5, 0.3, 0.3]))
+    with pytest.raises(ValueError, match="negative fractions"):
+        gj.settle(model, 0.8, jnp.array([1.2, -0.1, -0.1]))
+    with pytest.raises(ValueError, match=r"length N=3 in its last axis, got shape \(2,\)"):
+        gj.settle(model, 0.8, jnp.array([0.5, 0.5]))
+    with pytest.raises(ValueError, match="unknown start 'peaked'"):
+        gj.initial_state(model, "peaked")

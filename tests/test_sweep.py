@@ -1,0 +1,120 @@
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import granjax as gj
+from test_equilibria import depleted_fraction_on_symmetry_line
+
+
+@pytest.fixture(scope="module")
+def three_cyclic():
+    return gj.GranularModel(gj.Topology.cyclic(3))
+
+
+@pytest.fixture(scope="module")
+def seed_sweep(three_cyclic):
+    """Both starts over B in [0.5, 1.5] plus the issue's edge values, in one batched call."""
+    grid = np.linspace(0.5, 1.5, 41)
+    edges = np.array([0.723, 0.733, 0.995, 1.005])
+    B = np.concatenate([grid, edges])
+    uniform = gj.initial_state(three_cyclic, "uniform", key=jax.random.key(0))
+    clustered = gj.initial_state(three_cyclic, "clustered")
+    n0 = np.concatenate([np.repeat(np.asarray(uniform)[None], len(B), 0),
+                         np.repeat(np.asarray(clustered)[None], len(B), 0)])
+    result = gj.sweep(three_cyclic, np.concatenate([B, B]), n0)
+    return B, result
+
+
+def test_seed_hysteresis_from_both_starts(seed_sweep):
+    B, r = seed_sweep
+    M = len(B)
+    assert r.converged.all() and r.stable.all(), gj.STATUS_NAMES
+    peak = r.final.max(axis=1)
+    up, down = peak[:M], peak[M:]
+    uniform_peak = 1 / 3
+    assert np.all(np.abs(up[B <= 0.995] - uniform_peak) < 1e-10)
+    assert np.all(up[B >= 1.005] > 0.9)
+    assert np.all(np.abs(down[B <= 0.723] - uniform_peak) < 1e-10)
+    assert np.all(down[B >= 0.733] > 0.75)
+
+
+def test_final_clustered_state_matches_independent_root(seed_sweep):
+    B, r = seed_sweep
+    M = len(B)
+    for i in np.flatnonzero(B >= 0.733):
+        state = np.sort(r.final[M + i])
+        x = depleted_fraction_on_symmetry_line(B[i], 1e-9, 0.1255)
+        np.testing.assert_allclose(state, [x, x, 1 - 2 * x], atol=1e-8)
+
+
+def test_long_integration_agrees_with_newton(three_cyclic):
+    n0 = jnp.array([0.5, 0.3, 0.2])
+    ys, ok = gj.trajectory(three_cyclic, 1.2, n0, jnp.array([0.0, 2e4]))
+    assert bool(ok)
+    eq = gj.equilibrium(three_cyclic, 1.2, ys[-1])
+    np.testing.assert_allclose(ys[-1], eq.n, atol=1e-7)
+
+
+def test_vmap_equals_loop_and_jit_equals_eager(three_cyclic):
+    Bs = np.array([0.7, 0.85, 1.1])
+    n0 = jnp.array([0.6, 0.25, 0.15])
+    batched = gj.sweep(three_cyclic, Bs, n0)
+    for i, b in enumerate(Bs):
+        eager = gj.settle(three_cyclic, b, n0)
+        np.testing.assert_allclose(batched.final[i], eager.final, rtol=1e-13, atol=1e-15)
+        assert int(batched.status[i]) == int(eager.status)
+    jitted = jax.jit(lambda m, b, y: gj.settle(m, b, y))(three_cyclic, Bs[1], n0)
+    np.testing.assert_allclose(jitted.final, batched.final[1], rtol=1e-13, atol=1e-15)
+
+
+def test_row_topology_and_N2_pitchfork():
+    pair = gj.GranularModel(gj.Topology.pair())
+    r = gj.sweep(pair, np.array([0.9, 1.1, 2.0]), gj.initial_state(pair, "uniform", key=jax.random.key(1)))
+    assert r.stable.all()
+    np.testing.assert_allclose(r.final[0], [0.5, 0.5], atol=1e-12)
+    assert r.final[1].max() > 0.6 and r.final[2].max() > r.final[1].max()
+    row = gj.GranularModel(gj.Topology.row(4))
+    r4 = gj.sweep(row, np.array([0.8, 1.5]), gj.initial_state(row, "uniform", key=jax.random.key(2)))
+    assert r4.stable.all()
+    np.testing.assert_allclose(r4.final[0], 0.25, atol=1e-12)
+    assert r4.final[1].max() > 0.8
+
+
+def test_unreachable_steady_state_is_reported_not_hidden(three_cyclic):
+    # At B = 5 a full box leaks ~e^-45 per unit time: no rest within t_max from {1, 0, 0}.
+    r = gj.sweep(three_cyclic, np.array([5.0]), three_cyclic.clustered_state(), t_max=1e4)
+    assert not r.converged[0] and int(r.status[0]) == 1
+    assert gj.STATUS_NAMES[int(r.status[0])] == "time limit reached"
+
+
+def test_sharded_sweep_is_identical_to_single_device(tmp_path):
+    script = textwrap.dedent(
+        """
+        import jax, numpy as np, sys
+        jax.config.update("jax_enable_x64", True)
+        import granjax as gj
+        m = gj.GranularModel(gj.Topology.cyclic(3))
+        B = np.linspace(0.6, 1.4, 6)
+        n0 = gj.initial_state(m, "uniform", key=jax.random.key(0))
+        r = gj.sweep(m, B, n0, chunk_size=4)
+        np.save(sys.argv[1], np.concatenate([r.final.ravel(), r.status.astype(float)]))
+        print(jax.device_count())
+        """
+    )
+    outputs = {}
+    for devices in (1, 2):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+                   JAX_PLATFORMS="cpu")
+        path = tmp_path / f"out{devices}.npy"
+        done = subprocess.run([sys.executable, "-c", script, str(path)], env=env,
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        assert done.stdout.strip() == str(devices)
+        outputs[devices] = np.load(path)
+    np.testing.assert_array_equal(outputs[1], outputs[2])
