@@ -1,0 +1,251 @@
+r"""Folds and branch points on a continued branch: detection, refinement, classification.
+
+With $H(n, B)$ = `mass_residual` and $H_z = [H_n \mid H_B]$ (N x (N+1)):
+
+* a **fold** (saddle-node) is a singular point of $H_n$ at which the branch turns back in B:
+  $H_n$ has a one-dimensional kernel and $H_B \notin \operatorname{range} H_n$, so
+  $H_z$ keeps full rank N and the branch is a smooth curve with $\tau_B = 0$;
+* a **branch point** is where $H_z$ itself loses rank ($\sigma_{\min}(H_z) = 0$): two or
+  more branches cross there (the N = 2 pitchfork, the N = 3 transcritical point at B = 1
+  where $J = 0$ entirely).
+
+The rank of $H_z$ is what separates them, so a fold is never reported as a branch point
+or the other way round, whatever the test function that flagged the interval. Folds are
+polished by Newton on the Moore–Spence system (`locate_fold`), differentiable by implicit
+differentiation; branch points by golden-section minimisation of $\sigma_{\min}(H_z)$
+along the branch (it vanishes there like $|s - s^*|$, so no derivative is needed).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from ._checks import as_float64, check_positive_B, require_x64
+from ._continuation import Branch, _H, correct
+from ._model import GranularModel, mass_residual
+
+
+class Fold(eqx.Module):
+    """A fold (saddle-node) from `locate_fold`. Batch axes appear under vmap.
+
+    **Fields:** `B`; `n` (N,) the fold state; `v` (N,) the null vector (J v = 0,
+    sum v = 0); `converged` — Newton succeeded and the extended residual is below 1e-12;
+    `residual` — max |extended residual|.
+    """
+
+    B: jax.Array
+    n: jax.Array
+    v: jax.Array
+    converged: jax.Array
+    residual: jax.Array
+
+
+def _fold_residual(y, args):
+    r"""Moore–Spence system in $y = (n, B, v)$, 2N+1 equations:
+    $H(n, B) = 0$, $(J v)_{1..N-1} = 0$, $\sum v = 0$, $\ell\cdot v = 1$.
+
+    One row of $J v$ is redundant ($\mathbf 1^T J = 0$ by mass conservation) and is
+    replaced by $\sum v = 0$, which keeps v in the tangent space of the simplex. The
+    system is square and nonsingular at a generic fold, as ImplicitAdjoint needs.
+    """
+    model, ell = args
+    N = model.n_boxes
+    n, B, v = y[:N], y[N], y[N + 1:]
+    Jv = jax.jvp(lambda x: model.vector_field(x, B), (n,), (v,))[1]
+    return jnp.concatenate([
+        mass_residual(n, (model, B)),
+        Jv[:-1],
+        jnp.sum(v, keepdims=True),
+        jnp.dot(ell, v)[None] - 1.0,
+    ])
+
+
+def locate_fold(model: GranularModel, n_guess, B_guess, v_guess, *, max_steps: int = 50,
+                rtol: float = 1e-14, atol: float = 1e-15) -> Fold:
+    r"""Refine a fold by Newton on the Moore–Spence system (see `_fold_residual`).
+
+    Differentiable (forward and reverse mode) in every array leaf of `model`, e.g. the
+    flux parameters, through `optimistix.ImplicitAdjoint`:
+    $dy^*/d\theta = -(\partial_y G)^{-1}\partial_\theta G$. The guesses come from a
+    branch (`Branch.tangent[:N]` near the fold is a good `v_guess`). Pure; jit/vmap safe;
+    failures show as `converged=False`.
+    """
+    require_x64("locate_fold")
+    n_guess = as_float64("locate_fold", "n_guess", n_guess)
+    B_guess = check_positive_B("locate_fold", B_guess)
+    v_guess = as_float64("locate_fold", "v_guess", v_guess)
+    N = model.n_boxes
+    for name, x in (("n_guess", n_guess), ("v_guess", v_guess)):
+        if x.shape != (N,):
+            raise ValueError(f"`locate_fold({name}=...)` must have shape ({N},), got {x.shape}.")
+    v0 = v_guess - jnp.mean(v_guess)
+    # The normalisation row is fixed data, not a function of the parameters.
+    ell = jax.lax.stop_gradient(v0 / jnp.dot(v0, v0))
+    y0 = jnp.concatenate([n_guess, B_guess[None], v0 / jnp.dot(ell, v0)])
+    sol = optx.root_find(_fold_residual, optx.Newton(rtol=rtol, atol=atol), y0, args=(model, ell),
+                         max_steps=max_steps, adjoint=optx.ImplicitAdjoint(), throw=False)
+    y = sol.value
+    residual = jnp.max(jnp.abs(_fold_residual(y, (model, ell))))
+    converged = (sol.result == optx.RESULTS.successful) & (residual < 1e-12)
+    return Fold(B=y[N], n=y[:N], v=y[N + 1:], converged=converged, residual=residual)
+
+
+def _polish_fold(model, n_guess, B_guess, v_guess, *, max_steps=30):
+    """Plain Newton on the Moore–Spence system (same solution as `locate_fold`).
+
+    Used inside detection, where no gradient is needed: a small while loop compiles in a
+    fraction of the time of the optimistix solver that `locate_fold` uses for its adjoint.
+    """
+    N = model.n_boxes
+    v0 = v_guess - jnp.mean(v_guess)
+    ell = v0 / jnp.dot(v0, v0)
+    args = (model, ell)
+
+    def body(carry):
+        y, _, k = carry
+        g = _fold_residual(y, args)
+        dy = jnp.linalg.solve(jax.jacfwd(_fold_residual)(y, args), -g)
+        dy = jnp.where(jnp.all(jnp.isfinite(dy)), dy, 0.0)
+        return y + dy, jnp.max(jnp.abs(dy)) < 1e-14, k + 1
+
+    y0 = jnp.concatenate([n_guess, B_guess[None], v0 / jnp.dot(ell, v0)])
+    y, small, _ = jax.lax.while_loop(lambda c: ~c[1] & (c[2] < max_steps), body, (y0, jnp.array(False), 0))
+    residual = jnp.max(jnp.abs(_fold_residual(y, args)))
+    converged = jnp.all(jnp.isfinite(y)) & (residual < 1e-12)
+    return Fold(B=y[N], n=y[:N], v=y[N + 1:], converged=converged, residual=residual)
+
+
+def sigma_min(model: GranularModel, n, B):
+    """Smallest singular value of H_z = [H_n | H_B]: zero exactly at branch points."""
+    z = jnp.concatenate([n, jnp.asarray(B)[None]])
+    return jnp.linalg.svd(jax.jacfwd(_H)(z, model), compute_uv=False)[-1]
+
+
+class SpecialPoints(eqx.Module):
+    """Refined special points of one branch, in `max_points`-free fixed buffers of size K.
+
+    **Fields:** `kind` [K] — 0 none, 1 fold, 2 branch point; `B` [K]; `n` [K, N];
+    `v` [K, N] (fold null vector; zeros otherwise); `sigma` [K] — σ_min(H_z) at the point;
+    `converged` [K]; `index` [K] — the branch point index the candidate came from.
+    """
+
+    kind: jax.Array
+    B: jax.Array
+    n: jax.Array
+    v: jax.Array
+    sigma: jax.Array
+    converged: jax.Array
+    index: jax.Array
+
+
+_GOLDEN = 0.5 * (jnp.sqrt(5.0) - 1.0)
+
+
+def _minimise_sigma(model, z_a, t_a, s_hi, guess_of, *, tol, max_steps, iterations):
+    """Golden-section search of σ_min(H_z) over the branch points z(s) on the hyperplanes
+    t_aᵀ(z - z_a) = s, s in [0, s_hi].
+
+    Near a branch point the corrector's Jacobian is nearly singular, so each new point
+    starts from the previous inner point (as close as the shrinking bracket), not from
+    the coarse interpolation: that keeps Newton in its quadratic range down to |s - s*|
+    of a few ulps.
+    """
+
+    def point(s, guess):
+        guess = guess + (s - jnp.dot(t_a, guess - z_a)) * t_a
+        z, _, _ = correct(model, guess, t_a, tol=tol, max_steps=max_steps)
+        return z, sigma_min(model, z[:-1], z[-1])
+
+    def body(_, carry):
+        a, b, c, d, fc, fd, zc, zd = carry
+        left = fc < fd  # the minimum lies in [a, d]: c becomes the new d
+        a, b = jnp.where(left, a, c), jnp.where(left, d, b)
+        new = jnp.where(left, b - _GOLDEN * (b - a), a + _GOLDEN * (b - a))
+        z_new, f_new = point(new, jnp.where(left, zc, zd))
+        c, d = jnp.where(left, new, d), jnp.where(left, c, new)
+        zc, zd = jnp.where(left, z_new, zd), jnp.where(left, zc, z_new)
+        fc, fd = jnp.where(left, f_new, fd), jnp.where(left, fc, f_new)
+        return a, b, c, d, fc, fd, zc, zd
+
+    a, b = 0.0 * s_hi, s_hi
+    c, d = b - _GOLDEN * (b - a), a + _GOLDEN * (b - a)
+    zc, fc = point(c, guess_of(c))
+    zd, fd = point(d, guess_of(d))
+    a, b, c, d, fc, fd, zc, zd = jax.lax.fori_loop(
+        0, iterations, body, (a, b, c, d, fc, fd, zc, zd))
+    best = fc < fd
+    return jnp.where(best, zc, zd), jnp.minimum(fc, fd)
+
+
+def detect_special_points(model: GranularModel, branch: Branch, *, max_points: int = 8,
+                          bp_tol: float = 1e-6, newton_tol: float = 1e-13,
+                          iterations: int = 90) -> SpecialPoints:
+    r"""Flag, refine and classify the folds and branch points of one `Branch`.
+
+    Flags (vectorised over the buffers): a sign change of $\tau_B$ (possible fold),
+    a change in the number of unstable directions, or a local minimum of
+    $\sigma_{\min}(H_z)$ below a tenth of its neighbours' (possible branch point, also
+    when several eigenvalues cross at once and no count or sign changes). Each flagged
+    window of two steps is refined; the refined point is a branch point if
+    $\sigma_{\min}(H_z) <$ `bp_tol` times the branch's largest $\sigma_{\min}$, else a
+    fold if $\tau_B$ changed sign (then polished by `locate_fold`), else dropped.
+    Pure; jit/vmap safe; at most `max_points` candidates per branch.
+    """
+    N = model.n_boxes
+    S = branch.B.shape[0]
+    valid = branch.valid
+    sig = jax.vmap(lambda n, B: sigma_min(model, n, B))(jnp.nan_to_num(branch.n, nan=1.0 / N),
+                                                       jnp.nan_to_num(branch.B, nan=1.0))
+    sig = jnp.where(valid, sig, jnp.inf)
+    tB = branch.tangent[:, -1]
+    pair = valid[:-1] & valid[1:]
+    turn = pair & (jnp.sign(tB[:-1]) != jnp.sign(tB[1:]))
+    count = pair & (branch.n_unstable[:-1] != branch.n_unstable[1:])
+    # A local minimum of σ at i (interior point): flag the step (i-1, i) ... (i, i+1) at i.
+    interior = valid[:-2] & valid[1:-1] & valid[2:]
+    local_min = interior & (sig[1:-1] < 0.5 * jnp.minimum(sig[:-2], sig[2:]))
+    # Candidate centre i: a window from point i-1 to point i+1 around the event.
+    flag_step = turn | count  # event between i and i+1 -> centre i (window i-1..i+1) or i+1
+    centre = jnp.zeros(S, bool).at[1:].set(flag_step).at[1:-1].max(local_min)
+    centre = centre.at[0].set(False)
+    idx = jnp.nonzero(centre, size=max_points, fill_value=0)[0]
+    used = jnp.arange(max_points) < jnp.sum(centre)
+    sig_scale = jnp.max(jnp.where(valid, sig, 0.0))
+
+    def refine(i, use):
+        i = jnp.clip(i, 1, S - 2)
+        j = jnp.where(valid[i + 1], i + 1, i)
+        zs = jnp.concatenate([branch.n, branch.B[:, None]], axis=1)
+        z_a, z_m, z_b = zs[i - 1], zs[i], zs[j]
+        t_a = branch.tangent[i - 1]
+        s_m, s_b = jnp.dot(t_a, z_m - z_a), jnp.dot(t_a, z_b - z_a)
+
+        def guess_of(s):
+            # Piecewise-linear interpolation of the recorded points, then onto the hyperplane.
+            w1 = jnp.clip(s / s_m, 0.0, 1.0)
+            w2 = jnp.clip((s - s_m) / (s_b - s_m), 0.0, 1.0)
+            g = jnp.where(s <= s_m, z_a + w1 * (z_m - z_a), z_m + w2 * (z_b - z_m))
+            return g + (s - jnp.dot(t_a, g - z_a)) * t_a
+
+        z_bp, sig_bp = _minimise_sigma(model, z_a, t_a, s_b, guess_of, tol=newton_tol,
+                                       max_steps=12, iterations=iterations)
+        is_bp = sig_bp < bp_tol * sig_scale
+        window_turn = turn[i - 1] | turn[jnp.minimum(i, S - 2)]
+        k = jnp.argmin(jnp.abs(jnp.array([tB[i - 1], tB[i], tB[j]])))
+        z_f = jnp.stack([z_a, z_m, z_b])[k]
+        t_f = jnp.stack([t_a, branch.tangent[i], branch.tangent[j]])[k]
+        fold = _polish_fold(model, z_f[:-1], z_f[-1], t_f[:-1])
+        kind = jnp.where(~use, 0, jnp.where(is_bp, 2, jnp.where(window_turn, 1, 0)))
+        B = jnp.where(kind == 2, z_bp[-1], fold.B)
+        n = jnp.where(kind == 2, z_bp[:-1], fold.n)
+        v = jnp.where(kind == 1, fold.v, 0.0)
+        sigma = jnp.where(kind == 2, sig_bp, sigma_min(model, fold.n, fold.B))
+        conv = jnp.where(kind == 1, fold.converged & (sigma >= bp_tol * sig_scale),
+                         kind == 2)
+        return kind, B, n, v, sigma, conv, i
+
+    out = jax.vmap(refine)(idx, used)
+    return SpecialPoints(*out)

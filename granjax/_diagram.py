@@ -1,0 +1,267 @@
+r"""The whole bifurcation diagram of a model in a B range: every branch, fold and branch point.
+
+Strategy (host-side orchestration of three jit-compiled, vmapped calls):
+
+1. continue the uniform state $n = 1/N$ (an equilibrium for every B on any wall graph
+   with one flux law) and refine its branch points;
+2. **branch switching** at each of them onto every emanating branch: a simple branch
+   point has one kernel direction v of the tangent Jacobian; a multiple one (with equal
+   walls $J = -F'(1/N)\,L$ vanishes entirely at $B_{bif}$) has the two-level directions
+   $v_S = \mathbf 1_S/|S| - \mathbf 1_{S^c}/|S^c|$ that lie in its kernel — with equal walls
+   these are exactly the solutions of the algebraic bifurcation equations, since
+   $a\,\delta n + b\,\delta n^2 \in \operatorname{span}(\mathbf 1)$ forces $\delta n$ to take
+   two values. From each, continuation runs away from the point on both sides;
+3. **seeds** at $B_{\max}$ from every clustered two-level guess (one per orbit of box
+   subsets) catch branches not connected to a branch point (e.g. with unequal walls);
+   a seed already on a computed branch (up to symmetry) is dropped.
+
+Families related by a wall-graph symmetry are computed once; `multiplicity` counts copies.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._bifurcations import detect_special_points
+from ._checks import require_x64
+from ._continuation import Branch, ContinuationSettings, continuation, correct
+from ._equilibria import equilibrium
+from ._model import GranularModel, tangent_basis, tangent_jacobian
+from ._symmetry import _equal_walls, automorphisms, orbit_states, subset_orbits
+
+
+@dataclasses.dataclass
+class Family:
+    """One branch of equilibria (host-side numpy), reported once per symmetry orbit.
+
+    `B` [P], `n` [P, N], `unstable` [P] along the branch; `high` — the boxes high in the
+    representative's first half (empty for the uniform branch); `multiplicity` — the
+    number of symmetric copies; `origin` — 'uniform', 'switch' or 'seed'.
+    """
+
+    label: str
+    high: tuple[int, ...]
+    multiplicity: int
+    origin: str
+    B: np.ndarray
+    n: np.ndarray
+    unstable: np.ndarray
+    folds: list[dict]
+
+
+@dataclasses.dataclass
+class Diagram:
+    """All families, the folds (B, n, family, multiplicity) and the distinct branch points."""
+
+    N: int
+    topology: str
+    families: list[Family]
+    folds: list[dict]
+    branch_points: list[dict]
+    converged: bool
+
+
+@eqx.filter_jit
+def _run_padded(model, n0, B0, tangents, settings):
+    def one(n, B, t):
+        branch = continuation(model, n, B, settings, tangent_guess=t)
+        return branch, detect_special_points(model, branch)
+
+    return jax.vmap(one)(n0, B0, tangents)
+
+
+def _run(model, n0, B0, tangents, settings):
+    # Pad the batch to a power of two (at least 2), so that the uniform run, the switching
+    # runs and the seed runs mostly share one compiled program.
+    k = n0.shape[0]
+    size = max(2, 1 << (k - 1).bit_length())
+    pad = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], size - k, axis=0)])
+    return _run_padded(model, pad(n0), pad(B0), pad(tangents), settings)
+
+
+@eqx.filter_jit
+def _switch_starts(model, z_bp, directions, eps):
+    """Points on the emanating branches at distance eps from the branch point along v."""
+
+    def one(v):
+        normal = jnp.concatenate([v, jnp.zeros(1)])
+        z, ok, _ = correct(model, z_bp + eps * normal, normal, tol=1e-13, max_steps=30)
+        return z, ok
+
+    return jax.vmap(one)(directions)
+
+
+@eqx.filter_jit
+def _seed_equilibria(model, guesses, B):
+    return jax.vmap(lambda g: equilibrium(model, B, g))(guesses)
+
+
+def _numpy_branch(branch: Branch, k: int):
+    m = np.asarray(branch.valid[k])
+    return (np.asarray(branch.B[k])[m], np.asarray(branch.n[k])[m], np.asarray(branch.n_unstable[k])[m])
+
+
+def _specials(sp, k, kinds):
+    out = []
+    for j in range(sp.kind.shape[1]):
+        kind = int(sp.kind[k, j])
+        if kind in kinds and bool(sp.converged[k, j]):
+            out.append({"kind": "fold" if kind == 1 else "branch_point", "B": float(sp.B[k, j]),
+                        "n": np.asarray(sp.n[k, j]).tolist(), "sigma": float(sp.sigma[k, j])})
+    return out
+
+
+def _dedupe(points, group, *, tol_B=1e-6, tol_n=1e-5):
+    """Merge points equal up to symmetry; keep the one with the smallest σ_min (most exact)."""
+    kept: list[dict] = []
+    for p in sorted(points, key=lambda p: p["sigma"]):
+        images = orbit_states(np.asarray(p["n"]), group)
+        if not any(abs(p["B"] - q["B"]) < tol_B and np.min(np.max(np.abs(images - np.asarray(q["n"])), axis=-1)) < tol_n
+                   for q in kept):
+            kept.append(p)
+    return sorted(kept, key=lambda p: p["B"])
+
+
+def _on_family(n, B, fam: Family, group, tol=5e-3) -> bool:
+    """Is the equilibrium (n, B) on the family polyline, up to symmetry?"""
+    Bs, ns = fam.B, fam.n
+    images = orbit_states(n, group)
+    for i in range(len(Bs) - 1):
+        lo, hi = sorted((Bs[i], Bs[i + 1]))
+        if lo <= B <= hi and hi > lo:
+            w = (B - Bs[i]) / (Bs[i + 1] - Bs[i])
+            guess = ns[i] + w * (ns[i + 1] - ns[i])
+            if np.min(np.max(np.abs(images - guess), axis=-1)) < tol:
+                return True
+    return False
+
+
+def _two_level_direction(N, S):
+    v = -np.ones(N) / (N - len(S))
+    v[list(S)] = 1.0 / len(S)
+    return v / np.linalg.norm(v)
+
+
+def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float = 2.0, *,
+                        settings: ContinuationSettings | None = None, eps: float = 1e-3) -> Diagram:
+    """Compute every equilibrium branch of `model` for B in [B_min, B_max]; see the module doc.
+
+    **Returns:** a `Diagram` (host-side numpy; not traceable — the traced work is in
+    `continuation` and `detect_special_points`). `converged` is False if any run failed.
+    """
+    require_x64("bifurcation_diagram")
+    if not 0 < B_min < B_max:
+        raise ValueError(f"`bifurcation_diagram` needs 0 < B_min < B_max, got B_min={B_min}, B_max={B_max}.")
+    N = model.n_boxes
+    if settings is None:
+        settings = ContinuationSettings(B_min=B_min, B_max=B_max)
+    else:
+        settings = dataclasses.replace(settings, B_min=B_min, B_max=B_max)
+    group = automorphisms(model.topology)
+    e_B = np.zeros(N + 1)
+    e_B[-1] = 1.0
+    converged = True
+
+    # 1. The uniform branch.
+    br, sp = _run(model, jnp.full((1, N), 1.0 / N), jnp.array([B_min]), jnp.asarray(e_B)[None], settings)
+    converged &= bool(br.converged[0])
+    B, n, u = _numpy_branch(br, 0)
+    families = [Family("uniform", (), 1, "uniform", B, n, u, [])]
+    bps = _specials(sp, 0, (2,))
+    folds: list[dict] = []
+
+    # 2. Branch switching at each branch point of the uniform branch.
+    Q = tangent_basis(N)
+    partitions = subset_orbits(model.topology, unordered=True)
+    starts, meta = [], []
+    for bp in bps:
+        z_bp = np.concatenate([bp["n"], [bp["B"]]])
+        Jt = np.asarray(tangent_jacobian(model, jnp.asarray(bp["n"]), bp["B"]))
+        s = np.linalg.svd(Jt, compute_uv=False)
+        _, _, Vt = np.linalg.svd(Jt)
+        kernel = Q @ Vt[s < 1e-6 * max(1.0, s.max()) + 1e-9].T  # N x k, orthonormal columns
+        if kernel.shape[1] == 0:
+            continue
+        candidates = []
+        for S, mult in partitions:
+            v = _two_level_direction(N, S)
+            if np.linalg.norm(kernel.T @ v) > 0.999:
+                candidates.append((S, mult, v))
+        if kernel.shape[1] == 1 and not candidates:
+            candidates.append(((), 1, kernel[:, 0]))
+        for S, mult, v in candidates:
+            for sign in (1.0, -1.0):
+                starts.append((z_bp, sign * v))
+                meta.append((S, mult, sign))
+    if starts:
+        z_bps = np.array([z for z, _ in starts])
+        dirs = np.array([d for _, d in starts])
+        # One branch point per call keeps the compiled shape independent of how many exist.
+        z1 = []
+        for zb in np.unique(z_bps, axis=0):
+            sel = np.all(z_bps == zb, axis=1)
+            z, ok = _switch_starts(model, jnp.asarray(zb), jnp.asarray(dirs[sel]), eps)
+            converged &= bool(np.all(ok))
+            z1.append((sel, np.asarray(z)))
+        z_start = np.empty_like(z_bps)
+        for sel, z in z1:
+            z_start[sel] = z
+        tangents = np.concatenate([dirs, np.zeros((len(dirs), 1))], axis=1)
+        br, sp = _run(model, jnp.asarray(z_start[:, :-1]), jnp.asarray(z_start[:, -1]), jnp.asarray(tangents), settings)
+        converged &= bool(np.all(br.converged))
+        for a in range(0, len(meta), 2):
+            S, mult, _ = meta[a]
+            Bp, npl, up = _numpy_branch(br, a)
+            Bm, nm, um = _numpy_branch(br, a + 1)
+            z_bp = z_bps[a]
+            u_bp = np.array([int(np.sum(np.linalg.eigvals(np.asarray(
+                tangent_jacobian(model, jnp.asarray(z_bp[:-1]), z_bp[-1]))).real > 1e-9))])
+            fam_folds = _dedupe(_specials(sp, a, (1,)) + _specials(sp, a + 1, (1,)), group)
+            bps += _specials(sp, a, (2,)) + _specials(sp, a + 1, (2,))
+            label = "high " + ",".join(str(k + 1) for k in S) if S else "kernel"
+            families.append(Family(label, tuple(S), mult, "switch",
+                                   np.concatenate([Bp[::-1], [z_bp[-1]], Bm]),
+                                   np.concatenate([npl[::-1], [z_bp[:-1]], nm]),
+                                   np.concatenate([up[::-1], u_bp, um]), fam_folds))
+
+    # 3. Seeds at B_max: clustered two-level guesses, one per orbit of (ordered) subsets.
+    subsets = subset_orbits(model.topology, unordered=False)
+    guesses = np.full((len(subsets), N), 1e-3)
+    for i, (S, _) in enumerate(subsets):
+        guesses[i, list(S)] = (1.0 - 1e-3 * (N - len(S))) / len(S)
+    eq = _seed_equilibria(model, jnp.asarray(guesses), jnp.asarray(B_max))
+    new = []
+    for i, (S, mult) in enumerate(subsets):
+        if not bool(eq.converged[i]):
+            continue
+        ni = np.asarray(eq.n[i])
+        if any(_on_family(ni, B_max, f, group) for f in families) or np.allclose(ni, 1.0 / N, atol=1e-8):
+            continue
+        if any(np.min(np.max(np.abs(orbit_states(ni, group) - np.asarray(eq.n[j])), axis=-1)) < 1e-6 for j, _, _ in new):
+            continue
+        new.append((i, S, mult))
+    if new:
+        idx = [i for i, _, _ in new]
+        tang = np.tile(-e_B, (len(idx), 1))
+        br, sp = _run(model, eq.n[jnp.asarray(idx)], jnp.full(len(idx), B_max), jnp.asarray(tang), settings)
+        converged &= bool(np.all(br.converged))
+        for a, (_, S, mult) in enumerate(new):
+            B, n, u = _numpy_branch(br, a)
+            fam = Family("seed high " + ",".join(str(k + 1) for k in S), tuple(S), mult, "seed", B, n, u,
+                         _dedupe(_specials(sp, a, (1,)), group))
+            bps += _specials(sp, a, (2,))
+            families.append(fam)
+
+    for fam in families:
+        folds += [dict(f, family=fam.label, multiplicity=fam.multiplicity) for f in fam.folds]
+    return Diagram(N=N, topology=model.topology.name, families=families, folds=sorted(folds, key=lambda f: f["B"]),
+                   branch_points=_dedupe(bps, group), converged=converged)
+
+
+def equal_walls(model: GranularModel) -> bool:
+    """True when every wall has the same factor on B."""
+    return _equal_walls(model.topology)

@@ -1,0 +1,127 @@
+r"""B_sn, B_bif and their ratio as differentiable functions of the flux parameters.
+
+* $B_{bif}$: the uniform state $n = 1/N$ loses stability where $F'(1/N; B) = 0$ (equal
+  walls: $J = -F'(1/N)\,L$ there). It is found as the root in B of the elasticity
+  $e(B) = n F'(n; B)/F(n; B)$ at $n = 1/N$, which is linear in B for the power family
+  ($e = \alpha - N^2 B \beta N^{-\beta}$, so $B_{bif} = \alpha N^{\beta-2}/\beta$).
+* $B_{sn}$: the fold of the single-peak family (one box high), where the clustered
+  state is born; `locate_fold` refines it and differentiates it implicitly.
+
+`fold_curve` solves the fold for many parameter values in one compiled call: a scan
+over a few anchor values (each warm-started from the last) and then one vmapped
+Newton solve per value from its nearest anchor.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from ._bifurcations import Fold, detect_special_points, locate_fold
+from ._checks import require_x64
+from ._continuation import ContinuationSettings, continuation
+from ._equilibria import equilibrium
+from ._model import GranularModel
+from ._symmetry import _equal_walls
+
+
+def _elasticity(B, model):
+    N = model.n_boxes
+    x = jnp.asarray(1.0 / N)
+    F, dF = jax.jvp(lambda t: model.flux(t, B, N), (x,), (jnp.ones_like(x),))
+    return x * dF / F
+
+
+def bifurcation_B(model: GranularModel, *, B_guess=1.0):
+    r"""$B_{bif}$, where the uniform state loses stability: the root of $F'(1/N; B) = 0$.
+
+    **Returns:** `(B_bif, converged)`. Differentiable in the flux parameters (implicit
+    adjoint); jit/vmap safe. **Raises:** `ValueError` for unequal walls (the uniform
+    state then destabilises through one wall first; not covered here).
+    """
+    require_x64("bifurcation_B")
+    f = model.topology.wall_factors
+    if not isinstance(f, jax.core.Tracer) and not _equal_walls(model.topology):
+        raise ValueError(
+            f"`bifurcation_B` needs equal wall factors, got {np.asarray(f).tolist()}."
+        )
+    sol = optx.root_find(_elasticity, optx.Newton(rtol=1e-14, atol=1e-15), jnp.asarray(B_guess, float),
+                         args=model, max_steps=50, adjoint=optx.ImplicitAdjoint(), throw=False)
+    B = sol.value * 1.0
+    converged = (sol.result == optx.RESULTS.successful) & (jnp.abs(_elasticity(B, model)) < 1e-12)
+    # Per-wall factors multiply B, so with equal factors c the root is B/c.
+    return B / f[0], converged
+
+
+def single_peak_fold(model: GranularModel, *, B_max: float | None = None,
+                     settings: ContinuationSettings | None = None) -> Fold:
+    """Find the fold of the single-peak family (box 1 high) from scratch (host-side).
+
+    Continues the clustered state from `B_max` (default 3 B_bif) down in B and refines
+    the first fold met with `locate_fold`. **Raises:** `RuntimeError` if none is found.
+    """
+    require_x64("single_peak_fold")
+    N = model.n_boxes
+    if B_max is None:
+        B_bif, ok = bifurcation_B(model)
+        B_max = 3.0 * float(B_bif) if bool(ok) else 3.0
+    if settings is None:
+        settings = ContinuationSettings(B_min=B_max / 60, B_max=B_max * 1.01, ds_max=B_max / 40)
+    guess = jnp.full(N, 1e-3).at[0].set(1.0 - 1e-3 * (N - 1))
+    fold = _first_fold(model, guess, jnp.asarray(B_max), settings)
+    if not bool(fold.converged):
+        raise RuntimeError(
+            f"`single_peak_fold` found no fold on the single-peak branch for B in "
+            f"[{settings.B_min:g}, {B_max:g}]."
+        )
+    return fold
+
+
+@eqx.filter_jit
+def _first_fold(model, guess, B_max, settings):
+    eq = equilibrium(model, B_max, guess)
+    branch = continuation(model, eq.n, B_max, settings, direction=-1.0)
+    sp = detect_special_points(model, branch)
+    k = jnp.argmax(sp.kind == 1)
+    fold = locate_fold(model, sp.n[k], sp.B[k], jnp.where(sp.kind[k] == 1, sp.v[k], 1.0))
+    ok = fold.converged & (sp.kind[k] == 1) & eq.converged
+    return Fold(B=fold.B, n=fold.n, v=fold.v, converged=ok, residual=fold.residual)
+
+
+def fold_curve(build, values, start: Fold, value_start, *, n_anchors: int = 32) -> Fold:
+    r"""Folds for every parameter value in `values`, in one traceable computation.
+
+    **Arguments:** `build(value) -> GranularModel` (pure, e.g.
+    `lambda b: GranularModel(top, PowerFlux(beta=b))`); `values` (M,); `start` — a
+    converged fold at `value_start` (e.g. from `single_peak_fold`); `n_anchors` — anchors
+    per side, continued from `value_start` to min(values) and to max(values).
+
+    **Returns:** a batched `Fold` (leading axis M), with `converged` per value.
+    Differentiable in `values` (each element by implicit differentiation).
+    """
+    values = jnp.asarray(values, float)
+    value_start = jnp.asarray(value_start, float)
+
+    def chain(end):
+        anchors = jnp.linspace(value_start, end, n_anchors)
+
+        def step(carry, a):
+            n, B, v = carry
+            f = locate_fold(build(a), n, B, v)
+            keep = f.converged
+            new = (jnp.where(keep, f.n, n), jnp.where(keep, f.B, B), jnp.where(keep, f.v, v))
+            return new, (anchors, new)
+
+        _, (_, (n, B, v)) = jax.lax.scan(step, (start.n, start.B, start.v), anchors)
+        return anchors, n, B, v
+
+    lo = chain(jnp.min(values))
+    hi = chain(jnp.max(values))
+    anchors = jnp.concatenate([lo[0], hi[0]])
+    n_a, B_a, v_a = (jnp.concatenate([lo[i], hi[i]]) for i in (1, 2, 3))
+    nearest = jnp.argmin(jnp.abs(values[:, None] - jax.lax.stop_gradient(anchors)[None, :]), axis=1)
+    guess = jax.lax.stop_gradient((n_a[nearest], B_a[nearest], v_a[nearest]))
+    return jax.vmap(lambda val, n, B, v: locate_fold(build(val), n, B, v))(values, *guess)
