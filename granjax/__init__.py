@@ -47,3 +47,28 @@ from ._sweep import (
     largest_fraction as largest_fraction,
     sweep as sweep,
 )
+
+# Phase plane, basins, ramps and transients (issue 4).
+from ._basins import (
+    BasinMap as BasinMap,
+    RayBasin as RayBasin,
+    basin_fractions_monte_carlo as basin_fractions_monte_carlo,
+    basin_map as basin_map,
+    classify_attractor as classify_attractor,
+    uniform_basin_rays as uniform_basin_rays,
+)
+from ._phase_plane import (
+    LineZeros as LineZeros,
+    TriangleEquilibria as TriangleEquilibria,
+    line_state as line_state,
+    symmetry_line_fold as symmetry_line_fold,
+    symmetry_line_rate as symmetry_line_rate,
+    symmetry_line_zeros as symmetry_line_zeros,
+    triangle_equilibria as triangle_equilibria,
+)
+from ._ramp import Ramp as Ramp, first_crossing as first_crossing, ramp as ramp
+from ._transients import (
+    SaddleTransient as SaddleTransient,
+    dwell_time as dwell_time,
+    saddle_transient as saddle_transient,
+)

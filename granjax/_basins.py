@@ -1,0 +1,242 @@
+r"""Basins of attraction: which attractor each start ends in, and how much of the simplex
+each attractor owns.
+
+Every start is settled with `settle` (vmapped, in fixed-size chunks so one compilation
+serves a whole map) and labelled by where it ends: `UNIFORM` (0) within `tol` of
+$n_k = 1/N$, else $1 + \arg\max_k n_k$ (the box holding the peak), or `UNSETTLED` (-1)
+when `settle` did not reach a stable equilibrium. Three estimators of the area:
+
+- `basin_map` (N = 3): a triangular lattice refined adaptively where a cell's corners
+  disagree; the area of the still-mixed cells bounds the error.
+- `uniform_basin_rays` (N = 3): bisection for the basin boundary along rays from the
+  uniform point, for a basin that is star-shaped around it (checked on every ray).
+- `basin_fractions_monte_carlo` (any N): starts drawn uniformly on the simplex.
+
+The drivers here are host-side loops over compiled batches (like `sweep`); the labelling
+is the pure part.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import check_positive_B, require_x64
+from ._model import GranularModel
+from ._phase_plane import from_cartesian, to_cartesian
+from ._sweep import sweep
+
+
+UNIFORM = 0
+UNSETTLED = -1
+
+
+def classify_attractor(final, settled, *, tol: float = 1e-3):
+    """Label end states: 0 uniform, 1 + (box of the peak) otherwise, -1 where not `settled`.
+
+    `final` (..., N), `settled` (...) bool. Pure; jit/vmap safe.
+    """
+    final = jnp.asarray(final)
+    N = final.shape[-1]
+    uniform = jnp.max(jnp.abs(final - 1.0 / N), axis=-1) < tol
+    label = jnp.where(uniform, UNIFORM, 1 + jnp.argmax(final, axis=-1))
+    return jnp.where(jnp.asarray(settled), label, UNSETTLED)
+
+
+def settle_labels(model: GranularModel, B, starts, *, chunk_size: int = 1024, tol: float = 1e-3,
+                  **settle_options) -> np.ndarray:
+    """Settle each start (M, N) at one `B` and return its label (M,).
+
+    The batch is padded to a multiple of `chunk_size`, so calls with different M reuse
+    one compilation.
+    """
+    starts = np.asarray(starts, dtype=np.float64)
+    M = starts.shape[0]
+    if M == 0:
+        return np.zeros(0, dtype=int)
+    pad = (-M) % chunk_size
+    padded = np.concatenate([starts, np.repeat(starts[-1:], pad, axis=0)]) if pad else starts
+    out = sweep(model, np.full(padded.shape[0], float(B)), padded, chunk_size=chunk_size,
+                **settle_options)
+    labels = classify_attractor(out.final, out.converged & out.stable, tol=tol)
+    return np.asarray(labels)[:M]
+
+
+def _check(where: str, model: GranularModel, B) -> float:
+    require_x64(where)
+    if model.n_boxes != 3:
+        raise ValueError(f"`{where}` needs the N=3 model (the triangle), got N={model.n_boxes}.")
+    return float(check_positive_B(where, B))
+
+
+@dataclasses.dataclass(frozen=True)
+class BasinMap:
+    """Result of `basin_map` (host-side numpy).
+
+    **Fields:** `B`; `scale` S — vertices are integer (a, b) with n = (S-a-b, a, b)/S;
+    `vertices` (P, 3) barycentric; `labels` (P,); `triangles` (T, 3) vertex indices of the
+    final cells; `cell_area` (T,) as fractions of the triangle; `fractions` {label: area
+    fraction} (corners share their cell's area equally); `unresolved` — area fraction of
+    cells whose corners still disagree (an error bound for every fraction); `starts` —
+    starts integrated; `unsettled` — of them, how many did not reach an attractor.
+    """
+
+    B: float
+    scale: int
+    vertices: np.ndarray
+    labels: np.ndarray
+    triangles: np.ndarray
+    cell_area: np.ndarray
+    fractions: dict
+    unresolved: float
+    starts: int
+    unsettled: int
+
+
+def basin_map(model: GranularModel, B, *, resolution: int = 48, refine: int = 3, tol: float = 1e-3,
+              chunk_size: int = 1024, **settle_options) -> BasinMap:
+    r"""Basins of the N = 3 triangle at `B` on an adaptively refined triangular lattice.
+
+    A lattice of `resolution` cells per side is settled; each cell whose three corners
+    end in different attractors is split in four (edge midpoints), `refine` times, and
+    only the new corners are settled (one padded, vmapped batch per level). The boundary
+    is then resolved to 1/(resolution·2^refine) of a side. The area of the cells still
+    mixed at the finest level is `unresolved`.
+
+    **Raises:** `ValueError` for N != 3 or B <= 0, or resolution < 1, refine < 0.
+    """
+    B = _check("basin_map", model, B)
+    if resolution < 1 or refine < 0:
+        raise ValueError(f"`basin_map` needs resolution >= 1 and refine >= 0, got "
+                         f"resolution={resolution}, refine={refine}.")
+    h = 2**refine
+    S = resolution * h
+    labels = np.full((S + 1) * (S + 1), -2, dtype=np.int64)  # -2: not yet settled
+
+    def key(ab):
+        return ab[..., 0] * (S + 1) + ab[..., 1]
+
+    def settle_missing(tri):
+        keys = np.unique(key(tri.reshape(-1, 2)))
+        keys = keys[labels[keys] == -2]
+        a, b = keys // (S + 1), keys % (S + 1)
+        starts = np.stack([S - a - b, a, b], axis=-1) / S
+        labels[keys] = settle_labels(model, B, starts, chunk_size=chunk_size, tol=tol, **settle_options)
+        return len(keys)
+
+    a, b = np.meshgrid(np.arange(0, S + 1, h), np.arange(0, S + 1, h), indexing="ij")
+    a, b = a.ravel(), b.ravel()
+    up_ok, down_ok = a + b + h <= S, a + b + 2 * h <= S
+    up = np.stack([np.stack([a, b], -1), np.stack([a + h, b], -1), np.stack([a, b + h], -1)], 1)[up_ok]
+    down = np.stack([np.stack([a + h, b], -1), np.stack([a, b + h], -1),
+                     np.stack([a + h, b + h], -1)], 1)[down_ok]
+    cells, side = np.concatenate([up, down]), np.full(up_ok.sum() + down_ok.sum(), h)
+    final_cells, final_side, n_starts = [], [], 0
+    for level in range(refine + 1):
+        n_starts += settle_missing(cells)
+        lab = labels[key(cells)]
+        mixed = (lab[:, 0] != lab[:, 1]) | (lab[:, 1] != lab[:, 2])
+        if level == refine:
+            final_cells.append(cells)
+            final_side.append(side)
+            break
+        final_cells.append(cells[~mixed])
+        final_side.append(side[~mixed])
+        p0, p1, p2 = cells[mixed, 0], cells[mixed, 1], cells[mixed, 2]
+        m01, m12, m02 = (p0 + p1) // 2, (p1 + p2) // 2, (p0 + p2) // 2
+        cells = np.concatenate([np.stack(t, 1) for t in
+                                ((p0, m01, m02), (m01, p1, m12), (m02, m12, p2), (m01, m12, m02))])
+        side = np.tile(side[mixed] // 2, 4)
+    cells, side = np.concatenate(final_cells), np.concatenate(final_side)
+    area = (side / S) ** 2.0
+    corner = labels[key(cells)]
+    mixed = (corner[:, 0] != corner[:, 1]) | (corner[:, 1] != corner[:, 2])
+    fractions = {int(lab): float(np.sum(area[:, None] * (corner == lab)) / 3.0)
+                 for lab in np.unique(corner)}
+    used = np.unique(key(cells.reshape(-1, 2)))
+    index = np.full(labels.shape, -1)
+    index[used] = np.arange(len(used))
+    ua, ub = used // (S + 1), used % (S + 1)
+    return BasinMap(B=B, scale=S, vertices=np.stack([S - ua - ub, ua, ub], -1) / S,
+                    labels=labels[used], triangles=index[key(cells)], cell_area=area,
+                    fractions=fractions, unresolved=float(area[mixed].sum()), starts=n_starts,
+                    unsettled=int(np.sum(labels[used] == UNSETTLED)))
+
+
+@dataclasses.dataclass(frozen=True)
+class RayBasin:
+    """Result of `uniform_basin_rays`: `angles`, boundary `radius` and `edge` distance per
+    ray (in the plane of `to_cartesian`); `fraction` = sum r^2 / sum edge^2 (the same
+    quadrature for basin and triangle, so the whole triangle gives exactly 1);
+    `star_violations` — rays on which the uniform label is not one unbroken piece from
+    the centre (0 means the star-shape assumption held on every ray)."""
+
+    angles: np.ndarray
+    radius: np.ndarray
+    edge: np.ndarray
+    fraction: float
+    star_violations: int
+
+
+def uniform_basin_rays(model: GranularModel, B, *, rays: int = 180, samples: int = 16,
+                       bisections: int = 24, tol: float = 1e-3, chunk_size: int = 1024,
+                       **settle_options) -> RayBasin:
+    r"""Area fraction of the uniform state's basin by bisection along rays from $n_k = 1/3$.
+
+    Each ray is first sampled at `samples` points out to the triangle's edge (the star-
+    shape check, and the bracket of the first exit); the exit is then bisected
+    `bisections` times, all rays in one batch per step. Area by the polar formula
+    $\tfrac12\oint r^2\,d\theta$ on equally spaced angles.
+    """
+    B = _check("uniform_basin_rays", model, B)
+    theta = (np.arange(rays) + 0.5) * 2.0 * np.pi / rays
+    centre = np.full(3, 1.0 / 3.0)
+    direction = from_cartesian(to_cartesian(centre) + np.stack([np.cos(theta), np.sin(theta)], -1)) - centre
+    with np.errstate(divide="ignore"):
+        reach = np.where(direction < 0, centre / -direction, np.inf)
+    edge = reach.min(axis=1)
+
+    def points(t, d):
+        n = np.clip(centre + t[..., None] * d, 0.0, None)
+        return n / n.sum(axis=-1, keepdims=True)
+
+    t = edge[:, None] * np.arange(1, samples + 1) / samples
+    lab = settle_labels(model, B, points(t, direction[:, None, :]).reshape(-1, 3), chunk_size=chunk_size, tol=tol,
+                        **settle_options).reshape(rays, samples)
+    inside = lab == UNIFORM
+    first_out = np.where(inside.all(1), samples, np.argmin(inside, axis=1))
+    violations = int(np.sum(inside & (np.arange(samples) > first_out[:, None])))
+    t_pad = np.concatenate([np.zeros((rays, 1)), t], axis=1)
+    lo, hi = t_pad[np.arange(rays), first_out], t_pad[np.arange(rays), np.minimum(first_out + 1, samples)]
+    open_ray = first_out < samples
+    for _ in range(bisections):
+        mid = 0.5 * (lo + hi)
+        inside_mid = settle_labels(model, B, points(mid[open_ray], direction[open_ray]), chunk_size=chunk_size, tol=tol,
+                                   **settle_options) == UNIFORM
+        lo[open_ray] = np.where(inside_mid, mid[open_ray], lo[open_ray])
+        hi[open_ray] = np.where(inside_mid, hi[open_ray], mid[open_ray])
+    radius = np.where(open_ray, 0.5 * (lo + hi), edge)
+    # `direction` is a unit step in the Cartesian plane, so t is already a length there.
+    r, e = radius, edge
+    return RayBasin(angles=theta, radius=r, edge=e, fraction=float(np.sum(r**2) / np.sum(e**2)),
+                    star_violations=violations)
+
+
+def basin_fractions_monte_carlo(model: GranularModel, B, *, samples: int, key, tol: float = 1e-3,
+                                chunk_size: int = 1024, **settle_options):
+    """Basin fractions on the (N-1)-simplex from `samples` starts drawn uniformly
+    (Dirichlet(1, ..., 1)) with `key`. Returns `(fractions, stderr)`: dicts {label: value},
+    stderr = sqrt(p(1-p)/samples), the binomial standard error."""
+    require_x64("basin_fractions_monte_carlo")
+    B = float(check_positive_B("basin_fractions_monte_carlo", B))
+    if samples < 1:
+        raise ValueError(f"`basin_fractions_monte_carlo` needs samples >= 1, got samples={samples}.")
+    starts = jax.random.dirichlet(key, jnp.ones(model.n_boxes), (samples,))
+    lab = settle_labels(model, B, np.asarray(starts), chunk_size=chunk_size, tol=tol, **settle_options)
+    values, counts = np.unique(lab, return_counts=True)
+    fractions = {int(v): c / samples for v, c in zip(values, counts)}
+    stderr = {v: float(np.sqrt(p * (1 - p) / samples)) for v, p in fractions.items()}
+    return fractions, stderr

@@ -1,0 +1,99 @@
+"""`granjax flow`: the N = 3 triangle at one B — equilibria, stability, basins (seed Fig. 3)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._common import CLIError, add_model_arguments, emit_json, model_from_arguments, parse_number
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "flow",
+        help="triangular flow diagram of the 3-box model: equilibria and basins of attraction",
+        description="Find every equilibrium of the N=3 model at one B (zeros of seed eq. 6 on "
+        "the symmetry lines, Newton-polished), classify them by their eigenvalues, and settle a "
+        "refined triangular lattice of starts to measure each attractor's basin area.",
+    )
+    add_model_arguments(p)
+    p.add_argument("--B", required=True, help="the shaking parameter B (> 0)")
+    p.add_argument("--resolution", type=int, default=48, help="lattice cells per side")
+    p.add_argument("--refine", type=int, default=3, help="refinement levels at basin boundaries")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--plot", metavar="FILE", help="draw dn/dt on the line and the triangle to FILE (PNG)")
+    p.set_defaults(func=run)
+
+
+def _attractor_name(label: int) -> str:
+    return {0: "uniform", -1: "unsettled"}.get(label, f"peak_box_{label}")
+
+
+def run(args) -> int:
+    import jax
+    import jax.numpy as jnp
+
+    import granjax as gj
+    from granjax._basins import basin_map
+    from granjax._phase_plane import symmetry_line_zeros, triangle_equilibria
+
+    B = parse_number(args.B, "--B")
+    if not B > 0:
+        raise CLIError(f"--B must be > 0, got {args.B!r}")
+    if args.boxes != 3:
+        raise CLIError(f"flow diagrams need --boxes 3 (the triangle), got --boxes {args.boxes}")
+    if args.resolution < 1 or args.refine < 0:
+        raise CLIError(f"--resolution must be >= 1 and --refine >= 0, got {args.resolution}, {args.refine}")
+    model = model_from_arguments(args)
+    eq = triangle_equilibria(model, B)
+    valid = np.asarray(eq.valid)
+    residual = np.asarray(jax.vmap(lambda y: jnp.max(jnp.abs(model.vector_field(y, B))))(eq.n))
+    equilibria = []
+    for k in np.flatnonzero(valid):
+        eig = np.asarray(eq.eigenvalues[k])
+        equilibria.append({
+            "n": np.asarray(eq.n[k]),
+            "stability": gj.stability_label(int(eq.n_unstable[k]), bool(eq.stable[k]), 3),
+            "stable": bool(eq.stable[k]),
+            "n_unstable": int(eq.n_unstable[k]),
+            "eigenvalues": eig.real,
+            "eigenvalues_imag_max": float(np.max(np.abs(eig.imag))),
+            "residual": float(residual[k]),
+        })
+    basins = basin_map(model, B, resolution=args.resolution, refine=args.refine)
+    if args.plot:
+        from granjax import _plots_phase as pp
+
+        fig, (a1, a2) = pp.plt.subplots(1, 2, figsize=(9.0, 3.8))
+        line_model = model if model.topology.name == "cyclic" else gj.GranularModel(
+            gj.Topology.cyclic(3), model.flux)
+        n = np.linspace(0.0, 0.5, 400)
+        rates = np.asarray(gj.symmetry_line_rate(line_model, jnp.asarray(n), B))
+        z = symmetry_line_zeros(line_model, B)
+        ok = np.asarray(z.valid)
+        pp.plot_line_rate(a1, n, rates, np.asarray(z.n)[ok], np.asarray(z.stable)[ok],
+                          np.asarray(z.n_unstable)[ok])
+        a1.set_title(f"seed eq. (6), B = {B:g}", fontsize=9)
+        field = jax.jit(jax.vmap(lambda y: model.vector_field(y, B)))
+        pp.plot_flow_triangle(a2, field, (np.asarray(eq.n)[valid], np.asarray(eq.stable)[valid],
+                                          np.asarray(eq.n_unstable)[valid]), basin=basins,
+                              title=f"{model.topology.name}, uniform basin "
+                                    f"{basins.fractions.get(0, 0.0):.4f}")
+        pp.save(fig, args.plot)
+    if args.json:
+        emit_json({
+            "boxes": 3,
+            "topology": model.topology.name,
+            "B": B,
+            "equilibria": equilibria,
+            "basin_fraction": {_attractor_name(k): v for k, v in sorted(basins.fractions.items())},
+            "basin_unresolved_area": basins.unresolved,
+            "lattice_scale": basins.scale,
+            "starts_settled": basins.starts,
+        })
+    else:
+        for e in equilibria:
+            print(f"n = {np.round(e['n'], 6).tolist()}  {e['stability']}  residual {e['residual']:.1e}")
+        for k, v in sorted(basins.fractions.items()):
+            print(f"basin {_attractor_name(k)}: {v:.5f}")
+        print(f"(cells still mixed at the finest level: {basins.unresolved:.2e} of the area)")
+    return 0
