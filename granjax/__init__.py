@@ -43,6 +43,7 @@ from ._integrate import (
 )
 from ._sweep import (
     STARTS as STARTS,
+    default_chunk_size as default_chunk_size,
     initial_state as initial_state,
     largest_fraction as largest_fraction,
     sweep as sweep,
@@ -72,3 +73,22 @@ from ._transients import (
     dwell_time as dwell_time,
     saddle_transient as saddle_transient,
 )
+from ._bifurcations import (
+    Fold as Fold,
+    SpecialPoints as SpecialPoints,
+    detect_special_points as detect_special_points,
+    locate_fold as locate_fold,
+    sigma_min as sigma_min,
+)
+from ._continuation import (
+    Branch as Branch,
+    ContinuationSettings as ContinuationSettings,
+    continuation as continuation,
+)
+from ._diagram import Diagram as Diagram, Family as Family, bifurcation_diagram as bifurcation_diagram
+from ._sensitivity import (
+    bifurcation_B as bifurcation_B,
+    fold_curve as fold_curve,
+    single_peak_fold as single_peak_fold,
+)
+from ._symmetry import automorphisms as automorphisms, subset_orbits as subset_orbits

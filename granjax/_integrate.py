@@ -43,7 +43,8 @@ class Settled(eqx.Module):
     else the last integrated state); `integrated` — the raw ODE end state; `time` —
     integration time used; `converged` — reached rest at an equilibrium that Newton
     confirms; `stable` — that equilibrium is linearly stable; `status` — see
-    `STATUS_NAMES`; `kicks` — escapes from unstable rest points.
+    `STATUS_NAMES`; `kicks` — escapes from unstable rest points; `steps` — accepted
+    plus rejected ODE steps over all rounds.
     """
 
     final: jax.Array
@@ -53,6 +54,7 @@ class Settled(eqx.Module):
     stable: jax.Array
     status: jax.Array
     kicks: jax.Array
+    steps: jax.Array
 
 
 def _field(t, y, args):
@@ -135,11 +137,11 @@ def settle(
             max_steps=max_steps,
             throw=False,
         )
-        return sol.ys[-1], sol.ts[-1], sol.result
+        return sol.ys[-1], sol.ts[-1], sol.result, sol.stats["num_steps"]
 
     def body(carry):
-        y, t_used, kicks, _, _, _, _ = carry
-        y_end, t_end, result = integrate_from(y, t_used)
+        y, t_used, kicks, _, _, _, (_, _, steps) = carry
+        y_end, t_end, result, new_steps = integrate_from(y, t_used)
         t_used = t_used + t_end
         at_rest = result == diffrax.RESULTS.event_occurred
         eq = equilibrium(model, B, y_end)
@@ -167,7 +169,8 @@ def settle(
         retry = unstable_rest & (kicks < max_kicks) & (t_used < t_max)
         y_next = jnp.where(retry, eq.n + size * direction, y_end)
         final = jnp.where(converged, eq.n, y_end)
-        return (y_next, t_used, kicks + retry, retry, (final, y_end), converged, (stable, status))
+        steps = steps + new_steps
+        return (y_next, t_used, kicks + retry, retry, (final, y_end), converged, (stable, status, steps))
 
     def cond(carry):
         return carry[3]
@@ -181,9 +184,9 @@ def settle(
         jnp.asarray(True),
         (n0, n0),
         jnp.asarray(False),
-        (jnp.asarray(False), jnp.asarray(STATUS_SOLVER_FAILED)),
+        (jnp.asarray(False), jnp.asarray(STATUS_SOLVER_FAILED), jnp.asarray(0)),
     )
-    y, t_used, kicks, _, (final, y_end), converged, (stable, status) = jax.lax.while_loop(
+    y, t_used, kicks, _, (final, y_end), converged, (stable, status, steps) = jax.lax.while_loop(
         cond, body, init
     )
     return Settled(
@@ -194,6 +197,7 @@ def settle(
         stable=stable,
         status=status,
         kicks=kicks,
+        steps=steps,
     )
 
 

@@ -49,6 +49,18 @@ def initial_state(model: GranularModel, start, *, key=None, perturbation: float 
     return check_fractions("initial_state", "start", start, N, atol=1e-9)
 
 
+def default_chunk_size() -> int:
+    """Elements per compiled call: small on CPUs, large on accelerators.
+
+    A vmapped integration runs until its slowest element is done, and on a CPU the cost
+    of each step grows with the batch, so small chunks waste least there (measured in
+    experiments/bench_sweep.py: 256 is ~30x faster than 8192 for the seed sweep). On a
+    GPU a step costs about the same for any batch up to many thousands, so one large
+    chunk is best.
+    """
+    return 256 if jax.default_backend() == "cpu" else 16384
+
+
 @functools.partial(jax.jit, static_argnames=("options",))
 def _settle_batch(model, B, n0, options):
     return jax.vmap(lambda b, y: settle(model, b, y, **dict(options)))(B, n0)
@@ -65,14 +77,15 @@ def sweep(
     B,
     n0,
     *,
-    chunk_size: int = 2048,
+    chunk_size: int | None = None,
     progress: Callable[[int], None] | None = None,
     **settle_options,
 ) -> Settled:
     """Settle every pair (B[i], n0[i]) to its attractor; see `settle` for the options.
 
     **Arguments:** `B` — shape (M,) (or a scalar, broadcast); `n0` — shape (M, N) or
-    (N,) (broadcast); `chunk_size` — elements per compiled call; `progress` — called
+    (N,) (broadcast); `chunk_size` — elements per compiled call (default
+    `default_chunk_size()`); `progress` — called
     with the number of elements done after each chunk.
 
     **Returns:** `Settled` with a leading axis of length M (host-side numpy-backed
@@ -88,7 +101,7 @@ def sweep(
     n0 = jnp.broadcast_to(n0, (M, N))
     options = tuple(sorted(settle_options.items()))
     n_devices = jax.device_count()
-    chunk = min(chunk_size, M)
+    chunk = min(chunk_size or default_chunk_size(), M)
     chunk = -(-chunk // n_devices) * n_devices  # a multiple of the device count
     pieces = []
     for start in range(0, M, chunk):

@@ -24,7 +24,7 @@ def register(subparsers) -> None:
     p.add_argument("--rtol", type=float, default=1e-8, help="ODE relative tolerance")
     p.add_argument("--atol", type=float, default=1e-10, help="ODE absolute tolerance")
     p.add_argument("--t-max", type=float, default=1e7, help="longest integration time (model units)")
-    p.add_argument("--chunk-size", type=int, default=2048, help="elements per compiled call")
+    p.add_argument("--chunk-size", type=int, default=None, help="elements per compiled call (default: 256 on CPU, 16384 on GPU)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", metavar="FILE", help="draw the largest fraction against B to FILE (PNG)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -43,7 +43,7 @@ def run(args) -> int:
     for s in starts:
         if s not in gj.STARTS:
             raise CLIError(f"--start {s!r} is unknown; choose from {', '.join(gj.STARTS)}")
-    if args.chunk_size < 1:
+    if args.chunk_size is not None and args.chunk_size < 1:
         raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
     model = model_from_arguments(args)
     key = jax.random.key(args.seed)
@@ -52,7 +52,7 @@ def run(args) -> int:
         np.repeat(np.asarray(gj.initial_state(model, s, key=key))[None], len(B), axis=0) for s in starts
     ])
     start_of = sum(([s] * len(B) for s in starts), [])
-    show = (not args.quiet) and len(all_B) > args.chunk_size
+    show = (not args.quiet) and len(all_B) > (args.chunk_size or gj.default_chunk_size())
     progress = Progress("granjax sweep", len(all_B), enabled=show)
     result = gj.sweep(model, all_B, n0, chunk_size=args.chunk_size, progress=progress,
                       rtol=args.rtol, atol=args.atol, t_max=args.t_max)

@@ -1,0 +1,57 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def granjax(*args, check=True):
+    done = subprocess.run([sys.executable, "-m", "granjax", *args], capture_output=True, text=True, timeout=300)
+    if check:
+        assert done.returncode == 0, done.stderr
+    return done
+
+
+def test_sweep_json_keys_and_physics(tmp_path):
+    plot = tmp_path / "sweep.png"
+    out = granjax("sweep", "--boxes", "3", "--topology", "cyclic", "--B", "0.6:1.4:5",
+                  "--start", "uniform,clustered", "--json", "--plot", str(plot))
+    data = json.loads(out.stdout)
+    for key in ("B", "final", "stable", "converged", "start", "status"):
+        assert key in data
+    assert data["B"] == pytest.approx([0.6, 0.8, 1.0, 1.2, 1.4] * 2)
+    assert len(data["final"]) == 10 and all(len(s) == 3 for s in data["final"])
+    assert all(data["converged"]) and all(data["stable"])
+    peaks = [max(s) for s in data["final"]]
+    # Uniform start: uniform below B = 1, clustered above. Clustered start at B = 0.8: still clustered.
+    assert peaks[0] == pytest.approx(1 / 3, abs=1e-10) and peaks[4] > 0.9
+    assert peaks[6] > 0.85
+    assert plot.stat().st_size > 10_000
+
+
+def test_single_B_value_and_power_flux():
+    data = json.loads(granjax("sweep", "--boxes", "2", "--B", "1.5", "--start", "clustered",
+                              "--flux", "power", "--alpha", "2", "--beta", "2", "--json").stdout)
+    assert data["B"] == [1.5] and data["stable"] == [True]
+    assert max(data["final"][0]) > 0.9
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--B", "1:0:5"], "--B needs STOP > START, got '1:0:5'"),
+        (["--B", "0.5:1.5:x"], "--B COUNT must be an integer, got 'x'"),
+        (["--B", "0.5:1.5:0"], "--B COUNT must be >= 1"),
+        (["--B", "a"], "--B expects a number, got 'a'"),
+        (["--B", "0.5:1:2:3"], "--B expects a number or START:STOP:COUNT"),
+        (["--B", "-1"], "--B values must be > 0"),
+        (["--B", "1", "--boxes", "1"], "needs N >= 2 boxes, got N=1"),
+        (["--B", "1", "--topology", "star"], "unknown topology 'star'"),
+        (["--B", "1", "--start", "peaked"], "--start 'peaked' is unknown"),
+        (["--B", "1", "--alpha", "2"], "--alpha/--beta need --flux power"),
+    ],
+)
+def test_bad_arguments_are_named(args, message):
+    done = granjax("sweep", *args, check=False)
+    assert done.returncode == 2
+    assert message in done.stderr
