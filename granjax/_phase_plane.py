@@ -116,6 +116,12 @@ def symmetry_line_zeros(model: GranularModel, B, *, peak: int = 0, points: int =
     _require_three_boxes("symmetry_line_zeros", model)
     _check_invariant_line("symmetry_line_zeros", model, peak)
     B = check_positive_B("symmetry_line_zeros", B)
+    # Compiled once per model structure and settings; B stays a traced array.
+    return _line_zeros(model, B, peak, points, max_zeros, bisections)
+
+
+@eqx.filter_jit
+def _line_zeros(model, B, peak, points, max_zeros, bisections):
     third = 1.0 / 3.0
 
     def g(x):
@@ -209,6 +215,11 @@ def triangle_equilibria(model: GranularModel, B, *, points: int = 400,
         raise ValueError("`triangle_equilibria` needs equal wall factors, got "
                          f"{np.asarray(factors).tolist()}.")
     B = check_positive_B("triangle_equilibria", B)
+    return _triangle_equilibria(model, B, points, max_zeros)
+
+
+@eqx.filter_jit
+def _triangle_equilibria(model, B, points, max_zeros):
     # Zeros of eq. (6) do not depend on the topology; compute them on the ring, whose
     # lines are all invariant (a row has only one).
     from ._topology import Topology
