@@ -92,3 +92,11 @@ from ._sensitivity import (
     single_peak_fold as single_peak_fold,
 )
 from ._symmetry import automorphisms as automorphisms, subset_orbits as subset_orbits
+
+# Measured bead counts: CSV loader, validator and jit-friendly dataset (calibration data layer).
+from ._data import (
+    CountsDataset as CountsDataset,
+    DataError as DataError,
+    load_counts as load_counts,
+    write_counts as write_counts,
+)
