@@ -81,6 +81,12 @@ def locate_fold(model: GranularModel, n_guess, B_guess, v_guess, *, max_steps: i
     for name, x in (("n_guess", n_guess), ("v_guess", v_guess)):
         if x.shape != (N,):
             raise ValueError(f"`locate_fold({name}=...)` must have shape ({N},), got {x.shape}.")
+    return _locate_fold(model, n_guess, B_guess, v_guess, max_steps=max_steps, rtol=rtol, atol=atol)
+
+
+def _locate_fold(model, n_guess, B_guess, v_guess, *, max_steps=50, rtol=1e-14, atol=1e-15) -> Fold:
+    # Unchecked core of `locate_fold` (no traced checks: see `_continuation._continuation`).
+    N = model.n_boxes
     v0 = v_guess - jnp.mean(v_guess)
     # The normalisation row is fixed data, not a function of the parameters.
     ell = jax.lax.stop_gradient(v0 / jnp.dot(v0, v0))

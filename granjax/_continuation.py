@@ -154,11 +154,23 @@ def continuation(
     N = model.n_boxes
     if n0.shape != (N,):
         raise ValueError(f"`continuation(n0=...)` must have shape ({N},), got {n0.shape}.")
-    s = settings
-    S = s.max_points
     if tangent_guess is None:
         tangent_guess = jnp.zeros(N + 1).at[-1].set(direction)
     tangent_guess = as_float64("continuation", "tangent_guess", tangent_guess)
+    if tangent_guess.shape != (N + 1,):
+        raise ValueError(
+            f"`continuation(tangent_guess=...)` must have shape ({N + 1},), got {tangent_guess.shape}."
+        )
+    return _continuation(model, n0, B0, settings, tangent_guess)
+
+
+def _continuation(model, n0, B0, settings, tangent_guess) -> Branch:
+    # The unchecked core of `continuation`, for callers that validated on the host: traced
+    # checks (`eqx.error_if`) are host callbacks, which keep XLA's persistent cache from
+    # storing the compiled program (the command line relies on that cache).
+    N = model.n_boxes
+    s = settings
+    S = s.max_points
     tangent_guess = tangent_guess / jnp.linalg.norm(tangent_guess)
 
     # Start: correct at fixed B (the hyperplane normal e_B pins B = B0).

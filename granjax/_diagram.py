@@ -28,8 +28,7 @@ import numpy as np
 
 from ._bifurcations import detect_special_points
 from ._checks import require_x64
-from ._continuation import Branch, ContinuationSettings, continuation, correct
-from ._equilibria import equilibrium
+from ._continuation import Branch, ContinuationSettings, _continuation, correct
 from ._model import GranularModel, tangent_basis, tangent_jacobian
 from ._symmetry import _equal_walls, automorphisms, orbit_states, subset_orbits
 
@@ -68,7 +67,7 @@ class Diagram:
 @eqx.filter_jit
 def _run_padded(model, n0, B0, tangents, settings):
     def one(n, B, t):
-        branch = continuation(model, n, B, settings, tangent_guess=t)
+        branch = _continuation(model, n, B, settings, t)
         return branch, detect_special_points(model, branch)
 
     return jax.vmap(one)(n0, B0, tangents)
@@ -77,9 +76,11 @@ def _run_padded(model, n0, B0, tangents, settings):
 def _run(model, n0, B0, tangents, settings):
     # Pad the batch to a power of two (at least 2), so that the uniform run, the switching
     # runs and the seed runs mostly share one compiled program.
+    # Host numpy in, strong float64 out: weak-typed inputs would compile a second program.
     k = n0.shape[0]
     size = max(2, 1 << (k - 1).bit_length())
-    pad = lambda x: jnp.concatenate([x, jnp.repeat(x[:1], size - k, axis=0)])
+    pad = lambda x: jnp.asarray(np.concatenate([np.asarray(x, np.float64),
+                                                np.repeat(np.asarray(x[:1], np.float64), size - k, axis=0)]))
     return _run_padded(model, pad(n0), pad(B0), pad(tangents), settings)
 
 
@@ -97,7 +98,15 @@ def _switch_starts(model, z_bp, directions, eps):
 
 @eqx.filter_jit
 def _seed_equilibria(model, guesses, B):
-    return jax.vmap(lambda g: equilibrium(model, B, g))(guesses)
+    # Newton at fixed B (the hyperplane normal e_B), as the continuation's first step.
+    N = model.n_boxes
+    e_B = jnp.zeros(N + 1).at[-1].set(1.0)
+
+    def one(g):
+        z, ok, _ = correct(model, jnp.concatenate([g, B[None]]), e_B, tol=1e-13, max_steps=50)
+        return z[:-1], ok & (jnp.min(z[:-1]) >= -1e-12)
+
+    return jax.vmap(one)(guesses)
 
 
 def _numpy_branch(branch: Branch, k: int):
@@ -111,7 +120,8 @@ def _specials(sp, k, kinds):
         kind = int(sp.kind[k, j])
         if kind in kinds and bool(sp.converged[k, j]):
             out.append({"kind": "fold" if kind == 1 else "branch_point", "B": float(sp.B[k, j]),
-                        "n": np.asarray(sp.n[k, j]).tolist(), "sigma": float(sp.sigma[k, j])})
+                        "n": np.asarray(sp.n[k, j]).tolist(), "v": np.asarray(sp.v[k, j]).tolist(),
+                        "sigma": float(sp.sigma[k, j])})
     return out
 
 
@@ -233,21 +243,21 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
     guesses = np.full((len(subsets), N), 1e-3)
     for i, (S, _) in enumerate(subsets):
         guesses[i, list(S)] = (1.0 - 1e-3 * (N - len(S))) / len(S)
-    eq = _seed_equilibria(model, jnp.asarray(guesses), jnp.asarray(B_max))
+    eq_n, eq_ok = _seed_equilibria(model, jnp.asarray(guesses), jnp.asarray(B_max, dtype=jnp.float64))
     new = []
     for i, (S, mult) in enumerate(subsets):
-        if not bool(eq.converged[i]):
+        if not bool(eq_ok[i]):
             continue
-        ni = np.asarray(eq.n[i])
+        ni = np.asarray(eq_n[i])
         if any(_on_family(ni, B_max, f, group) for f in families) or np.allclose(ni, 1.0 / N, atol=1e-8):
             continue
-        if any(np.min(np.max(np.abs(orbit_states(ni, group) - np.asarray(eq.n[j])), axis=-1)) < 1e-6 for j, _, _ in new):
+        if any(np.min(np.max(np.abs(orbit_states(ni, group) - np.asarray(eq_n[j])), axis=-1)) < 1e-6 for j, _, _ in new):
             continue
         new.append((i, S, mult))
     if new:
         idx = [i for i, _, _ in new]
         tang = np.tile(-e_B, (len(idx), 1))
-        br, sp = _run(model, eq.n[jnp.asarray(idx)], jnp.full(len(idx), B_max), jnp.asarray(tang), settings)
+        br, sp = _run(model, np.asarray(eq_n)[idx], np.full(len(idx), B_max), tang, settings)
         converged &= bool(np.all(br.converged))
         for a, (_, S, mult) in enumerate(new):
             B, n, u = _numpy_branch(br, a)

@@ -20,10 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._bifurcations import Fold, detect_special_points, locate_fold
+from ._bifurcations import Fold, _locate_fold, detect_special_points, locate_fold
 from ._checks import require_x64
-from ._continuation import ContinuationSettings, continuation
-from ._equilibria import equilibrium
+from ._continuation import ContinuationSettings, _continuation, correct
 from ._model import GranularModel
 from ._symmetry import _equal_walls
 
@@ -71,7 +70,7 @@ def single_peak_fold(model: GranularModel, *, B_max: float | None = None,
     if settings is None:
         settings = ContinuationSettings(B_min=B_max / 60, B_max=B_max * 1.01, ds_max=B_max / 40)
     guess = jnp.full(N, 1e-3).at[0].set(1.0 - 1e-3 * (N - 1))
-    fold = _first_fold(model, guess, jnp.asarray(B_max), settings)
+    fold = _first_fold(model, guess, jnp.asarray(B_max, dtype=jnp.float64), settings)
     if not bool(fold.converged):
         raise RuntimeError(
             f"`single_peak_fold` found no fold on the single-peak branch for B in "
@@ -82,12 +81,16 @@ def single_peak_fold(model: GranularModel, *, B_max: float | None = None,
 
 @eqx.filter_jit
 def _first_fold(model, guess, B_max, settings):
-    eq = equilibrium(model, B_max, guess)
-    branch = continuation(model, eq.n, B_max, settings, direction=-1.0)
+    N = model.n_boxes
+    e_B = jnp.zeros(N + 1).at[-1].set(1.0)
+    # Deep in the clustered regime the low root is tiny and Newton first halves it step by
+    # step (F ~ n^2), so allow many more steps than a continuation corrector needs.
+    z, ok0, _ = correct(model, jnp.concatenate([guess, B_max[None]]), e_B, tol=1e-13, max_steps=80)
+    branch = _continuation(model, z[:-1], B_max, settings, -e_B)
     sp = detect_special_points(model, branch)
     k = jnp.argmax(sp.kind == 1)
-    fold = locate_fold(model, sp.n[k], sp.B[k], jnp.where(sp.kind[k] == 1, sp.v[k], 1.0))
-    ok = fold.converged & (sp.kind[k] == 1) & eq.converged
+    fold = _locate_fold(model, sp.n[k], sp.B[k], jnp.where(sp.kind[k] == 1, sp.v[k], 1.0))
+    ok = fold.converged & (sp.kind[k] == 1) & branch.converged & ok0
     return Fold(B=fold.B, n=fold.n, v=fold.v, converged=ok, residual=fold.residual)
 
 

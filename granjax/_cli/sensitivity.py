@@ -1,0 +1,117 @@
+"""`granjax sensitivity`: B_sn, B_bif, their ratio and gradients in the flux parameters."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._common import CLIError, add_model_arguments, emit_json, model_from_arguments
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "sensitivity",
+        help="fold B_sn of the single-peak branch, B_bif, ratio, and d/d(alpha, beta) of each",
+        description="B_sn (the fold where the clustered state is born, refined on the Moore-Spence "
+        "system), B_bif (F'(1/N) = 0) and B_sn/B_bif, with exact gradients in the power-flux "
+        "exponents alpha and beta by implicit differentiation (Eggers' flux is alpha = beta = 2).",
+    )
+    add_model_arguments(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--plot", metavar="FILE", help="draw B_sn/B_bif against beta around the given beta to FILE")
+    p.set_defaults(func=run)
+
+
+def sensitivity_values(model):
+    """(payload dict, fold) for a model with a PowerFlux or EggersFlux law."""
+    import jax
+    import jax.numpy as jnp
+
+    import granjax as gj
+    from granjax._bifurcations import _locate_fold
+
+    flux = model.flux
+    if isinstance(flux, gj.EggersFlux):
+        A, alpha, beta = flux.A, 2.0, 2.0
+    elif isinstance(flux, gj.PowerFlux):
+        A, alpha, beta = flux.A, flux.alpha, flux.beta
+    else:
+        raise CLIError(f"sensitivity needs the eggers or power flux, got {type(flux).__name__}")
+    topology = model.topology
+    power = gj.GranularModel(topology, gj.PowerFlux(A=A, alpha=alpha, beta=beta))
+    fold = gj.single_peak_fold(power)
+
+    @jax.jit
+    def values(p):
+        m = gj.GranularModel(topology, gj.PowerFlux(A=A, alpha=p[0], beta=p[1]))
+        f = _locate_fold(m, fold.n, fold.B, fold.v)
+        B_bif, ok = gj.bifurcation_B(m)
+        return jnp.stack([f.B, B_bif, f.B / B_bif]), (f, ok)
+
+    p = jnp.array([alpha, beta], dtype=jnp.float64)
+    (vals, (f, ok)) = values(p)
+    jac = jax.jit(jax.jacfwd(lambda q: values(q)[0]))(p)
+    names = ("B_sn", "B_bif", "ratio")
+    payload = {
+        "boxes": model.n_boxes,
+        "topology": topology.name,
+        "flux": {"alpha": float(alpha), "beta": float(beta), "A": float(A)},
+        "B_sn": float(vals[0]),
+        "n_sn": np.asarray(f.n),
+        "B_bif": float(vals[1]),
+        "ratio": float(vals[2]),
+        "gradient": {k: {"alpha": float(jac[i, 0]), "beta": float(jac[i, 1])} for i, k in enumerate(names)},
+        "converged": {"B_sn": bool(f.converged), "B_bif": bool(ok)},
+        "fold_residual": float(f.residual),
+    }
+    return payload, fold
+
+
+def run(args) -> int:
+    from .bifurcation import enable_compilation_cache
+
+    enable_compilation_cache()
+    model = model_from_arguments(args)
+    payload, fold = sensitivity_values(model)
+    if args.plot:
+        _plot_ratio(model, payload, fold, args.plot)
+    if args.json:
+        emit_json(payload)
+    else:
+        print(f"B_sn  = {payload['B_sn']:.15g}   n_sn = {np.round(payload['n_sn'], 15).tolist()}")
+        print(f"B_bif = {payload['B_bif']:.15g}")
+        print(f"ratio = {payload['ratio']:.15g}")
+        for k, g in payload["gradient"].items():
+            print(f"d{k}/dalpha = {g['alpha']:.15g}   d{k}/dbeta = {g['beta']:.15g}")
+    ok = all(payload["converged"].values())
+    return 0 if ok else 1
+
+
+def _plot_ratio(model, payload, fold, path):
+    import jax
+    import jax.numpy as jnp
+    import matplotlib
+
+    import granjax as gj
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    alpha, beta, A = payload["flux"]["alpha"], payload["flux"]["beta"], payload["flux"]["A"]
+    top = model.topology
+    build = lambda b: gj.GranularModel(top, gj.PowerFlux(A=A, alpha=alpha, beta=b))
+    betas = jnp.linspace(max(0.5, beta - 1.0), beta + 1.0, 201)
+    folds = jax.jit(lambda v: gj.fold_curve(build, v, fold, beta))(betas)
+    B_bif = jax.vmap(lambda b: gj.bifurcation_B(build(b))[0])(betas)
+    ratio = np.where(np.asarray(folds.converged), np.asarray(folds.B / B_bif), np.nan)
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    ax.plot(betas, ratio, "-", label="$B_{sn}/B_{bif}$")
+    g = payload["gradient"]["ratio"]["beta"]
+    ax.plot([beta - 0.3, beta + 0.3], [payload["ratio"] - 0.3 * g, payload["ratio"] + 0.3 * g], "--",
+            label="tangent from the implicit gradient")
+    ax.set_xlabel(r"$\beta$")
+    ax.set_ylabel(r"$B_{sn}/B_{bif}$")
+    ax.set_title(f"N={model.n_boxes}, alpha={alpha:g}")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
