@@ -33,6 +33,8 @@ def enable_compilation_cache() -> None:
     import jax
 
     path = os.environ.get("GRANJAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "granjax-xla"))
+    if not path:  # GRANJAX_CACHE_DIR="" switches the cache off
+        return
     try:
         jax.config.update("jax_compilation_cache_dir", path)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)

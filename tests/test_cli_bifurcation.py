@@ -1,0 +1,81 @@
+"""`granjax bifurcation` and `granjax sensitivity`: JSON contents against independent values."""
+
+import json
+
+import mpmath as mp
+import numpy as np
+import pytest
+
+from granjax._cli import main
+
+
+def mp_fold3():
+    """N = 3 Eggers fold of the one-high family in mpmath (h = log F; see test_bifurcations)."""
+    mp.mp.dps = 40
+
+    def eqs(x, B):
+        y = 1 - 2 * x
+        h = lambda t: 2 * mp.log(t) - 9 * B * t**2
+        dh = lambda t: 2 / t - 18 * B * t
+        return [h(x) - h(y), dh(x) + 2 * dh(y)]
+
+    x, B = mp.findroot(eqs, (mp.mpf("0.12"), mp.mpf("0.73")))
+    return float(B), float(x)
+
+
+@pytest.fixture(autouse=True)
+def no_persistent_cache(monkeypatch):
+    # The CLI turns on XLA's on-disk cache for the whole process; keep tests free of it.
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", "")
+
+
+def run_json(capsys, argv):
+    code = main(argv)
+    out = capsys.readouterr().out
+    return code, json.loads(out)
+
+
+def test_bifurcation_json_and_plot(capsys, tmp_path):
+    png = tmp_path / "diagram.png"
+    code, data = run_json(capsys, ["bifurcation", "--boxes", "3", "--json", "--plot", str(png)])
+    assert code == 0 and data["converged"]
+    B_ref, x_ref = mp_fold3()
+    assert len(data["folds"]) == 1
+    assert abs(data["folds"][0]["B"] - B_ref) < 1e-10
+    assert abs(min(data["folds"][0]["n"]) - x_ref) < 1e-10
+    assert len(data["branch_points"]) == 1 and abs(data["branch_points"][0]["B"] - 1.0) < 1e-10
+    for br in data["branches"]:
+        assert len(br["B"]) == len(br["n"]) == len(br["unstable"])
+        n = np.asarray(br["n"])
+        np.testing.assert_allclose(n.sum(axis=1), 1.0, atol=1e-13)
+        assert all(isinstance(u, int) for u in br["unstable"])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bifurcation_bad_range(capsys):
+    assert main(["bifurcation", "--B-range", "2:1"]) == 2
+    assert "--B-range needs STOP > START, got '2:1'" in capsys.readouterr().err
+    assert main(["bifurcation", "--B-range", "1.0"]) == 2
+    assert "--B-range expects START:STOP, got '1.0'" in capsys.readouterr().err
+    assert main(["bifurcation", "--alpha", "1.5"]) == 2
+    assert "--alpha/--beta need --flux power" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_sensitivity_json(capsys, tmp_path):
+    png = tmp_path / "ratio.png"
+    code, data = run_json(capsys, ["sensitivity", "--boxes", "3", "--flux", "power", "--alpha", "2",
+                                   "--beta", "2", "--json", "--plot", str(png)])
+    assert code == 0
+    B_ref, x_ref = mp_fold3()
+    assert abs(data["B_sn"] - B_ref) < 1e-10 and abs(min(data["n_sn"]) - x_ref) < 1e-10
+    assert abs(data["B_bif"] - 1.0) < 1e-12
+    assert abs(data["ratio"] - B_ref) < 1e-10
+    g = data["gradient"]
+    # Closed forms: B_sn and B_bif are proportional to alpha (so the ratio does not depend on
+    # it); B_bif = alpha N^(beta-2)/beta gives dB_bif/dbeta = ln 3 - 1/2 at alpha = beta = 2.
+    assert abs(g["B_sn"]["alpha"] - B_ref / 2) < 1e-12
+    assert abs(g["B_bif"]["alpha"] - 0.5) < 1e-12 and abs(g["B_bif"]["beta"] - (np.log(3) - 0.5)) < 1e-12
+    assert abs(g["ratio"]["alpha"]) < 1e-12
+    assert abs(g["ratio"]["beta"] - (g["B_sn"]["beta"] - B_ref * g["B_bif"]["beta"])) < 1e-12
+    assert png.read_bytes()[:4] == b"\x89PNG"
