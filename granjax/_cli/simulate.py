@@ -1,0 +1,149 @@
+"""`granjax simulate`: the exact P-bead jump process under the seed's protocol (shake, spin down, count)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._common import CLIError, Progress, add_model_arguments, emit_json, model_from_arguments
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "simulate",
+        help="finite-P stochastic runs (exact Gillespie or tau-leaping): counts after shaking",
+        description="Start --runs runs of --beads beads from --start, shake for --time seconds at "
+        "constant drive (--B, or --frequency with B = kappa / f^gamma), optionally spin the shaker "
+        "down over --spin-down seconds, and report the counts in every box. A bead leaves a box "
+        "over one wall at rate P F(m/P) with F = A n^2 exp(-N^2 B n^2), A = --rate per second.",
+    )
+    add_model_arguments(p)
+    p.add_argument("--beads", type=int, required=True, help="number of beads P (>= 1)")
+    p.add_argument("--B", type=float, default=None, help="drive B (> 0)")
+    p.add_argument("--frequency", type=float, default=None, help="shaking frequency f in Hz (needs --kappa)")
+    p.add_argument("--kappa", type=float, default=None, help="B = kappa / f^gamma")
+    p.add_argument("--gamma", type=float, default=2.0, help="exponent gamma of B = kappa / f^gamma (default 2)")
+    p.add_argument("--rate", type=float, default=1.0, help="flux prefactor A in 1/s (default 1); times are seconds")
+    p.add_argument("--time", type=float, required=True, help="shaking time T in seconds (>= 0)")
+    p.add_argument("--start", default="uniform", help="uniform (counts as equal as possible) or clustered (all in box 1)")
+    p.add_argument("--runs", type=int, default=100, help="number of independent runs (>= 1)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same runs)")
+    p.add_argument("--spin-down", type=float, default=None, metavar="T_OFF",
+                   help="the shaker stops over T_OFF seconds (f -> 0, B -> infinity); count at rest")
+    p.add_argument("--method", choices=("exact", "tau"), default="exact",
+                   help="exact Gillespie (default) or binomial tau-leaping (approximate, faster at large P)")
+    p.add_argument("--record", type=int, default=0, metavar="K",
+                   help="also record the counts at K evenly spaced times during the shaking")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--plot", metavar="FILE", help="histogram of the final counts, or the runs over time with --record")
+    p.set_defaults(func=run)
+
+
+def _drive(args):
+    import granjax as gj
+
+    if (args.B is None) == (args.frequency is None):
+        raise CLIError("give exactly one of --B or --frequency (with --kappa)")
+    if args.B is not None:
+        if args.kappa is not None:
+            raise CLIError("--kappa goes with --frequency, not with --B")
+        if not args.B > 0:
+            raise CLIError(f"--B must be > 0, got {args.B!r}")
+        return float(args.B), None
+    if args.kappa is None:
+        raise CLIError("--frequency needs --kappa (B = kappa / f^gamma)")
+    for name in ("frequency", "kappa", "gamma"):
+        value = getattr(args, name)
+        if not (np.isfinite(value) and value > 0):
+            raise CLIError(f"--{name} must be > 0, got {value!r}")
+    fmap = gj.FrequencyMap(kappa=args.kappa, gamma=args.gamma)
+    return float(fmap.B(args.frequency)), fmap
+
+
+def run(args) -> int:
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    import granjax as gj
+    from granjax._jump import simulate_runs
+    from granjax._protocols import STARTS, experiment, start_counts
+    from granjax._switching import is_clustered
+
+    if args.beads < 1:
+        raise CLIError(f"--beads must be >= 1, got {args.beads}")
+    if args.runs < 1:
+        raise CLIError(f"--runs must be >= 1, got {args.runs}")
+    if not (np.isfinite(args.time) and args.time >= 0):
+        raise CLIError(f"--time must be a finite time >= 0, got {args.time!r}")
+    if not (np.isfinite(args.rate) and args.rate > 0):
+        raise CLIError(f"--rate must be > 0 (a rate per second), got {args.rate!r}")
+    if args.spin_down is not None and not (np.isfinite(args.spin_down) and args.spin_down >= 0):
+        raise CLIError(f"--spin-down must be a time >= 0, got {args.spin_down!r}")
+    if args.start not in STARTS:
+        raise CLIError(f"--start {args.start!r} is unknown; choose uniform or clustered")
+    if args.record < 0:
+        raise CLIError(f"--record must be >= 0, got {args.record}")
+    B, fmap = _drive(args)
+    model = model_from_arguments(args)
+    model = eqx.tree_at(lambda m: m.flux.A, model, jnp.asarray(args.rate, dtype=jnp.float64))
+    key = jax.random.PRNGKey(args.seed)
+    progress = Progress("simulate", args.runs, enabled=not args.json)
+    kwargs = {"B": B} if fmap is None else {"frequency": args.frequency, "frequency_map": fmap}
+    counts = np.asarray(experiment(model, args.beads, start=args.start, time=args.time, key=key,
+                                   runs=args.runs, spin_down=args.spin_down, method=args.method, **kwargs))
+    progress(args.runs)
+    traj = ts = None
+    if args.record:
+        ts = np.linspace(args.time / args.record, args.time, args.record)
+        c0 = jnp.asarray(start_counts(args.start, model.n_boxes, args.beads))
+        path = simulate_runs(model, c0, jnp.asarray(ts), B, key=key, runs=args.runs, method=args.method)
+        traj = np.asarray(path.counts)
+    P = args.beads
+    clustered = np.asarray(is_clustered(counts))
+    if args.plot:
+        _plot(args.plot, counts, traj, ts, model.n_boxes, P, B)
+    if args.json:
+        payload = {
+            "boxes": model.n_boxes, "topology": model.topology.name, "beads": P, "B": B,
+            "frequency": args.frequency, "rate": args.rate, "time": args.time, "start": args.start,
+            "runs": args.runs, "seed": args.seed, "spin_down": args.spin_down, "method": args.method,
+            "counts": counts.astype(int).tolist(),
+            "mean_fractions": (counts.mean(axis=0) / P).tolist(),
+            "clustered_fraction": float(clustered.mean()),
+            "clustered_threshold": 0.5 * (1 + 1 / model.n_boxes),
+        }
+        if traj is not None:
+            payload["record_times"] = ts.tolist()
+            payload["trajectories"] = traj.astype(int).tolist()
+        emit_json(payload)
+    else:
+        print(f"{args.runs} runs, P={P}, N={model.n_boxes}, B={B:.6g}, T={args.time:g} s, start {args.start}"
+              + (f", spin-down {args.spin_down:g} s" if args.spin_down is not None else ""))
+        print(f"mean fractions {np.round(counts.mean(axis=0) / P, 4).tolist()}; clustered in {clustered.mean():.3f} of runs")
+    return 0
+
+
+def _plot(path, counts, traj, ts, N, P, B):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    if traj is None:
+        bins = np.linspace(0, 1, min(P, 60) + 1)
+        for k in range(N):
+            ax.hist(counts[:, k] / P, bins=bins, alpha=0.5, label=f"box {k + 1}")
+        ax.set_xlabel("fraction n_k at the end")
+        ax.set_ylabel("runs")
+    else:
+        for r in range(min(len(traj), 12)):
+            for k in range(N):
+                ax.plot(ts, traj[r, :, k] / P, color=f"C{k}", lw=0.7, alpha=0.7)
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("fraction n_k")
+    ax.set_title(f"N={N}, P={P}, B={B:.4g}: {len(counts)} runs", fontsize=9)
+    ax.legend(fontsize=8) if traj is None else None
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
