@@ -182,13 +182,14 @@ class RayBasin:
 
 
 def uniform_basin_rays(model: GranularModel, B, *, rays: int = 180, samples: int = 16,
-                       bisections: int = 24, tol: float = 1e-3, chunk_size: int = 1024,
+                       sections: int = 7, steps: int = 8, tol: float = 1e-3, chunk_size: int = 1024,
                        **settle_options) -> RayBasin:
     r"""Area fraction of the uniform state's basin by bisection along rays from $n_k = 1/3$.
 
     Each ray is first sampled at `samples` points out to the triangle's edge (the star-
-    shape check, and the bracket of the first exit); the exit is then bisected
-    `bisections` times, all rays in one batch per step. Area by the polar formula
+    shape check, and the bracket of the first exit); each of `steps` passes then settles
+    `sections` equally spaced points inside every ray's bracket (all rays in one batch)
+    and keeps the sub-interval of the exit, shrinking it (sections + 1)-fold per pass. Area by the polar formula
     $\tfrac12\oint r^2\,d\theta$ on equally spaced angles.
     """
     B = _check("uniform_basin_rays", model, B)
@@ -212,12 +213,17 @@ def uniform_basin_rays(model: GranularModel, B, *, rays: int = 180, samples: int
     t_pad = np.concatenate([np.zeros((rays, 1)), t], axis=1)
     lo, hi = t_pad[np.arange(rays), first_out], t_pad[np.arange(rays), np.minimum(first_out + 1, samples)]
     open_ray = first_out < samples
-    for _ in range(bisections):
-        mid = 0.5 * (lo + hi)
-        inside_mid = settle_labels(model, B, points(mid[open_ray], direction[open_ray]), chunk_size=chunk_size, tol=tol,
-                                   **settle_options) == UNIFORM
-        lo[open_ray] = np.where(inside_mid, mid[open_ray], lo[open_ray])
-        hi[open_ray] = np.where(inside_mid, hi[open_ray], mid[open_ray])
+    frac = np.arange(1, sections + 1) / (sections + 1)
+    for _ in range(steps):
+        lo_o, hi_o = lo[open_ray], hi[open_ray]
+        probe = lo_o[:, None] + (hi_o - lo_o)[:, None] * frac
+        inside_p = settle_labels(model, B, points(probe, direction[open_ray][:, None, :]).reshape(-1, 3),
+                                 chunk_size=chunk_size, tol=tol, **settle_options).reshape(probe.shape) == UNIFORM
+        # The exit lies after the last probe still inside the basin (star-shaped ray).
+        last_in = np.where(inside_p.any(1), sections - 1 - np.argmax(inside_p[:, ::-1], axis=1), -1)
+        grid = np.concatenate([lo_o[:, None], probe, hi_o[:, None]], axis=1)
+        rows = np.arange(len(lo_o))
+        lo[open_ray], hi[open_ray] = grid[rows, last_in + 1], grid[rows, last_in + 2]
     radius = np.where(open_ray, 0.5 * (lo + hi), edge)
     # `direction` is a unit step in the Cartesian plane, so t is already a length there.
     r, e = radius, edge

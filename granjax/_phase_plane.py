@@ -178,6 +178,11 @@ def symmetry_line_fold(model: GranularModel, *, n_guess=0.13, B_guess=0.73, peak
     _check_invariant_line("symmetry_line_fold", model, peak)
     y0 = jnp.stack([as_float64("symmetry_line_fold", "n_guess", n_guess),
                     as_float64("symmetry_line_fold", "B_guess", B_guess)])
+    return _fold(model, y0, peak)
+
+
+@eqx.filter_jit
+def _fold(model, y0, peak):
     sol = optx.root_find(_fold_residual, optx.Newton(rtol=1e-14, atol=1e-15), y0,
                          args=(model, peak), max_steps=100, throw=False)
     ok = (sol.result == optx.RESULTS.successful) & jnp.all(

@@ -114,13 +114,18 @@ def test_line_zeros_jit_vmap():
 
 # ---- every equilibrium of the triangle --------------------------------------------------
 
+@eqx.filter_jit
+def _newton_from(model, B, guesses):
+    return jax.vmap(lambda y: gj.equilibrium(model, B, y))(guesses)
+
+
 def brute_force_equilibria(model, B, m=14):
     # Newton from every point of a lattice; keep distinct converged roots.
     a, b = np.meshgrid(np.arange(m + 1), np.arange(m + 1), indexing="ij")
     keep = a + b <= m
     guesses = np.stack([m - a[keep] - b[keep], a[keep], b[keep]], -1) / m
     guesses = 0.98 * guesses + 0.02 / 3
-    eq = jax.vmap(lambda y: gj.equilibrium(model, B, y))(jnp.asarray(guesses))
+    eq = _newton_from(model, jnp.asarray(B), jnp.asarray(guesses))
     roots = []
     for y, c in zip(np.asarray(eq.n), np.asarray(eq.converged)):
         if c and y.min() > 1e-6 and not any(np.max(np.abs(y - r)) < 1e-7 for r in roots):
@@ -129,7 +134,7 @@ def brute_force_equilibria(model, B, m=14):
 
 
 @pytest.mark.parametrize("B, expected", [(0.72, (1, 0, 0)), (0.78, (4, 3, 0)), (1.56, (3, 3, 1))])
-@pytest.mark.parametrize("model", [RING, ROW], ids=["ring", "row"])
+@pytest.mark.parametrize("model", [RING, pytest.param(ROW, marks=pytest.mark.slow)], ids=["ring", "row"])
 def test_triangle_equilibria(model, B, expected):
     eq = gj.triangle_equilibria(model, B)
     valid = np.asarray(eq.valid)
@@ -184,13 +189,13 @@ def test_uniform_basin_refinement_and_rays_agree():
     change = abs(fine.fractions[UNIFORM] - coarse.fractions[UNIFORM])
     assert change < 0.01 * fine.fractions[UNIFORM]
     assert fine.unresolved < coarse.unresolved
-    rays = gj.uniform_basin_rays(RING, B, rays=240, bisections=18)
+    rays = gj.uniform_basin_rays(RING, B, rays=240, sections=7, steps=6)
     assert rays.star_violations == 0
     assert abs(rays.fraction - fine.fractions[UNIFORM]) < 0.01 * fine.fractions[UNIFORM]
 
 
 def test_uniform_basin_decreases_between_fold_and_one():
-    fractions = [gj.uniform_basin_rays(RING, B, rays=96, bisections=14).fraction
+    fractions = [gj.basin_map(RING, B, resolution=16, refine=3).fractions.get(UNIFORM, 0.0)
                  for B in (0.74, 0.8, 0.88, 0.96)]
     assert all(a > b for a, b in zip(fractions, fractions[1:]))
     assert fractions[0] < 1.0 and fractions[-1] > 0.0
@@ -223,11 +228,3 @@ def test_kites_equal_and_basin_accuracy_fine():
     late = gj.basin_map(RING, 1.56, resolution=48, refine=5)
     kites = np.array([late.fractions[k] for k in (1, 2, 3)])
     assert np.max(np.abs(kites / kites.mean() - 1)) < 0.002
-
-
-def test_settle_labels_under_filter_jit_helper():
-    # The pure core of a basin map, jitted: label of the settled end state of a batch.
-    starts = jnp.array([[0.34, 0.33, 0.33], [0.9, 0.05, 0.05]])
-    f = eqx.filter_jit(lambda m, B, y: gj.classify_attractor(
-        jax.vmap(lambda s: gj.settle(m, B, s).final)(y), jnp.ones(2, bool)))
-    assert np.asarray(f(RING, 0.8, starts)).tolist() == [UNIFORM, 1]

@@ -1,0 +1,142 @@
+"""Quasi-static ramps (hysteresis loop) and the transient saddle states."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import granjax as gj
+from granjax._ramp import default_direction
+
+
+RING = gj.GranularModel(gj.Topology.cyclic(3))
+_ramp_jit = eqx.filter_jit(lambda model, rate, sigma: gj.ramp(model, 0.5, 1.5, rate, perturbation=sigma,
+                                                           points=2001))
+
+
+def ramp_jit(model, rate, sigma):
+    # Arrays, not Python floats, so filter_jit traces them (one compilation for all rates).
+    return _ramp_jit(model, jnp.asarray(rate), jnp.asarray(sigma))
+
+
+@pytest.fixture(scope="module")
+def B_sn():
+    # Independent of the ramp: the fold of seed eq. (6) by Newton in (n, B).
+    return float(gj.symmetry_line_fold(RING)[1])
+
+
+RATES = (1e-3, 1e-4, 1e-5)
+
+
+@pytest.fixture(scope="module")
+def ramps():
+    return jax.vmap(lambda r: ramp_jit(RING, r, 1e-10))(jnp.asarray(RATES))
+
+
+@pytest.fixture(scope="module")
+def slowest():
+    return ramp_jit(RING, RATES[-1], 1e-10)
+
+
+def test_switching_values_converge_to_bifurcation_and_fold(B_sn, ramps, slowest):
+    out = ramps
+    assert bool(jnp.all(out.ok))
+    up, down = np.asarray(out.up_switch_B), np.asarray(out.down_switch_B)
+    # The switches lag the static values (slow passage) and close in on them as the rate drops.
+    assert np.all(up > 1.0) and np.all(down < B_sn)
+    assert np.all(np.diff(up - 1.0) < 0) and np.all(np.diff(B_sn - down) < 0)
+    assert up[-1] - 1.0 < 0.03 and B_sn - down[-1] < 0.005
+    # vmap over rates == a single call (to the ODE tolerance: batched arithmetic differs in the last bits)
+    np.testing.assert_allclose(float(slowest.up_switch_B), up[-1], rtol=1e-7)
+    np.testing.assert_allclose(float(slowest.down_switch_B), down[-1], rtol=1e-7)
+
+
+def test_slow_ramp_tracks_the_equilibria(slowest):
+    # At a slow rate the state on each leg must sit on the stable equilibrium the root
+    # finder gives at that B: uniform on the way up, the peak on the way down.
+    out = slowest
+    B = 0.9
+    i_up = int(np.argmin(np.abs(np.asarray(out.B_up) - B)))
+    i_down = int(np.argmin(np.abs(np.asarray(out.B_down) - B)))
+    np.testing.assert_allclose(out.n_up[i_up], np.full(3, 1 / 3), atol=1e-8)
+    peak_box = int(np.argmax(out.n_down[i_down]))
+    guess = np.full(3, 0.05)
+    guess[peak_box] = 0.9
+    eq = gj.equilibrium(RING, out.B_down[i_down], jnp.asarray(guess))
+    assert bool(eq.converged) and bool(gj.stability(RING, eq.n, out.B_down[i_down]).stable)
+    np.testing.assert_allclose(out.n_down[i_down], eq.n, atol=2e-4)
+    # Mass is conserved along the whole loop.
+    assert np.max(np.abs(np.sum(out.n_up, -1) - 1)) < 1e-9
+
+
+def test_without_perturbation_uniform_is_never_left():
+    out = ramp_jit(RING, 1e-3, 0.0)
+    assert bool(out.ok) and np.isnan(float(out.up_switch_B))
+    np.testing.assert_allclose(out.n_up[-1], np.full(3, 1 / 3), atol=1e-14)
+
+
+def test_first_crossing_linear():
+    B = jnp.linspace(0.0, 1.0, 11)
+    np.testing.assert_allclose(gj.first_crossing(B, 2 * B, 0.73, upward=True), 0.365, rtol=1e-12)
+    np.testing.assert_allclose(gj.first_crossing(B, 1 - B, 0.25, upward=False), 0.75, rtol=1e-12)
+    assert np.isnan(float(gj.first_crossing(B, B, 2.0, upward=True)))
+
+
+def test_ramp_errors():
+    with pytest.raises(ValueError, match="needs B_high > B_low, got B_low=1.5, B_high=0.5"):
+        gj.ramp(RING, 1.5, 0.5, 1e-3)
+    with pytest.raises(ValueError, match="needs rate > 0, got rate=0.0"):
+        gj.ramp(RING, 0.5, 1.5, 0.0)
+    with pytest.raises(ValueError, match="needs B > 0, got B=-0.5"):
+        gj.ramp(RING, -0.5, 1.5, 1e-3)
+    with pytest.raises(ValueError, match="perturbation >= 0, got perturbation=-1e-09"):
+        gj.ramp(RING, 0.5, 1.5, 1e-3, perturbation=-1e-9)
+    with pytest.raises(ValueError, match="direction=...\\)` must sum to 0"):
+        gj.ramp(RING, 0.5, 1.5, 1e-3, direction=jnp.array([1.0, 0.0, 0.0]))
+
+
+def test_default_direction_is_generic_and_zero_sum():
+    for N in (2, 3, 4, 6):
+        v = default_direction(N)
+        assert abs(v.sum()) < 1e-14 and abs(np.linalg.norm(v) - 1) < 1e-14
+    v = default_direction(3)
+    assert min(abs(v[i] - v[j]) for i in range(3) for j in range(i)) > 0.1  # on no symmetry line
+
+
+# ---- transient saddle states ------------------------------------------------------------
+
+transient_jit = eqx.filter_jit(gj.saddle_transient)
+
+
+def near_uniform(eta):
+    # One box slightly emptied (along the symmetry line towards the two-high saddle) and
+    # a transverse offset eta that decides when the saddle is left.
+    return (jnp.full(3, 1 / 3) + 1e-3 * jnp.array([-2.0, 1.0, 1.0]) / np.sqrt(6)
+            + eta * jnp.array([0.0, 1.0, -1.0]) / np.sqrt(2))
+
+
+def test_dwell_time_grows_like_log_offset_over_unstable_eigenvalue():
+    # Linearisation at the saddle: time to leave grows by ln(10)/lambda_u per decade of
+    # smaller transverse offset; lambda_u from `stability`, here checked against numpy.
+    B = 5.0
+    ts = jnp.concatenate([jnp.zeros(1), jnp.logspace(-2, 10, 3000)])
+    out = [transient_jit(RING, B, near_uniform(eta), ts) for eta in (1e-6, 1e-7)]
+    assert all(bool(o.ok) for o in out)
+    saddle = np.asarray(out[0].saddles)[np.asarray(out[0].saddle_valid)][0]
+    J = np.asarray(jax.jacfwd(RING.vector_field)(jnp.asarray(saddle), B))
+    Q = gj.tangent_basis(3)
+    lam = np.max(np.linalg.eigvals(Q.T @ J @ Q).real)
+    np.testing.assert_allclose(float(out[0].unstable_eigenvalue), lam, rtol=1e-9)
+    growth = float(out[1].dwell - out[0].dwell)
+    np.testing.assert_allclose(growth, np.log(10) / lam, rtol=0.03)
+    # Frozen: the saddle (two boxes half full, one empty) holds for > 10^4 time units, and
+    # the system ends in a single peak.
+    assert float(out[0].dwell) > 1e4 and saddle.max() > 0.49
+    assert float(jnp.max(out[0].ys[-1])) > 0.99
+
+
+def test_dwell_time_analytic():
+    ts = jnp.linspace(0.0, 10.0, 10001)
+    np.testing.assert_allclose(gj.dwell_time(ts, jnp.abs(ts - 5.0), 1.0), 2.0, atol=2e-3)
+    np.testing.assert_allclose(jax.jit(gj.dwell_time)(ts, jnp.abs(ts - 5.0), 1.0), 2.0, atol=2e-3)
