@@ -68,23 +68,30 @@ def simulate_langevin(model, n0, ts, B, P, *, key, dt: float = 0.01):
     if not dt > 0:
         raise ValueError(f"`simulate_langevin(dt=...)` must be > 0, got dt={dt!r}.")
     B = as_float64("simulate_langevin", "B", B)
-    drift, diffusion, H = _terms(model, float(P))
-    t1 = ts[-1]
+    ts_max = float(np.max(np.asarray(ts))) if is_concrete(ts) else None
+    if ts_max is None:
+        raise ValueError("`simulate_langevin(ts=...)` must be concrete (it fixes the step count).")
+    n_steps = int(np.ceil(ts_max / dt)) + 16
+    return _solve(model, n0, ts, B, float(P), key, float(dt), n_steps)
+
+
+@eqx.filter_jit
+def _solve(model, n0, ts, B, P, key, dt, n_steps):
+    drift, diffusion, H = _terms(model, P)
     # Fixed steps with no adjoint: the unsafe (non-resumable) Brownian path is exact here
     # and much cheaper than a virtual Brownian tree.
     bm = diffrax.UnsafeBrownianPath(shape=(H,), key=key)
     terms = diffrax.MultiTerm(diffrax.ODETerm(drift), diffrax.ControlTerm(diffusion, bm))
-    n_steps = int(np.ceil(float(np.max(np.asarray(ts))) / dt)) + 1 if is_concrete(ts) else 100_000
     sol = diffrax.diffeqsolve(
         terms,
         diffrax.Euler(),
         t0=0.0,
-        t1=t1,
+        t1=ts[-1],
         dt0=dt,
         y0=n0,
         args=B,
         saveat=diffrax.SaveAt(ts=ts),
-        max_steps=n_steps + 16,
+        max_steps=n_steps,
         adjoint=diffrax.ForwardMode(),  # the unsafe path cannot be replayed backwards
         throw=False,
     )
