@@ -5,7 +5,9 @@ r"""B_sn, B_bif and their ratio as differentiable functions of the flux paramete
   $e(B) = n F'(n; B)/F(n; B)$ at $n = 1/N$, which is linear in B for the power family
   ($e = \alpha - N^2 B \beta N^{-\beta}$, so $B_{bif} = \alpha N^{\beta-2}/\beta$).
 * $B_{sn}$: the fold of the single-peak family (one box high), where the clustered
-  state is born; `locate_fold` refines it and differentiates it implicitly.
+  state is born; `locate_fold` refines it and differentiates it implicitly. (For
+  N = 3 it is the only fold; for larger N other families have folds too, reported by
+  `bifurcation_diagram`.)
 
 `fold_curve` solves the fold for many parameter values in one compiled call: a scan
 over a few anchor values (each warm-started from the last) and then one vmapped
@@ -55,38 +57,43 @@ def bifurcation_B(model: GranularModel, *, B_guess=1.0):
     return B / f[0], converged
 
 
-def single_peak_fold(model: GranularModel, *, B_max: float | None = None,
-                     settings: ContinuationSettings | None = None) -> Fold:
+def single_peak_fold(model: GranularModel, *, settings: ContinuationSettings | None = None,
+                     eps: float = 1e-3) -> Fold:
     """Find the fold of the single-peak family (box 1 high) from scratch (host-side).
 
-    Continues the clustered state from `B_max` (default 3 B_bif) down in B and refines
-    the first fold met with `locate_fold`. **Raises:** `RuntimeError` if none is found.
+    Switches branch at the uniform branch point $B_{bif}$ onto the two-level direction
+    with box 1 high, continues that branch (it runs down in B to the fold, then turns
+    towards the clustered state) and refines the first fold with `locate_fold`.
+    Starting at the branch point, not at a clustered state, keeps every N well scaled
+    (deep in the clustered regime the low fractions are ~exp(-N^2 B/2)).
+    **Raises:** `RuntimeError` if no fold is found.
     """
     require_x64("single_peak_fold")
     N = model.n_boxes
-    if B_max is None:
-        B_bif, ok = bifurcation_B(model)
-        B_max = 3.0 * float(B_bif) if bool(ok) else 3.0
+    B_bif, ok = bifurcation_B(model)
+    if not bool(ok):
+        raise RuntimeError(f"`single_peak_fold`: no B_bif found (F'(1/N; B) = 0 did not converge).")
+    B_bif = float(B_bif)
     if settings is None:
-        settings = ContinuationSettings(B_min=B_max / 60, B_max=B_max * 1.01, ds_max=B_max / 40)
-    guess = jnp.full(N, 1e-3).at[0].set(1.0 - 1e-3 * (N - 1))
-    fold = _first_fold(model, guess, jnp.asarray(B_max, dtype=jnp.float64), settings)
+        settings = ContinuationSettings(B_min=B_bif / 60, B_max=1.5 * B_bif, ds_max=B_bif / 30)
+    fold = _first_fold(model, jnp.asarray(B_bif, dtype=jnp.float64), settings, eps)
     if not bool(fold.converged):
         raise RuntimeError(
             f"`single_peak_fold` found no fold on the single-peak branch for B in "
-            f"[{settings.B_min:g}, {B_max:g}]."
+            f"[{settings.B_min:g}, {settings.B_max:g}]."
         )
     return fold
 
 
 @eqx.filter_jit
-def _first_fold(model, guess, B_max, settings):
+def _first_fold(model, B_bif, settings, eps):
     N = model.n_boxes
-    e_B = jnp.zeros(N + 1).at[-1].set(1.0)
-    # Deep in the clustered regime the low root is tiny and Newton first halves it step by
-    # step (F ~ n^2), so allow many more steps than a continuation corrector needs.
-    z, ok0, _ = correct(model, jnp.concatenate([guess, B_max[None]]), e_B, tol=1e-13, max_steps=80)
-    branch = _continuation(model, z[:-1], B_max, settings, -e_B)
+    v = jnp.full(N, -1.0 / (N - 1)).at[0].set(1.0)
+    v = v / jnp.linalg.norm(v)
+    normal = jnp.concatenate([v, jnp.zeros(1)])
+    z_bp = jnp.concatenate([jnp.full(N, 1.0 / N), B_bif[None]])
+    z, ok0, _ = correct(model, z_bp + eps * normal, normal, tol=1e-13, max_steps=30)
+    branch = _continuation(model, z[:-1], z[-1], settings, normal)
     sp = detect_special_points(model, branch)
     k = jnp.argmax(sp.kind == 1)
     fold = _locate_fold(model, sp.n[k], sp.B[k], jnp.where(sp.kind[k] == 1, sp.v[k], 1.0))
