@@ -100,3 +100,31 @@ from ._data import (
     load_counts as load_counts,
     write_counts as write_counts,
 )
+
+# Finite-P stochastic dynamics (issue 5): exact jump process, master equation, Langevin SDE,
+# experimental protocols and switching statistics.
+from ._jump import JumpPath as JumpPath, hop_rates as hop_rates, simulate_jump as simulate_jump, simulate_runs as simulate_runs
+from ._langevin import LangevinPath as LangevinPath, simulate_langevin as simulate_langevin
+from ._master import (
+    MasterEquation as MasterEquation,
+    evolve as evolve,
+    master_stationary as master_stationary,
+    product_form_stationary as product_form_stationary,
+    state_space as state_space,
+)
+from ._protocols import (
+    experiment as experiment,
+    function_schedule as function_schedule,
+    ramp_schedule as ramp_schedule,
+    spin_down_schedule as spin_down_schedule,
+    start_counts as start_counts,
+)
+from ._switching import (
+    apparent_ratio as apparent_ratio,
+    apparent_transition as apparent_transition,
+    escape_rate as escape_rate,
+    is_clustered as is_clustered,
+    mean_first_passage_time as mean_first_passage_time,
+    switched_fraction as switched_fraction,
+    switching_probability as switching_probability,
+)
