@@ -18,7 +18,7 @@ from ._phase_plane import from_cartesian, to_cartesian  # noqa: E402
 
 
 UNIFORM_SHADE = "#b9b9b9"  # the seed's shaded basin of {1/3, 1/3, 1/3}
-KITE_SHADE = "#ffffff"  # the seed's white kites
+KITE_SHADE = "#e4ecf6"  # the kites (white in the seed; tinted here so they read as basins)
 CORNERS = np.eye(3)
 
 
@@ -54,6 +54,10 @@ def plot_flow_triangle(ax, field, equilibria, *, basin=None, grid: int = 60, tit
         ax.tripcolor(xy[:, 0], xy[:, 1], basin.triangles, facecolors=uniform.astype(float),
                      cmap=ListedColormap([KITE_SHADE, UNIFORM_SHADE]), vmin=0, vmax=1,
                      edgecolors="none", rasterized=True)
+        # Outline each attractor's basin (the kite-kite borders are invisible otherwise).
+        for label in np.unique(basin.labels):
+            ax.tricontour(xy[:, 0], xy[:, 1], basin.triangles, (basin.labels == label).astype(float),
+                          levels=[0.5], colors="0.35", linewidths=0.6)
     x, y = np.meshgrid(np.linspace(0, 1, grid), np.linspace(0, np.sqrt(3) / 2, grid))
     n = from_cartesian(np.stack([x, y], -1))
     inside = np.all(n > 1e-9, axis=-1)
@@ -72,8 +76,8 @@ def plot_flow_triangle(ax, field, equilibria, *, basin=None, grid: int = 60, tit
     for s, st, nu in zip(np.asarray(states), np.asarray(stable), np.asarray(n_unstable)):
         ax.plot(*to_cartesian(s), ls="none", zorder=4, **_marker(int(nu), bool(st)))
     for k, text in enumerate(("{1,0,0}", "{0,1,0}", "{0,0,1}")):
-        ax.annotate(text, corners[k], textcoords="offset points", fontsize=7, ha="center",
-                    xytext=((-12, -10), (12, -10), (0, 5))[k])
+        ax.annotate(text, corners[k], textcoords="offset points", fontsize=7,
+                    ha=("left", "right", "center")[k], xytext=((0, -10), (0, -10), (0, 5))[k])
     ax.set_aspect("equal")
     ax.set_xlim(-0.08, 1.08)
     ax.set_ylim(-0.08, 0.95)
