@@ -71,7 +71,7 @@ def main():
                             frequency=jnp.asarray(freqs), frequency_map=fmap)
         data[start] = np.asarray(counts).max(-1) / P  # (n_f, runs)
     wall = time.perf_counter() - t0
-    branches = symmetric_line_branches(model, np.linspace(0.55, 1.3, 151))
+    branches = symmetric_line_branches(model, np.linspace(0.55, 1.3, 41 if args.quick else 121))
 
     import matplotlib
 
@@ -84,10 +84,10 @@ def main():
         Bb = np.linspace(0.55, 1.3, 151)
         ax.plot(xs_of_B(Bb[Bb <= 1]), np.full((Bb <= 1).sum(), 1 / 3), "k-", lw=1.2)
         ax.plot(xs_of_B(Bb[Bb >= 1]), np.full((Bb >= 1).sum(), 1 / 3), "k--", lw=1.2)
-        for stable, style in ((True, "k."), (False, "k,")):
+        for stable, color in ((True, "k"), (False, "0.55")):
             pts = np.array([(b, m) for b, m, s in branches if s == stable and m > 1 / 3 + 1e-6])
             if len(pts):
-                ax.plot(xs_of_B(pts[:, 0]), pts[:, 1], style, ms=2.5 if stable else 1.5,
+                ax.plot(xs_of_B(pts[:, 0]), pts[:, 1], ".", color=color, ms=2.5 if stable else 1.5,
                         label=f"{'stable' if stable else 'unstable'} equilibria")
         x = xs_of_B(B_grid)
         jitter = 0.004 * (x.max() - x.min())

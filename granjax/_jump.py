@@ -219,7 +219,7 @@ def _segments(ts, B, where):
     return ts, B
 
 
-def simulate_jump(model, counts0, ts, B, *, key, method: str = "exact", epsilon: float = 0.03):
+def simulate_jump(model, counts0, ts, B, *, key, method: str = "exact", epsilon: float = 0.01):
     r"""One run of the P-bead jump process, recording the counts at the times `ts`.
 
     B is constant on each segment $(t_{s-1}, t_s]$ (with $t_{-1} = 0$): pass a scalar, or
@@ -232,6 +232,10 @@ def simulate_jump(model, counts0, ts, B, *, key, method: str = "exact", epsilon:
     so the rates (which depend on $m_k$ only) change by $O(\epsilon)$ per leap; beads
     leave each box as a multinomial, so counts stay non-negative integers summing to P.
     Its bias is $O(\epsilon)$ on distributions (tested against the master equation).
+    Measured at P = 600, N = 3, B = 0.9, T = 120 (1,000 runs): P(clustered) exact 0.805,
+    tau 0.802 at epsilon = 0.01 (3,000 leaps/run against 11,400 events) but 0.664 at
+    epsilon = 0.03: switching is a rare-event quantity, so keep epsilon <= 0.01 for it.
+    At P ~ 600 the exact method is about as fast; tau pays off at larger P.
 
     Pure; jit and vmap safe (vmap over `key` for many runs, over `B` for a sweep).
 
@@ -272,7 +276,7 @@ def simulate_jump(model, counts0, ts, B, *, key, method: str = "exact", epsilon:
     return JumpPath(ts=ts, counts=counts, events=carry[3])
 
 
-def simulate_runs(model, counts0, ts, B, *, key, runs: int, method: str = "exact", epsilon: float = 0.03):
+def simulate_runs(model, counts0, ts, B, *, key, runs: int, method: str = "exact", epsilon: float = 0.01):
     """`runs` independent runs of `simulate_jump` (keys from `jax.random.split(key, runs)`).
 
     Returns a `JumpPath` with a leading axis of length `runs` (counts (runs, K, N)).

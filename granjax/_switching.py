@@ -41,6 +41,16 @@ def is_clustered(counts, threshold: float | None = None):
     return jnp.max(counts, axis=-1) > threshold * P
 
 
+def _switched_mask(me: MasterEquation, start: str, threshold):
+    # Host-side (numpy) so the mask stays a constant under jit and vmap.
+    N = me.model.n_boxes
+    thr = default_threshold(N) if threshold is None else threshold
+    clustered = me.states.max(axis=1) > thr * me.P
+    if start not in ("uniform", "clustered"):
+        raise ValueError(f"unknown start {start!r}; choose one of uniform, clustered.")
+    return clustered if start == "uniform" else ~clustered
+
+
 def _start_vector(me: MasterEquation, start: str):
     p0 = np.zeros(me.n_states)
     p0[me.index(start_counts(start, me.model.n_boxes, me.P))] = 1.0
@@ -60,8 +70,7 @@ def switching_probability(me: MasterEquation, B, T, start: str, *, first_passage
     `rate` — uniformisation bound Λ. **Returns:** array of shape like `T`.
     """
     require_x64("switching_probability")
-    clustered = np.asarray(is_clustered(me.states, threshold))
-    target = clustered if start == "uniform" else ~clustered
+    target = _switched_mask(me, start, threshold)
     p0 = _start_vector(me, start)
     T_arr = np.atleast_1d(np.asarray(T, dtype=np.float64))
     p = evolve(me, p0, T_arr, B, absorbing=target if first_passage else None, rate=rate)
@@ -73,8 +82,7 @@ def mean_first_passage_time(me: MasterEquation, B, start: str, *, threshold: flo
     r"""Mean time to reach the switched set from `start`: solve $Q_{AA}\,\tau = -1$ on the
     non-switched states A (dense; S <= 6000). Differentiable in B."""
     require_x64("mean_first_passage_time")
-    clustered = np.asarray(is_clustered(me.states, threshold))
-    target = clustered if start == "uniform" else ~clustered
+    target = _switched_mask(me, start, threshold)
     keep = np.flatnonzero(~target)
     Qt = me.dense_generator(B, absorbing=target)
     Q = Qt.T[np.ix_(keep, keep)]  # generator rows: Q[s, s'] rate s -> s'

@@ -87,18 +87,27 @@ def test_long_runs_reach_product_form():
 
 
 def test_tau_leaping_total_variation_against_master():
-    # Stated bound: with epsilon = 0.03 the TV distance to the exact law stays below 0.06
-    # (measured ~0.03; the sampling floor with 20,000 runs over 61 states is ~0.02).
+    # N = 2, P = 600, 20,000 runs. Stated bound: the TV distance of the epsilon = 0.01 (default)
+    # histogram to the exact law stays below the 99.9 % quantile of the TV of exact multinomial
+    # samples of the same size (the sampling floor, ~0.029) plus 0.003. Measured: exact
+    # Gillespie 0.021, tau 0.021 with 32 leaps per run against 269 events; at epsilon = 0.03
+    # (4 leaps) it grows to 0.033, above the bound.
     model = gj.GranularModel(gj.Topology.pair(), gj.EggersFlux())
-    P, B, T = 60, 0.8, 2.0
+    P, B, T, n = 600, 0.8, 2.0, 20000
     me = MasterEquation(model, P)
-    runs = simulate_runs(model, jnp.array([30, 30]), jnp.array([T]), B, key=jax.random.PRNGKey(9),
-                         runs=20000, method="tau")
-    p0 = jnp.zeros(me.n_states).at[me.index([30, 30])].set(1.0)
+    runs = simulate_runs(model, jnp.array([300, 300]), jnp.array([T]), B, key=jax.random.PRNGKey(9),
+                         runs=n, method="tau")
+    p0 = jnp.zeros(me.n_states).at[me.index([300, 300])].set(1.0)
     p_true = np.asarray(evolve(me, p0, [T], B)[0])
-    hist = np.bincount(final_state_indices(me, runs.counts[:, -1]), minlength=me.n_states) / 20000
-    assert 0.5 * np.abs(hist - p_true).sum() < 0.06
-    assert float(runs.events.mean()) < 0.5 * 60 * 2 * T  # far fewer leaps than exact events
+    p_true = p_true / p_true.sum()
+    rng = np.random.default_rng(0)
+    floor = [0.5 * np.abs(rng.multinomial(n, p_true) / n - p_true).sum() for _ in range(300)]
+    hist = np.bincount(np.asarray(runs.counts[:, -1, 1]), minlength=P + 1) / n  # state index = m_2
+    assert np.array_equal(me.states[:, 1], np.arange(P + 1))
+    assert 0.5 * np.abs(hist - p_true).sum() < np.quantile(floor, 0.999) + 0.003
+    # Exact events ~ T x total rate near the uniform state, 2 P F(1/2) (about 270 here).
+    exact_events = T * 2 * P * float(model.flux(jnp.asarray(0.5), B, 2))
+    assert float(runs.events.mean()) < 0.2 * exact_events
 
 
 def test_large_P_mean_follows_ode():

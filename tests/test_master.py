@@ -156,3 +156,18 @@ def test_bad_input_is_rejected():
     me = MasterEquation(model_of(gj.Topology.pair()), 4)
     with pytest.raises(ValueError, match=r"needs sorted finite times T >= 0"):
         evolve(me, jnp.ones(5) / 5, [-1.0], 1.0)
+
+
+def test_switching_probability_under_jit_and_vmap_over_B():
+    # The likelihood use: B traced, a fixed uniformisation bound `rate`.
+    model = model_of(gj.Topology.pair())
+    me = MasterEquation(model, 20)
+    f = lambda B: switching_probability(me, B, 5.0, "uniform", rate=16.0)
+    Bs = jnp.array([0.9, 1.2, 1.5])
+    batched = jax.vmap(f)(Bs)
+    looped = jnp.stack([jax.jit(f)(B) for B in Bs])
+    assert np.allclose(batched, looped, atol=1e-13)
+    # Batched forward-mode derivatives against central differences.
+    eps = 1e-5
+    fd = (jax.vmap(f)(Bs + eps) - jax.vmap(f)(Bs - eps)) / (2 * eps)
+    assert np.allclose(jax.vmap(jax.jacfwd(f))(Bs), fd, rtol=1e-6, atol=1e-9)
