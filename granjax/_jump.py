@@ -130,12 +130,14 @@ def _binomial(key, n, p):
     # Inversion: pmf(k+1) = pmf(k) (n-k)/(k+1) q/(1-q), starting at (1-q)^n.
     ratio = q / (1.0 - q)
     pmf = jnp.exp(n * jnp.log1p(-q))
-    cdf = pmf
-    count = jnp.zeros_like(n)
-    for k in range(_INVERSION_TERMS):
+
+    def term(k, acc):
+        count, pmf, cdf = acc
         count = count + (cdf < u)
         pmf = pmf * jnp.maximum(n - k, 0.0) / (k + 1) * ratio
-        cdf = cdf + pmf
+        return count, pmf, cdf + pmf
+
+    count, _, _ = jax.lax.fori_loop(0, _INVERSION_TERMS, term, (jnp.zeros_like(n), pmf, pmf), unroll=8)
     count = jnp.minimum(count, n)
     normal = jnp.clip(jnp.round(mean + jnp.sqrt(mean * (1.0 - q)) * z), 0.0, n)
     draw = jnp.where(mean <= 16.0, count, normal)

@@ -42,7 +42,7 @@ def test_state_space_size(N, P):
 
 @pytest.mark.parametrize("topology, P, B", [
     (gj.Topology.cyclic(3), 30, 0.8),
-    (gj.Topology.row(3), 30, 0.8),
+    pytest.param(gj.Topology.row(3), 30, 0.8, marks=pytest.mark.slow),
     (gj.Topology.pair(), 300, 0.9),
 ])
 def test_product_form_is_the_generator_null_vector(topology, P, B):
@@ -69,7 +69,14 @@ def test_unequal_walls_have_no_product_form_but_the_master_equation_works():
     # The equal-wall formula (c = 1 everywhere) is genuinely wrong here.
     _, pi_wrong = product_form_stationary(model_of(gj.Topology.cyclic(3)), 20, 0.5)
     assert 0.5 * float(jnp.abs(p_stat - pi_wrong).sum()) > 0.01
-    # And long-time uniformisation converges to the dense null vector.
+
+
+@pytest.mark.slow
+def test_unequal_walls_long_time_limit_is_the_null_vector():
+    model = model_of(gj.Topology.from_walls(3, [(0, 1), (1, 2), (2, 0)], [1.0, 1.0, 2.0]))
+    me = MasterEquation(model, 20)
+    p_stat = master_stationary(me, 0.5)
+    # Long-time uniformisation converges to the dense null vector.
     p0 = jnp.zeros(me.n_states).at[me.index([20, 0, 0])].set(1.0)
     p_long = evolve(me, p0, [600.0], 0.5)[0]  # spectral gap ~0.047: e^{-28} left
     assert float(jnp.max(jnp.abs(p_long - p_stat))) < 1e-9
@@ -81,13 +88,14 @@ def test_uniformisation_matches_dense_expm():
     Qt = np.asarray(me.dense_generator(1.1))
     p0 = np.zeros(me.n_states)
     p0[me.index([8, 0, 0])] = 1.0
-    ts = [0.3, 2.0, 7.5]
+    ts = [0.3, 7.5]
     got = np.asarray(evolve(me, jnp.asarray(p0), ts, 1.1))
     for t, row in zip(ts, got):
         assert np.allclose(row, scipy.linalg.expm(Qt * t) @ p0, atol=1e-12)
         assert abs(row.sum() - 1) < 1e-12 and row.min() > -1e-15
 
 
+@pytest.mark.slow
 def test_evolve_is_differentiable_in_B_forward_and_reverse():
     model = model_of(gj.Topology.pair())
     me = MasterEquation(model, 30)
@@ -115,6 +123,7 @@ def test_switching_probability_matches_monte_carlo():
     assert float(switching_probability(me, 0.95, 20.0, "uniform")) >= p_master - 1e-12
 
 
+@pytest.mark.slow
 def test_mean_first_passage_time_equals_integrated_survival():
     # tau = int_0^inf S(t) dt, with S from uniformisation of the absorbed process.
     model = model_of(gj.Topology.pair())

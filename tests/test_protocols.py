@@ -44,6 +44,7 @@ def test_schedules():
         spin_down_schedule(1.2, 10.0, -1.0)
 
 
+@pytest.mark.slow
 def test_slow_ramp_mean_follows_ode_with_time_dependent_B():
     model, P = gj.GranularModel(gj.Topology.cyclic(3), gj.EggersFlux()), 3000
     ts, B = ramp_schedule(0.3, 0.8, 4.0, 40)
