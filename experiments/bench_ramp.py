@@ -43,7 +43,7 @@ def main():
     B_sn = float(gj.symmetry_line_fold(model)[1])
     exps = np.arange(-3.0, -5.01, -0.5) if args.quick else np.arange(-3.0, -7.01, -0.5)
     rates = jnp.asarray(10.0 ** exps)
-    points = 8001
+    points = 40001  # dB = 2.5e-5 between saved points: below the slowest offsets
 
     @eqx.filter_jit
     def loop(m, r, sigma):
@@ -61,6 +61,10 @@ def main():
     print(f"{'rate':>9} {'up_switch_B':>12} {'up - 1':>10} {'down_switch_B':>14} {'B_sn - down':>12}")
     for r, u, du, d, dd in zip(np.asarray(rates), up, d_up, down, d_down):
         print(f"{r:9.1e} {u:12.6f} {du:10.3e} {d:14.6f} {dd:12.3e}")
+    local_up = np.diff(np.log10(d_up)) / np.diff(np.log10(rates))
+    local_down = np.diff(np.log10(d_down)) / np.diff(np.log10(rates))
+    print("local exponents up:   " + " ".join(f"{x:.3f}" for x in local_up))
+    print("local exponents down: " + " ".join(f"{x:.3f}" for x in local_down))
     print(f"fit up - 1 = {10 ** fit_up[1]:.3g} * rate^{fit_up[0]:.3f};  B_sn - down = "
           f"{10 ** fit_down[1]:.3g} * rate^{fit_down[0]:.3f}")
     print(f"time: first call (compile + run) {first:.2f} s, warm run {warm:.2f} s, "
@@ -77,7 +81,8 @@ def main():
         "down_switch_B": down.tolist(), "up_minus_1": d_up.tolist(), "B_sn_minus_down": d_down.tolist(),
         "fit_up": {"exponent": fit_up[0], "prefactor": 10 ** fit_up[1]},
         "fit_down": {"exponent": fit_down[0], "prefactor": 10 ** fit_down[1]},
-        "ok": np.asarray(out.ok).tolist(), "seconds_first_call": first, "seconds_warm": warm,
+        "local_exponent_up": local_up.tolist(), "local_exponent_down": local_down.tolist(),
+        "points_per_leg": points, "ok": np.asarray(out.ok).tolist(), "seconds_first_call": first, "seconds_warm": warm,
         "imperfection": {"rate": 1e-4, "sigma": np.asarray(sigmas).tolist(),
                          "up_switch_B": np.asarray(sig.up_switch_B).tolist(),
                          "down_switch_B": np.asarray(sig.down_switch_B).tolist(), "seconds": sig_first},

@@ -70,7 +70,7 @@ def main():
     a3.legend(fontsize=8)
     a3.set_title("N = 3 (triangle)", fontsize=9)
     samples = 512 if args.quick else 4096
-    B4 = np.linspace(0.55, 0.995, 5 if args.quick else 14)
+    B4 = np.linspace(0.42, 0.995, 5 if args.quick else 14)  # N = 4 uniform basin is everything below ~0.45
     key = jax.random.key(4)
     for name in ("cyclic", "row"):
         model = gj.GranularModel(gj.Topology.from_name(name, 4))

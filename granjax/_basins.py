@@ -80,7 +80,9 @@ class BasinMap:
     `vertices` (P, 3) barycentric; `labels` (P,); `triangles` (T, 3) vertex indices of the
     final cells; `cell_area` (T,) as fractions of the triangle; `fractions` {label: area
     fraction} (corners share their cell's area equally); `unresolved` — area fraction of
-    cells whose corners still disagree (an error bound for every fraction); `starts` —
+    cells whose corners still disagree (it bounds the error of every fraction as long as
+    no piece of a basin is thinner than a finest cell — near B = 1 the uniform basin's
+    thin arms along the symmetry lines are not, and the bound is only indicative); `starts` —
     starts integrated; `unsettled` — of them, how many did not reach an attractor.
     """
 

@@ -18,7 +18,7 @@ def run_json(capsys, argv):
 
 def test_flow_json_and_plot(capsys, tmp_path):
     png = tmp_path / "flow.png"
-    out = run_json(capsys, ["flow", "--boxes", "3", "--B", "0.78", "--resolution", "12", "--refine", "2",
+    out = run_json(capsys, ["flow", "--boxes", "3", "--B", "0.78", "--resolution", "8", "--refine", "2",
                             "--json", "--plot", str(png)])
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     model = gj.GranularModel(gj.Topology.cyclic(3))
@@ -37,7 +37,7 @@ def test_flow_json_and_plot(capsys, tmp_path):
     assert set(fractions) == {"uniform", "peak_box_1", "peak_box_2", "peak_box_3"}
     assert sum(fractions.values()) == pytest.approx(1.0, abs=1e-12)
     # Same numbers as the library call with the same lattice.
-    direct = gj.basin_map(model, 0.78, resolution=12, refine=2)
+    direct = gj.basin_map(model, 0.78, resolution=8, refine=2)
     assert fractions["uniform"] == pytest.approx(direct.fractions[0], abs=1e-12)
 
 

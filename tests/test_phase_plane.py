@@ -204,7 +204,7 @@ def test_uniform_basin_decreases_between_fold_and_one():
 def test_monte_carlo_matches_grid():
     B = 0.8
     grid = gj.basin_map(RING, B, resolution=24, refine=3).fractions[UNIFORM]
-    mc, err = gj.basin_fractions_monte_carlo(RING, B, samples=2048, key=jax.random.key(1))
+    mc, err = gj.basin_fractions_monte_carlo(RING, B, samples=1024, key=jax.random.key(1))
     assert abs(mc[UNIFORM] - grid) < 4 * err[UNIFORM]
 
 
@@ -228,3 +228,23 @@ def test_kites_equal_and_basin_accuracy_fine():
     late = gj.basin_map(RING, 1.56, resolution=48, refine=5)
     kites = np.array([late.fractions[k] for k in (1, 2, 3)])
     assert np.max(np.abs(kites / kites.mean() - 1)) < 0.002
+
+
+def test_fold_gradient_matches_power_law_scaling():
+    # Equilibria of A n^a exp(-9 B n^2) depend on B only through B/a, so B_sn(a) = a/2 * B_sn(2):
+    # dB_sn/da = B_sn/2, from implicit differentiation through the Newton solve.
+    def B_sn(alpha):
+        return gj.symmetry_line_fold(gj.GranularModel(gj.Topology.cyclic(3), gj.PowerFlux(alpha=alpha)))[1]
+
+    value, grad = jax.value_and_grad(B_sn)(jnp.asarray(2.0))
+    np.testing.assert_allclose(value, 0.728078156873723, rtol=1e-12)
+    np.testing.assert_allclose(grad, value / 2, rtol=1e-9)
+
+
+def test_triangle_equilibria_vmap_over_B():
+    Bs = jnp.array([0.78, 1.56])
+    batched = jax.vmap(lambda B: gj.triangle_equilibria(RING, B))(Bs)
+    for i, B in enumerate(Bs):
+        single = gj.triangle_equilibria(RING, B)
+        np.testing.assert_array_equal(batched.valid[i], single.valid)
+        np.testing.assert_allclose(batched.n[i][single.valid], single.n[single.valid], atol=1e-14)

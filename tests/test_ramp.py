@@ -140,3 +140,10 @@ def test_dwell_time_analytic():
     ts = jnp.linspace(0.0, 10.0, 10001)
     np.testing.assert_allclose(gj.dwell_time(ts, jnp.abs(ts - 5.0), 1.0), 2.0, atol=2e-3)
     np.testing.assert_allclose(jax.jit(gj.dwell_time)(ts, jnp.abs(ts - 5.0), 1.0), 2.0, atol=2e-3)
+
+
+def test_first_crossing_jit_vmap():
+    B = jnp.linspace(0.0, 1.0, 11)
+    thresholds = jnp.array([0.15, 0.55, 0.95])
+    f = jax.jit(jax.vmap(lambda th: gj.first_crossing(B, B, th, upward=True)))
+    np.testing.assert_allclose(f(thresholds), thresholds, rtol=1e-12)
