@@ -17,12 +17,11 @@ Kramers-type form $p(T) \approx 1 - e^{-T/\tau}$ (exact for N ≤ 3, P ≤ ~100,
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.stats import binom
 
-from ._checks import as_float64, require_x64
+from ._checks import require_x64
 from ._master import MasterEquation, evolve
 from ._protocols import start_counts
 

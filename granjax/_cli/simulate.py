@@ -32,7 +32,8 @@ def register(subparsers) -> None:
     p.add_argument("--method", choices=("exact", "tau"), default="exact",
                    help="exact Gillespie (default) or binomial tau-leaping (approximate, faster at large P)")
     p.add_argument("--record", type=int, default=0, metavar="K",
-                   help="also record the counts at K evenly spaced times during the shaking")
+                   help="also record K evenly spaced times during the shaking, in a second set of "
+                   "--runs runs from the same seed (statistically equivalent, not the same runs)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", metavar="FILE", help="histogram of the final counts, or the runs over time with --record")
     p.set_defaults(func=run)
@@ -64,7 +65,6 @@ def run(args) -> int:
     import jax
     import jax.numpy as jnp
 
-    import granjax as gj
     from granjax._jump import simulate_runs
     from granjax._protocols import STARTS, experiment, start_counts
     from granjax._switching import is_clustered
