@@ -188,7 +188,7 @@ def _minimise_sigma(model, z_a, t_a, s_hi, guess_of, *, tol, max_steps, iteratio
 
 def detect_special_points(model: GranularModel, branch: Branch, *, max_points: int = 8,
                           bp_tol: float = 1e-6, newton_tol: float = 1e-13,
-                          iterations: int = 90) -> SpecialPoints:
+                          iterations: int = 64) -> SpecialPoints:
     r"""Flag, refine and classify the folds and branch points of one `Branch`.
 
     Flags (vectorised over the buffers): a sign change of $\tau_B$ (possible fold),
@@ -253,5 +253,12 @@ def detect_special_points(model: GranularModel, branch: Branch, *, max_points: i
                          kind == 2)
         return kind, B, n, v, sigma, conv, i
 
-    out = jax.vmap(refine)(idx, used)
+    def refine_or_skip(args):
+        i, use = args
+        # Sequential map + cond: unused slots cost nothing (a vmap would run them all).
+        skip = lambda a: (jnp.array(0), jnp.asarray(jnp.nan), jnp.full(N, jnp.nan), jnp.zeros(N),
+                          jnp.asarray(jnp.nan), jnp.array(False), a[0])
+        return jax.lax.cond(use, lambda a: refine(*a), skip, (i, use))
+
+    out = jax.lax.map(refine_or_skip, (idx, used))
     return SpecialPoints(*out)

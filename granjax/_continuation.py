@@ -41,7 +41,7 @@ class ContinuationSettings(eqx.Module):
     B_min: float = 0.05
     B_max: float = 2.0
     newton_tol: float = 1e-13
-    newton_max_steps: int = eqx.field(static=True, default=12)
+    newton_max_steps: int = eqx.field(static=True, default=30)
     max_turn: float = 0.02
 
     def __check_init__(self):
@@ -84,12 +84,24 @@ def _H(z, model):
     return mass_residual(z[:-1], (model, z[-1]))
 
 
+def _solve_equilibrated(A, b):
+    """Solve A x = b after scaling each row to unit max-norm (the solution is unchanged).
+
+    Deep in the clustered regime the rate rows of H_z are ~1e-11 or smaller while the
+    mass row and the arclength row are O(1); without equilibration LU's normwise backward
+    error swamps the small rows and the tangent's low-box components become noise.
+    """
+    scale = jnp.max(jnp.abs(A), axis=1)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    return jnp.linalg.solve(A / scale[:, None], b / scale)
+
+
 def _tangent(z, model, previous):
     """Unit null vector of H_z, oriented along `previous`: [H_z; previousᵀ] τ = e_{N+1}."""
     Hz = jax.jacfwd(_H)(z, model)
     A = jnp.concatenate([Hz, previous[None, :]], axis=0)
     rhs = jnp.zeros(z.shape[0]).at[-1].set(1.0)
-    t = jnp.linalg.solve(A, rhs)
+    t = _solve_equilibrated(A, rhs)
     t = t / jnp.linalg.norm(t)
     return jnp.where(jnp.dot(t, previous) < 0, -t, t)
 
@@ -103,12 +115,15 @@ def correct(model, z_pred, normal, *, tol, max_steps):
     def body(carry):
         z, _, k, _ = carry
         g, Gz = G(z), jax.jacfwd(G)(z)
-        dz = jnp.linalg.solve(Gz, -g)
+        dz = _solve_equilibrated(Gz, -g)
         # Exactly at a branch point (e.g. the uniform state at B_bif) the matrix is singular
         # and an exact root gives 0/0: no step is the right step there.
         dz = jnp.where(jnp.all(jnp.isfinite(dz)), dz, 0.0)
         z_new = z + dz
-        small = jnp.max(jnp.abs(dz)) < tol * 100
+        # Relative per component: deep in the clustered regime the low fractions are
+        # ~exp(-N^2 B / 2) (1e-12 and below), and an absolute test would accept them
+        # with no correct digit (every rate there is below any absolute tolerance).
+        small = jnp.all(jnp.abs(dz) <= tol * 100 * jnp.abs(z_new))
         return z_new, small, k + 1, jnp.all(jnp.isfinite(z_new))
 
     def cond(carry):
@@ -203,8 +218,11 @@ def _continuation(model, n0, B0, settings, tangent_guess) -> Branch:
         t_new = _tangent(z_new, model, t)
         ok = ok & (1.0 - jnp.dot(t, t_new) < s.max_turn)
         buffers = jax.lax.cond(ok, lambda b: record(b, i, z_new, t_new), lambda b: b, buffers)
-        # Grow after an easy step, shrink after a rejected one (no advance then).
-        ds_next = jnp.where(ok, jnp.where(k <= 3, jnp.minimum(1.5 * ds, s.ds_max), ds), 0.5 * ds)
+        # Grow after an easy step, shrink after a rejected one (no advance then). Deep in the
+        # clustered regime the low fractions vary like exp(-N^2 B / 2), so a linear predictor
+        # can be off by a factor of several there and Newton needs a few halving steps
+        # (F ~ n^2) before it converges quadratically: allow up to 30, grow up to 5.
+        ds_next = jnp.where(ok, jnp.where(k <= 5, jnp.minimum(1.5 * ds, s.ds_max), ds), 0.5 * ds)
         too_small = ds_next < s.ds_min
         stop = (ok & outside(z_new)) | too_small
         return (i + ok.astype(i.dtype), jnp.where(ok, z_new, z), jnp.where(ok, t_new, t), ds_next,

@@ -66,11 +66,9 @@ class Diagram:
 
 @eqx.filter_jit
 def _run_padded(model, n0, B0, tangents, settings):
-    def one(n, B, t):
-        branch = _continuation(model, n, B, settings, t)
-        return branch, detect_special_points(model, branch)
-
-    return jax.vmap(one)(n0, B0, tangents)
+    branches = jax.vmap(lambda n, B, t: _continuation(model, n, B, settings, t))(n0, B0, tangents)
+    # Detection branch by branch (lax.map), so that its conds really skip unused slots.
+    return branches, jax.lax.map(lambda b: detect_special_points(model, b), branches)
 
 
 def _run(model, n0, B0, tangents, settings):
@@ -81,7 +79,14 @@ def _run(model, n0, B0, tangents, settings):
     size = max(2, 1 << (k - 1).bit_length())
     pad = lambda x: jnp.asarray(np.concatenate([np.asarray(x, np.float64),
                                                 np.repeat(np.asarray(x[:1], np.float64), size - k, axis=0)]))
-    return _run_padded(model, pad(n0), pad(B0), pad(tangents), settings)
+    # One transfer to host numpy: indexing device arrays element by element is slow.
+    return jax.device_get(_run_padded(model, pad(n0), pad(B0), pad(tangents), settings))
+
+
+@eqx.filter_jit
+def _jacobian_at(model, n, B):
+    # Jitted: an eager jacfwd dispatches dozens of tiny programs (~0.1 s per call).
+    return tangent_jacobian(model, n, B)
 
 
 @eqx.filter_jit
@@ -190,7 +195,7 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
     starts, meta = [], []
     for bp in bps:
         z_bp = np.concatenate([bp["n"], [bp["B"]]])
-        Jt = np.asarray(tangent_jacobian(model, jnp.asarray(bp["n"]), bp["B"]))
+        Jt = np.asarray(_jacobian_at(model, jnp.asarray(bp["n"]), jnp.asarray(bp["B"])))
         s = np.linalg.svd(Jt, compute_uv=False)
         _, _, Vt = np.linalg.svd(Jt)
         kernel = Q @ Vt[s < 1e-6 * max(1.0, s.max()) + 1e-9].T  # N x k, orthonormal columns
@@ -214,7 +219,7 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
         z1 = []
         for zb in np.unique(z_bps, axis=0):
             sel = np.all(z_bps == zb, axis=1)
-            z, ok = _switch_starts(model, jnp.asarray(zb), jnp.asarray(dirs[sel]), eps)
+            z, ok = jax.device_get(_switch_starts(model, jnp.asarray(zb), jnp.asarray(dirs[sel]), eps))
             converged &= bool(np.all(ok))
             z1.append((sel, np.asarray(z)))
         z_start = np.empty_like(z_bps)
@@ -229,7 +234,7 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
             Bm, nm, um = _numpy_branch(br, a + 1)
             z_bp = z_bps[a]
             u_bp = np.array([int(np.sum(np.linalg.eigvals(np.asarray(
-                tangent_jacobian(model, jnp.asarray(z_bp[:-1]), z_bp[-1]))).real > 1e-9))])
+                _jacobian_at(model, jnp.asarray(z_bp[:-1]), jnp.asarray(z_bp[-1])))).real > 1e-9))])
             fam_folds = _dedupe(_specials(sp, a, (1,)) + _specials(sp, a + 1, (1,)), group)
             bps += _specials(sp, a, (2,)) + _specials(sp, a + 1, (2,))
             label = "high " + ",".join(str(k + 1) for k in S) if S else "kernel"
@@ -243,7 +248,7 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
     guesses = np.full((len(subsets), N), 1e-3)
     for i, (S, _) in enumerate(subsets):
         guesses[i, list(S)] = (1.0 - 1e-3 * (N - len(S))) / len(S)
-    eq_n, eq_ok = _seed_equilibria(model, jnp.asarray(guesses), jnp.asarray(B_max, dtype=jnp.float64))
+    eq_n, eq_ok = jax.device_get(_seed_equilibria(model, jnp.asarray(guesses), jnp.asarray(B_max, dtype=jnp.float64)))
     new = []
     for i, (S, mult) in enumerate(subsets):
         if not bool(eq_ok[i]):

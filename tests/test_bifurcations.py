@@ -311,8 +311,13 @@ def test_large_N_discovery(N):
     assert diagram.converged
     partitions = gj.subset_orbits(model.topology, unordered=True)
     assert len(diagram.families) == 1 + len(partitions)
-    B_ref, _ = mp_fold(N, 2, 2)
-    assert any(abs(f["B"] - float(B_ref)) < 1e-10 for f in diagram.folds)
+    single = [f for f in diagram.folds if f["family"] == "high 1"]
+    assert len(single) == 1
+    f = single[0]
+    B_ref, x_ref = mp_fold(N, 2, 2, guess=(min(f["n"]), f["B"]))
+    assert abs(f["B"] - float(B_ref)) < 1e-10 and abs(min(f["n"]) - float(x_ref)) < 1e-10
+    # Every family has a fold except those that are pitchforks (|S| = N/2).
+    assert len(diagram.folds) >= len(partitions) - sum(2 * len(S) == N for S, _ in partitions)
     for fam in diagram.families:
         f = np.asarray(jax.vmap(model.vector_field)(jnp.asarray(fam.n), jnp.asarray(fam.B)))
         assert np.max(np.abs(f)) < 1e-12
