@@ -87,10 +87,26 @@ def main():
     if target:
         print(f"target: {runs} exact runs in < {target:.0f} s -> {'MET' if results['exact']['warm_s'] < target else 'NOT MET'}"
               f" ({results['exact']['warm_s']:.2f} s warm)")
+    # Where tau-leaping pays off: leaps hold ~epsilon * m_k beads, so only at large P.
+    big = {}
+    P_big, T_big, runs_big = (6000, 3.0, 20) if args.quick else (6000, 12.0, 100)
+    c_big = jnp.array([P_big // 3] * 3)
+    for method, eps in (("exact", 0.01), ("tau", 0.01), ("tau", 0.03)):
+        simulate_runs(model, c_big, jnp.array([T_big]), B, key=jax.random.PRNGKey(0), runs=runs_big,
+                      method=method, epsilon=eps).counts.block_until_ready()
+        t0 = time.perf_counter()
+        out = simulate_runs(model, c_big, jnp.array([T_big]), B, key=jax.random.PRNGKey(1), runs=runs_big,
+                            method=method, epsilon=eps)
+        out.counts.block_until_ready()
+        big[f"{method}_{eps}"] = dict(warm_s=time.perf_counter() - t0, steps=float(np.asarray(out.events).mean()))
+        print(f"P={P_big}, T={T_big:g} s, {runs_big} runs, {method} (epsilon {eps}): warm {big[f'{method}_{eps}']['warm_s']:.2f} s, "
+              f"{big[f'{method}_{eps}']['steps']:.0f} {'events' if method == 'exact' else 'leaps'}/run")
+    print(f"tau (epsilon 0.01) speed-up over exact at P={P_big}: {big['exact_0.01']['warm_s'] / big['tau_0.01']['warm_s']:.1f}x; "
+          f"at P={P}: {results['exact']['warm_s'] / results['tau']['warm_s']:.2f}x")
     os.makedirs("experiments/output", exist_ok=True)
     with open("experiments/output/bench_stochastic.json", "w") as fh:
         json.dump(dict(P=P, N=N, B=B, T=T, runs=runs, **{k: v for k, v in results.items()},
-                       numpy_seconds_per_run=base, speedup_vs_numpy=ratio), fh, indent=1)
+                       numpy_seconds_per_run=base, speedup_vs_numpy=ratio, large_P=big), fh, indent=1)
 
 
 if __name__ == "__main__":
