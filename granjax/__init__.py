@@ -128,3 +128,5 @@ from ._switching import (
     switched_fraction as switched_fraction,
     switching_probability as switching_probability,
 )
+
+from ._fit import FitResult as FitResult, fit as fit, negative_log_likelihood as negative_log_likelihood
