@@ -28,7 +28,7 @@ import numpy as np
 
 from ._bifurcations import detect_special_points
 from ._checks import require_x64
-from ._continuation import Branch, ContinuationSettings, _continuation, correct
+from ._continuation import _H, Branch, ContinuationSettings, _continuation, correct
 from ._model import GranularModel, tangent_basis, tangent_jacobian
 from ._symmetry import _equal_walls, automorphisms, orbit_states, subset_orbits
 
@@ -87,6 +87,23 @@ def _run(model, n0, B0, tangents, settings):
 def _jacobian_at(model, n, B):
     # Jitted: an eager jacfwd dispatches dozens of tiny programs (~0.1 s per call).
     return tangent_jacobian(model, n, B)
+
+
+@eqx.filter_jit
+def _null_space_starts(model, z_bp, eps):
+    """At a simple branch point off the uniform state: H_z has a 2-d kernel holding both
+    branch tangents. From each kernel vector ±w, Newton on the hyperplane w·(z - z_bp) = eps
+    lands on every branch whose tangent has a component along w (a branch orthogonal to w
+    meets that hyperplane only far away), so the 4 starts reach both branches."""
+    Hz = jax.jacfwd(_H)(z_bp, model)
+    _, _, Vt = jnp.linalg.svd(Hz)
+    W = jnp.concatenate([Vt[-2:], -Vt[-2:]])
+
+    def one(w):
+        z, ok, _ = correct(model, z_bp + eps * w, w, tol=1e-13, max_steps=30)
+        return z, ok & (jnp.min(z[:-1]) >= 0), w
+
+    return jax.vmap(one)(W)
 
 
 @eqx.filter_jit
@@ -243,6 +260,32 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
                                    np.concatenate([npl[::-1], [z_bp[:-1]], nm]),
                                    np.concatenate([up[::-1], u_bp, um]), fam_folds))
 
+    # 2b. One round of switching at the branch points found off the uniform state (with
+    # unequal walls, e.g. where one wall's equation F(n_i) = F(n_j) has its n_i = n_j root).
+    secondary = [b for b in _dedupe(bps, group) if np.max(np.abs(np.asarray(b["n"]) - 1.0 / N)) > 1e-6]
+    sec_starts, sec_meta = [], []
+    for b in secondary:
+        z_bp = np.concatenate([b["n"], [b["B"]]])
+        zs, oks, ws = jax.device_get(_null_space_starts(model, jnp.asarray(z_bp), 20 * eps))
+        for z, ok, w in zip(zs, oks, ws):
+            if ok and not any(_on_family(z[:-1], z[-1], f, group, tol=2 * eps) for f in families):
+                if not any(np.max(np.abs(z - z2)) < 2 * eps for z2, _ in sec_starts):
+                    sec_starts.append((z, w))
+                    sec_meta.append(b)
+    if sec_starts:
+        starts2 = np.array([z for z, _ in sec_starts for _ in (0, 1)])
+        tang2 = np.array([sg * w for _, w in sec_starts for sg in (1.0, -1.0)])
+        br, sp = _run(model, starts2[:, :-1], starts2[:, -1], tang2, settings)
+        converged &= bool(np.all(br.converged[: len(starts2)]))
+        for a in range(0, len(starts2), 2):
+            Bp, npl, up = _numpy_branch(br, a)
+            Bm, nm, um = _numpy_branch(br, a + 1)
+            fam_folds = _dedupe(_specials(sp, a, (1,)) + _specials(sp, a + 1, (1,)), group)
+            bps += _specials(sp, a, (2,)) + _specials(sp, a + 1, (2,))
+            families.append(Family(f"secondary at B={sec_meta[a // 2]['B']:.6g}", (), 1, "switch",
+                                   np.concatenate([Bp[::-1], Bm]), np.concatenate([npl[::-1], nm]),
+                                   np.concatenate([up[::-1], um]), fam_folds))
+
     # 3. Seeds at B_max: clustered two-level guesses, one per orbit of (ordered) subsets.
     subsets = subset_orbits(model.topology, unordered=False)
     guesses = np.full((len(subsets), N), 1e-3)
@@ -271,6 +314,16 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
             bps += _specials(sp, a, (2,))
             families.append(fam)
 
+    # A branch reached from two branch points is computed twice: keep the first copy
+    # (a family is a duplicate when points at 1/4, 1/2 and 3/4 of it lie on an earlier one).
+    unique: list[Family] = []
+    for fam in families:
+        probes = [len(fam.B) * q // 4 for q in (1, 2, 3)]
+        if fam.origin != "uniform" and any(
+                all(_on_family(fam.n[i], fam.B[i], g, group, tol=1e-4) for i in probes) for g in unique):
+            continue
+        unique.append(fam)
+    families = unique
     for fam in families:
         folds += [dict(f, family=fam.label, multiplicity=fam.multiplicity) for f in fam.folds]
     return Diagram(N=N, topology=model.topology.name, families=families, folds=sorted(folds, key=lambda f: f["B"]),

@@ -169,6 +169,27 @@ def test_brute_force_finds_nothing_the_branches_miss(N, diagram3):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("topology", [
+    gj.Topology.row(4),
+    gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.6], name="uneven row"),
+    gj.Topology.from_walls(4, [(0, 1), (1, 2), (2, 3), (3, 0)], [1.0, 1.3, 1.0, 0.8], name="uneven ring"),
+], ids=["row4", "uneven-row3", "uneven-ring4"])
+def test_brute_force_other_topologies(topology):
+    model = gj.GranularModel(topology)
+    diagram = gj.bifurcation_diagram(model, 0.05, 2.0)
+    assert diagram.converged
+    group = gj.automorphisms(topology)
+    found = _brute_force(model, np.array([0.5, 0.8, 1.1, 1.6]), 300, jax.random.key(2))
+    for B, roots in found:
+        states = _branch_states_at(diagram, B, group)
+        for r in roots:
+            assert min(np.max(np.abs(r - s)) for s in states) < 5e-3, (B, r)
+    for fam in diagram.families:
+        f = np.asarray(jax.vmap(model.vector_field)(jnp.asarray(fam.n), jnp.asarray(fam.B)))
+        assert np.max(np.abs(f)) < 1e-12
+
+
+@pytest.mark.slow
 def test_row_and_cyclic_share_equilibria_unequal_walls_do_not():
     # N = 3: the row and the ring have different Laplacians (and stability), not roots.
     Bs = [0.8, 1.5]
