@@ -173,6 +173,11 @@ def _tau_segment(model, P, tables, carry, t_end, B, epsilon):
             jnp.min(jnp.where(mu != 0, g / jnp.abs(mu), jnp.inf)),
             jnp.min(jnp.where(var > 0, g**2 / var, jnp.inf)),
         )
+        # And no box loses more than max(2 epsilon m_k, 1) beads per leap on average: near a
+        # stable state the drift vanishes and the two bounds above allow leaps far longer
+        # than the relaxation time, which shrinks the stationary variance (measured: -10 %
+        # at P = 6000 without this bound); with it the bias is O(epsilon).
+        tau = jnp.minimum(tau, jnp.min(jnp.where(out > 0, jnp.maximum(2 * epsilon * m, 1.0) / out, jnp.inf)))
         tau = jnp.minimum(tau, t_end - t)
         # Each bead of box k leaves in tau with probability 1 - exp(-out_k tau / m_k) and
         # picks hop h with probability rate_h / out_k: a multinomial, drawn as sequential
@@ -231,12 +236,14 @@ def simulate_jump(model, counts0, ts, B, *, key, method: str = "exact", epsilon:
     $R = \sum_h u_h$, hop h chosen with probability $u_h / R$. `method="tau"` is binomial
     tau-leaping (Cao, Gillespie and Petzold 2006 step choice): each leap keeps the expected
     change of every box count, and its standard deviation, below $\max(\epsilon m_k, 1)$,
+    and the mean number of beads leaving each box below $\max(2\epsilon m_k, 1)$,
     so the rates (which depend on $m_k$ only) change by $O(\epsilon)$ per leap; beads
     leave each box as a multinomial, so counts stay non-negative integers summing to P.
     Its bias is $O(\epsilon)$ on distributions (tested against the master equation).
     Measured at P = 600, N = 3, B = 0.9, T = 120 (1,000 runs): P(clustered) exact 0.805,
-    tau 0.802 at epsilon = 0.01 (3,000 leaps/run against 11,400 events) but 0.664 at
-    epsilon = 0.03: switching is a rare-event quantity, so keep epsilon <= 0.01 for it.
+    tau 0.802 at epsilon = 0.01 (3,000 leaps/run against 11,400 events) but 0.702 at
+    epsilon = 0.03 (570 leaps): switching is a rare-event quantity, so keep epsilon <= 0.01
+    for it.
     At P ~ 600 the exact method is about as fast; tau pays off at larger P.
 
     Pure; jit and vmap safe (vmap over `key` for many runs, over `B` for a sweep).

@@ -181,3 +181,21 @@ def test_negative_rate_and_too_few_boxes_are_rejected():
         simulate_jump(bad, jnp.array([2, 2, 2]), jnp.array([1.0]), 0.9, key=jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="needs N >= 2 boxes, got N=1"):
         gj.Topology.row(1)
+
+
+@pytest.mark.slow
+def test_tau_leaping_moments_at_large_P_match_exact():
+    # P = 6000 near the uniform state, where leaps are long (~30 per run against ~11,000
+    # events). 1,000 runs each: means within 5 combined standard errors, standard deviations
+    # within 9 % (about 3 standard errors of the ratio). Without the per-box departure bound
+    # the tau standard deviations came out 6-15 % low.
+    model, P = ring3(), 6000
+    ts = jnp.array([6.0])
+    m0 = jnp.array([2000, 2000, 2000])
+    exact = np.asarray(simulate_runs(model, m0, ts, 0.8, key=jax.random.PRNGKey(3), runs=1000).counts) / P
+    tau = simulate_runs(model, m0, ts, 0.8, key=jax.random.PRNGKey(4), runs=1000, method="tau")
+    leap = np.asarray(tau.counts) / P
+    se = np.sqrt(exact.var(0) / 1000 + leap.var(0) / 1000)
+    assert np.all(np.abs(exact.mean(0) - leap.mean(0)) < 5 * se)
+    assert np.all(np.abs(leap.std(0) / exact.std(0) - 1) < 0.09)
+    assert float(tau.events.mean()) < 0.05 * 6.0 * 6 * P * float(model.flux(jnp.asarray(1 / 3), 0.8, 3))
