@@ -179,7 +179,8 @@ def _two_level_direction(N, S):
 
 
 def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float = 2.0, *,
-                        settings: ContinuationSettings | None = None, eps: float = 1e-3) -> Diagram:
+                        settings: ContinuationSettings | None = None, eps: float = 1e-3,
+                        max_rounds: int = 3) -> Diagram:
     """Compute every equilibrium branch of `model` for B in [B_min, B_max]; see the module doc.
 
     **Returns:** a `Diagram` (host-side numpy; not traceable — the traced work is in
@@ -260,19 +261,27 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
                                    np.concatenate([npl[::-1], [z_bp[:-1]], nm]),
                                    np.concatenate([up[::-1], u_bp, um]), fam_folds))
 
-    # 2b. One round of switching at the branch points found off the uniform state (with
-    # unequal walls, e.g. where one wall's equation F(n_i) = F(n_j) has its n_i = n_j root).
-    secondary = [b for b in _dedupe(bps, group) if np.max(np.abs(np.asarray(b["n"]) - 1.0 / N)) > 1e-6]
-    sec_starts, sec_meta = [], []
-    for b in secondary:
-        z_bp = np.concatenate([b["n"], [b["B"]]])
-        zs, oks, ws = jax.device_get(_null_space_starts(model, jnp.asarray(z_bp), 20 * eps))
-        for z, ok, w in zip(zs, oks, ws):
-            if ok and not any(_on_family(z[:-1], z[-1], f, group, tol=2 * eps) for f in families):
-                if not any(np.max(np.abs(z - z2)) < 2 * eps for z2, _ in sec_starts):
-                    sec_starts.append((z, w))
-                    sec_meta.append(b)
-    if sec_starts:
+    # 2b. Switching at the branch points found off the uniform state (with unequal walls,
+    # e.g. where one wall's equation F(n_i) = F(n_j) has its n_i = n_j root), repeated on
+    # the branch points of the new branches, up to `max_rounds` rounds.
+    done: list[dict] = []
+    for _ in range(max_rounds):
+        secondary = [b for b in _dedupe(bps, group)
+                     if np.max(np.abs(np.asarray(b["n"]) - 1.0 / N)) > 1e-6
+                     and not any(abs(b["B"] - d["B"]) < 1e-6 and np.max(np.abs(np.subtract(b["n"], d["n"]))) < 1e-5
+                                 for d in done)]
+        done += secondary
+        sec_starts, sec_meta = [], []
+        for b in secondary:
+            z_bp = np.concatenate([b["n"], [b["B"]]])
+            zs, oks, ws = jax.device_get(_null_space_starts(model, jnp.asarray(z_bp), 20 * eps))
+            for z, ok, w in zip(zs, oks, ws):
+                if ok and not any(_on_family(z[:-1], z[-1], f, group, tol=2 * eps) for f in families):
+                    if not any(np.max(np.abs(z - z2)) < 2 * eps for z2, _ in sec_starts):
+                        sec_starts.append((z, w))
+                        sec_meta.append(b)
+        if not sec_starts:
+            break
         starts2 = np.array([z for z, _ in sec_starts for _ in (0, 1)])
         tang2 = np.array([sg * w for _, w in sec_starts for sg in (1.0, -1.0)])
         br, sp = _run(model, starts2[:, :-1], starts2[:, -1], tang2, settings)
@@ -286,32 +295,39 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
                                    np.concatenate([Bp[::-1], Bm]), np.concatenate([npl[::-1], nm]),
                                    np.concatenate([up[::-1], um]), fam_folds))
 
-    # 3. Seeds at B_max: clustered two-level guesses, one per orbit of (ordered) subsets.
+    # 3. Seeds: clustered two-level guesses, one per orbit of (ordered) subsets, at B_max
+    # and at two interior values (continued both ways), for branches that no branch point
+    # connects to (with unequal walls, e.g. ones that end in folds on both sides).
     subsets = subset_orbits(model.topology, unordered=False)
     guesses = np.full((len(subsets), N), 1e-3)
     for i, (S, _) in enumerate(subsets):
         guesses[i, list(S)] = (1.0 - 1e-3 * (N - len(S))) / len(S)
-    eq_n, eq_ok = jax.device_get(_seed_equilibria(model, jnp.asarray(guesses), jnp.asarray(B_max, dtype=jnp.float64)))
-    new = []
-    for i, (S, mult) in enumerate(subsets):
-        if not bool(eq_ok[i]):
+    for B_seed in (B_max, B_min + 0.6 * (B_max - B_min), B_min + 0.35 * (B_max - B_min)):
+        eq_n, eq_ok = jax.device_get(_seed_equilibria(model, jnp.asarray(guesses), jnp.asarray(B_seed, dtype=jnp.float64)))
+        new = []
+        for i, (S, mult) in enumerate(subsets):
+            if not bool(eq_ok[i]):
+                continue
+            ni = np.asarray(eq_n[i])
+            if any(_on_family(ni, B_seed, f, group) for f in families) or np.allclose(ni, 1.0 / N, atol=1e-8):
+                continue
+            if any(np.min(np.max(np.abs(orbit_states(ni, group) - np.asarray(eq_n[j])), axis=-1)) < 1e-6 for j, _, _ in new):
+                continue
+            new.append((i, S, mult))
+        if not new:
             continue
-        ni = np.asarray(eq_n[i])
-        if any(_on_family(ni, B_max, f, group) for f in families) or np.allclose(ni, 1.0 / N, atol=1e-8):
-            continue
-        if any(np.min(np.max(np.abs(orbit_states(ni, group) - np.asarray(eq_n[j])), axis=-1)) < 1e-6 for j, _, _ in new):
-            continue
-        new.append((i, S, mult))
-    if new:
-        idx = [i for i, _, _ in new]
-        tang = np.tile(-e_B, (len(idx), 1))
-        br, sp = _run(model, np.asarray(eq_n)[idx], np.full(len(idx), B_max), tang, settings)
-        converged &= bool(np.all(br.converged))
+        idx = [i for i, _, _ in new for _ in (0, 1)]
+        tang = np.array([sg * e_B for _ in new for sg in (-1.0, 1.0)])
+        br, sp = _run(model, np.asarray(eq_n)[idx], np.full(len(idx), B_seed), tang, settings)
+        converged &= bool(np.all(br.converged[: len(idx)]))
         for a, (_, S, mult) in enumerate(new):
-            B, n, u = _numpy_branch(br, a)
-            fam = Family("seed high " + ",".join(str(k + 1) for k in S), tuple(S), mult, "seed", B, n, u,
-                         _dedupe(_specials(sp, a, (1,)), group))
-            bps += _specials(sp, a, (2,))
+            Bd, nd, ud = _numpy_branch(br, 2 * a)
+            Bu, nu, uu = _numpy_branch(br, 2 * a + 1)
+            fam = Family("seed high " + ",".join(str(k + 1) for k in S), tuple(S), mult, "seed",
+                         np.concatenate([Bd[::-1], Bu[1:]]), np.concatenate([nd[::-1], nu[1:]]),
+                         np.concatenate([ud[::-1], uu[1:]]),
+                         _dedupe(_specials(sp, 2 * a, (1,)) + _specials(sp, 2 * a + 1, (1,)), group))
+            bps += _specials(sp, 2 * a, (2,)) + _specials(sp, 2 * a + 1, (2,))
             families.append(fam)
 
     # A branch reached from two branch points is computed twice: keep the first copy
