@@ -61,8 +61,7 @@ class Problem(eqx.Module):
         return {name: _to_physical(name, values[name]) for name in PARAMETERS}
 
 
-def negative_log_likelihood(theta, problem: Problem):
-    """−Σ log p(counts_i | θ) over the runs (see `granjax._likelihood`)."""
+def _negative_log_likelihood(theta, problem: Problem):
     p = problem.parameters(theta)
     line = LineModel(N=problem.n_boxes, alpha=p["alpha"], beta=p["beta"])
     B = p["kappa"] / problem.frequency_hz ** p["gamma"]
@@ -74,6 +73,38 @@ def negative_log_likelihood(theta, problem: Problem):
     )(problem.counts, B, problem.clustered, A_T)
     pins = 0.5 * jnp.sum(problem.pin_weight * (theta - problem.pin_target) ** 2)
     return -jnp.sum(per_run) + pins
+
+
+# Few parameters, many loops inside (bisections, RK4 with a data-dependent step count):
+# the gradient is computed in forward mode (one JVP per parameter), which compiles far
+# faster than reverse mode through those loops and supports their dynamic trip counts.
+@jax.custom_vjp
+def negative_log_likelihood(theta, problem: Problem):
+    """−Σ log p(counts_i | θ) over the runs (see `granjax._likelihood`); θ are the free
+    coordinates of `problem` (log κ, β, log A, log t_off by default)."""
+    return _negative_log_likelihood(theta, problem)
+
+
+def _nll_forward(theta, problem):
+    value, gradient = _value_and_forward_gradient(theta, problem)
+    return value, (gradient, problem)
+
+
+def _value_and_forward_gradient(theta, problem):
+    basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
+    value, tangents = jax.vmap(lambda v: jax.jvp(lambda t: _negative_log_likelihood(t, problem),
+                                                 (theta,), (v,)), out_axes=(None, 0))(basis)
+    return value, tangents
+
+
+def _nll_backward(residual, cotangent):
+    gradient, problem = residual
+    zeros = jax.tree_util.tree_map(
+        lambda x: jnp.zeros_like(x) if eqx.is_inexact_array(x) else None, problem)
+    return cotangent * gradient, zeros
+
+
+negative_log_likelihood.defvjp(_nll_forward, _nll_backward)
 
 
 class FitResult(eqx.Module):
@@ -137,39 +168,57 @@ def guess_kappa(dataset, gamma):
     return float(f_switch**gamma)
 
 
-def _lbfgs_run(theta, problem, steps):
-    solver = optax.lbfgs()
-    value_and_grad = optax.value_and_grad_from_state(negative_log_likelihood)
-
-    def body(carry, _):
-        theta, state = carry
-        value, grad = value_and_grad(theta, problem, state=state)
-        updates, state = solver.update(grad, state, theta, value=value, grad=grad,
-                                       value_fn=negative_log_likelihood, problem=problem)
-        theta = optax.apply_updates(theta, updates)
-        return (theta, state), value
-
-    (theta, _), history = jax.lax.scan(body, (theta, solver.init(theta)), None, length=steps)
-    return theta, history[-1]
-
-
-# All starts run side by side in one compiled call (vmap), so one compilation serves
-# every start, round and profile point.
-@functools.partial(jax.jit, static_argnames=("steps",))
-def _lbfgs_batch(thetas, problem, steps):
-    return jax.vmap(lambda t: _lbfgs_run(t, problem, steps))(thetas)
-
-
 _value_and_grad = jax.jit(jax.value_and_grad(negative_log_likelihood))
+# One compiled evaluation serves every start: vmapped over a batch of parameter vectors.
+_batched_value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(negative_log_likelihood), in_axes=(0, None)))
 
 
-def _minimise(thetas0, problem, *, rounds, steps, progress=None):
-    thetas = jnp.asarray(thetas0)
-    for r in range(rounds):
-        thetas, last = _lbfgs_batch(thetas, problem, steps)
-        if progress:
-            progress(r + 1, np.asarray(last))
-    return np.asarray(thetas)
+def _adam(thetas, problem, *, steps, learning_rate, progress=None):
+    """optax Adam on all starts side by side (the explorer: robust far from the optimum)."""
+    optimiser = optax.adam(learning_rate)
+    update = jax.jit(jax.vmap(optimiser.update))
+    thetas = jnp.asarray(thetas)
+    state = jax.vmap(optimiser.init)(thetas)
+    best = np.full(thetas.shape[0], np.inf)
+    best_thetas = np.asarray(thetas).copy()
+    for k in range(steps):
+        values, grads = _batched_value_and_grad(thetas, problem)
+        values = np.asarray(values)
+        improved = values < best
+        best = np.where(improved, values, best)
+        best_thetas[improved] = np.asarray(thetas)[improved]
+        # A start that wandered into a non-finite region stops moving.
+        grads = jnp.where(jnp.isfinite(values)[:, None], jnp.nan_to_num(grads), 0.0)
+        updates, state = update(grads, state)
+        thetas = optax.apply_updates(thetas, updates)
+        if progress and (k + 1) % 25 == 0:
+            progress(k + 1, best)
+    return best_thetas, best
+
+
+def _newton(theta, problem, *, iterations=30, tol=1e-9):
+    """Damped (Levenberg-Marquardt) Newton finish with the exact gradient and the
+    difference Hessian; returns (theta, value, max |gradient|, iterations used)."""
+    theta = np.asarray(theta, dtype=float)
+    value, grad = (np.asarray(x) for x in _value_and_grad(jnp.asarray(theta), problem))
+    damping = 1e-3
+    for it in range(iterations):
+        if np.max(np.abs(grad)) < tol * max(1.0, abs(float(value))):
+            return theta, float(value), float(np.max(np.abs(grad))), it
+        H = hessian_by_differences(theta, problem)
+        for _ in range(20):
+            scale = np.abs(np.diag(H)) + 1e-12
+            step = -np.linalg.solve(H + damping * np.diag(scale), grad)
+            trial = theta + step
+            t_value, t_grad = (np.asarray(x) for x in _value_and_grad(jnp.asarray(trial), problem))
+            if np.isfinite(t_value) and t_value <= value:
+                theta, value, grad = trial, t_value, t_grad
+                damping = max(damping / 10, 1e-12)
+                break
+            damping *= 10
+        else:
+            break
+    return theta, float(value), float(np.max(np.abs(grad))), iterations
 
 
 def hessian_by_differences(theta, problem, *, rel_step=1e-4):
@@ -189,8 +238,8 @@ def hessian_by_differences(theta, problem, *, rel_step=1e-4):
 
 
 def fit(dataset, *, free=("kappa", "beta", "rate", "spin_down"), fixed=None, use_spin_down=True,
-        starts=4, rounds=4, steps=40, seed=0, profile=("kappa", "beta"), progress=True,
-        default_shake_time_s=60.0) -> FitResult:
+        starts=6, adam_steps=150, learning_rate=0.05, seed=0, profile=("kappa", "beta"),
+        progress=True, default_shake_time_s=60.0) -> FitResult:
     """Maximum-likelihood calibration of a `CountsDataset`; see the module docstring."""
     problem = build_problem(dataset, free=free, fixed=fixed, use_spin_down=use_spin_down,
                             default_shake_time_s=default_shake_time_s)
@@ -202,15 +251,16 @@ def fit(dataset, *, free=("kappa", "beta", "rate", "spin_down"), fixed=None, use
     say = (lambda msg: print(msg, file=sys.stderr, flush=True)) if progress else (lambda msg: None)
     thetas0 = np.stack([center + (0 if s == 0 else rng.normal(size=len(free)) * [spread[f] for f in free])
                         for s in range(starts)])
-    thetas = _minimise(
-        thetas0, problem, rounds=rounds, steps=steps,
-        progress=lambda r, v: say(f"granjax fit: round {r}/{rounds}, best loss {np.nanmin(v):.6g} over "
-                                  f"{starts} starts ({time.perf_counter() - t_start:.1f} s)"))
-    losses = []
-    for theta in thetas:
-        value, grad = _value_and_grad(jnp.asarray(theta), problem)
-        losses.append((float(value), float(jnp.max(jnp.abs(grad)))))
-    results = [(v, th, g) for (v, g), th in zip(losses, thetas)]
+    explored, _ = _adam(thetas0, problem, steps=adam_steps, learning_rate=learning_rate,
+                        progress=lambda k, v: say(f"granjax fit: Adam step {k}/{adam_steps}, best loss "
+                                                  f"{np.nanmin(v):.6g} over {starts} starts "
+                                                  f"({time.perf_counter() - t_start:.1f} s)"))
+    results = []
+    for s_index, theta0 in enumerate(explored):
+        theta, value, gnorm, used = _newton(theta0, problem)
+        say(f"granjax fit: start {s_index + 1}/{starts} Newton finish: loss {value:.6g}, "
+            f"max|grad| {gnorm:.2g} after {used} iterations ({time.perf_counter() - t_start:.1f} s)")
+        results.append((value, theta, gnorm))
     finite = [r for r in results if np.isfinite(r[0])]
     if not finite:
         raise RuntimeError("every fit start gave a non-finite loss; check the data and the fixed parameters")
@@ -221,7 +271,11 @@ def fit(dataset, *, free=("kappa", "beta", "rate", "spin_down"), fixed=None, use
     weak = eigenvalues < 1e-9 * scale
     non_identifiable = sorted({free[i] for k in np.flatnonzero(weak)
                                for i in np.flatnonzero(np.abs(eigenvectors[:, k]) > 0.3)})
-    covariance = np.full_like(H, np.nan) if weak.any() else np.linalg.inv(H)
+    # Covariance over the parameters the data do pin down; the others get NaN, not numbers.
+    keep = np.array([f not in non_identifiable for f in free])
+    covariance = np.full_like(H, np.nan)
+    if keep.any():
+        covariance[np.ix_(keep, keep)] = np.linalg.inv(H[np.ix_(keep, keep)])
     phys = problem.parameters(jnp.asarray(theta))
     parameters = {k: float(v) for k, v in phys.items()}
     stderr = {}
@@ -232,30 +286,19 @@ def fit(dataset, *, free=("kappa", "beta", "rate", "spin_down"), fixed=None, use
               if n in free and n not in non_identifiable and np.isfinite(stderr[n])]
     intervals = profile_intervals(problem, theta, value, wanted, covariance) if wanted else {}
     say(f"granjax fit: done ({time.perf_counter() - t_start:.1f} s)")
-    converged = bool(gnorm < 1e-3 * max(1.0, abs(value)) and not weak.any())
+    converged = bool(gnorm < 1e-3 * max(1.0, abs(value)))
     return FitResult(parameters=parameters, stderr=stderr, covariance=covariance, free=free,
                      loss=value, converged=converged, non_identifiable=tuple(non_identifiable),
                      starts_losses=tuple(r[0] for r in results), profile_intervals=intervals,
-                     iterations=rounds * steps, gradient_norm=gnorm)
-
-
-@functools.partial(jax.jit, static_argnames=("steps",))
-def _lbfgs_pinned(thetas, weights, targets, problem, steps):
-    def one(theta, weight, target):
-        pinned = dataclasses.replace(problem, pin_weight=weight, pin_target=target)
-        theta, _ = _lbfgs_run(theta, pinned, steps)
-        unpinned = dataclasses.replace(problem, pin_weight=jnp.zeros_like(weight))
-        return theta, negative_log_likelihood(theta, unpinned)
-
-    return jax.vmap(one)(thetas, weights, targets)
+                     iterations=adam_steps, gradient_norm=gnorm)
 
 
 def profile_intervals(problem, theta_hat, loss_hat, indices, covariance, *,
-                      level=3.841458820694124, points=6, steps=60):
+                      level=3.841458820694124, points=5):
     """95% profile-likelihood intervals of the free coordinates `indices` (physical units):
     where 2 [min over the others of NLL − NLL_min] = 3.84. Each trial value pins its
-    coordinate with a stiff quadratic; all trial values of all parameters are optimised
-    side by side in one compiled call; the crossing is interpolated linearly. An interval
+    coordinate with a stiff quadratic (so the compiled likelihood is reused) and the
+    others are re-optimised by the Newton finish; the crossing is interpolated linearly. An interval
     reaching past 3 standard errors is reported open (NaN) on that side."""
     theta_hat = np.asarray(theta_hat, dtype=float)
     rows, weights, targets = [], [], []
@@ -270,8 +313,11 @@ def profile_intervals(problem, theta_hat, loss_hat, indices, covariance, *,
             rows.append((index, g * se))
             weights.append(w)
             targets.append(t)
-    thetas, values = _lbfgs_pinned(jnp.asarray(np.stack(targets)), jnp.asarray(np.stack(weights)),
-                                   jnp.asarray(np.stack(targets)), problem, steps)
+    values = []
+    for w, t in zip(weights, targets):
+        pinned = dataclasses.replace(problem, pin_weight=jnp.asarray(w), pin_target=jnp.asarray(t))
+        theta_p, _, _, _ = _newton(t, pinned, iterations=15)
+        values.append(float(_value_and_grad(jnp.asarray(theta_p), problem)[0]))
     values = 2 * (np.asarray(values) - loss_hat)
 
     def crossing(offs, vals):

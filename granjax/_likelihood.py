@@ -13,16 +13,20 @@ $$\Phi(n) = \sum_k G(n_k),\qquad G(n) = \int_0^n \ln F(x)\,dx
  = \alpha (n \ln n - n) - \frac{N^2 B\, n^{\beta+1}}{\beta+1} + \text{const}\cdot n ,$$
 
 whose stationary points on the simplex are exactly the equilibria (F equal in every box).
-A metastable state $a$ is left over the saddle $s$ at the Arrhenius rate
-$r = \nu\, e^{-P[\Phi(s)-\Phi(a)]}$; in shaking time T the probability of having
-switched is $1 - e^{-\nu A T\, e^{-P\Delta\Phi}}$. The attempt rate ν and the flux
-rate A enter only as the product $\nu A$ (parameter `log_rate`, per second). Outside
+A metastable state $a$ is left over the saddle $s$ at the Kramers rate
+$r = \nu\, e^{-P[\Phi(s)-\Phi(a)]}$ with $\nu = m\sqrt{|h'(x_a) h'(x_s)|}/2\pi$ (the
+mean-field rates on the line at the well and the saddle; m = N saddles around the uniform
+state, 1 from a cluster); in shaking time T the probability of having switched is
+$1 - e^{-r A T}$, with A the flux rate per second (parameter `rate`). Outside
 the bistable range the switch is deterministic: a uniform start clusters for
 $B \ge B_\mathrm{bif}$; a clustered start below $B_\mathrm{sn}$ follows the flow.
 
 **Finite shaking time.** A clustered start that has not switched is at the state the
 mean-field flow reaches from $(1, 0, \dots)$ in time $A T$ (with weak shaking the full
-box leaks so slowly that it stays near $(1, 0, \dots)$ — not at the equilibrium).
+box leaks so slowly that it stays near $(1, 0, \dots)$ — not at the equilibrium); a
+uniform start that clustered is where the flow from just past the saddle (a distance
+$1/(2\sqrt P)$) has drained the low boxes in $A T$ (slowly: the flux out of a nearly
+empty box is ~ n²).
 
 **Spin-down.** Counting happens at rest after the shaker stops over $t_\mathrm{off}$
 (f falls linearly, so $B(t) = B_0 (1 - t/t_\mathrm{off})^{-\gamma}$): the mean-field flow
@@ -38,7 +42,6 @@ the shaking time (largest fraction near 1/2), which the seed sees at B >> 1.
 
 from __future__ import annotations
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -124,15 +127,53 @@ def line_equilibria(line: LineModel, B):
     return x_c, x_s, exists
 
 
+MAX_TIME_STEP = 0.25  # model time units; RK4 is stable for |h'| dt < 2.8 and |h'| <~ 3 here
+RK4_HORIZON = 1000.0  # beyond this, implicit Euler on geometric steps (L-stable, cheap)
+LONG_STEPS = 48
+
+
 def _flow_on_line(line: LineModel, x0, B_of_t, t1):
-    term = diffrax.ODETerm(lambda t, x, args: line.h(x, B_of_t(t)))
-    sol = diffrax.diffeqsolve(
-        term, diffrax.Tsit5(), 0.0, t1, None, x0,
-        stepsize_controller=diffrax.PIDController(rtol=1e-7, atol=1e-12),
-        max_steps=4096, throw=False,
-        adjoint=diffrax.RecursiveCheckpointAdjoint(),
-    )
-    return jnp.clip(sol.ys[-1], 0.0, 1.0 / line.N)
+    """x(t1) under dx/dt = h(x, B(t)).
+
+    Classical RK4 with steps of at most MAX_TIME_STEP up to RK4_HORIZON, then implicit
+    Euler on LONG_STEPS geometrically growing steps (the flow there is near its fixed
+    point or frozen, so first order suffices and stability is what matters). A
+    hand-written 1-D integrator rather than diffrax: the likelihood is differentiated in
+    forward mode (see `granjax._fit`), and this loop compiles in a fraction of the time.
+    """
+    top = 1.0 / line.N
+    f = lambda t, x: line.h(jnp.clip(x, 0.0, top), B_of_t(t))  # noqa: E731
+    t_rk = jnp.minimum(t1, RK4_HORIZON)
+    n_steps = jnp.maximum(jnp.ceil(t_rk / MAX_TIME_STEP), 1.0)
+    dt = t_rk / n_steps
+
+    def step(carry):
+        k, x = carry
+        t = k * dt
+        k1 = f(t, x)
+        k2 = f(t + dt / 2, x + dt / 2 * k1)
+        k3 = f(t + dt / 2, x + dt / 2 * k2)
+        k4 = f(t + dt, x + dt * k3)
+        return k + 1.0, jnp.clip(x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4), 0.0, top)
+
+    _, x = jax.lax.while_loop(lambda c: c[0] < n_steps, step, (jnp.asarray(0.0), x0))
+    # Remaining time, if any, on geometric implicit Euler steps.
+    rest = jnp.maximum(t1 - t_rk, 0.0)
+    ratio = 1.25
+    first = rest * (ratio - 1) / (ratio**LONG_STEPS - 1)
+
+    def long_step(k, carry):
+        t, x = carry
+        h_k = first * ratio**k
+        y = x
+        for _ in range(8):  # Newton on y - x - h_k f(t + h_k, y) = 0
+            r = y - x - h_k * f(t + h_k, y)
+            dr = 1 - h_k * jax.grad(lambda z: f(t + h_k, z))(y)
+            y = jnp.clip(y - r / jnp.where(jnp.abs(dr) > 1e-300, dr, 1.0), 0.0, top)
+        return t + h_k, y
+
+    _, x = jax.lax.fori_loop(0, LONG_STEPS, long_step, (t_rk, x))
+    return jnp.clip(x, 0.0, top)
 
 
 def spin_down(line: LineModel, x, B0, A_t_off, gamma):
@@ -166,7 +207,8 @@ def log_counts_gaussian(counts, n, g):
     """
     P = jnp.sum(counts)
     N = counts.shape[0]
-    g = jnp.maximum(g, MIN_CURVATURE)
+    # Smooth floor (a hard max would put kinks in the likelihood as runs cross B_bif).
+    g = 0.5 * (g + jnp.sqrt(g**2 + 4 * MIN_CURVATURE**2))
     d = counts - P * n
     quad = jnp.sum(g * d**2) / P
     log_det = jnp.sum(jnp.log(g)) + jnp.log(jnp.sum(1.0 / g)) - (N - 1) * jnp.log(P)
@@ -200,13 +242,25 @@ def run_log_likelihood(line: LineModel, counts, B, clustered_start, A_T, A_t_off
     barrier_from_uniform = jnp.maximum(line.potential(x_s, B) - Phi_u, 0.0)
     barrier_from_cluster = jnp.maximum(line.potential(x_s, B) - line.potential(x_c, B), 0.0)
     unstable_uniform = B >= line.B_bif()
-    switch = lambda barrier: -jnp.expm1(-A_T * jnp.exp(-P * barrier))  # noqa: E731
+    # Kramers prefactor of the 1-D reduction: sqrt(|lambda_well lambda_saddle|) / (2 pi), with
+    # lambda = h'(x) the mean-field rates on the line; N equivalent saddles around the
+    # uniform state (one per box that can take the cluster), one back from a cluster.
+    slope = jax.grad(lambda x: line.h(x, B))
+    lam_s = jnp.abs(slope(x_s))
+    prefactor_u = line.N * jnp.sqrt(jnp.abs(slope(jnp.asarray(uniform))) * lam_s) / (2 * jnp.pi)
+    prefactor_c = jnp.sqrt(jnp.abs(slope(x_c)) * lam_s) / (2 * jnp.pi)
+    switch = lambda barrier, nu: -jnp.expm1(-A_T * nu * jnp.exp(-P * barrier))  # noqa: E731
     p_cluster_from_uniform = jnp.where(unstable_uniform, 1.0,
-                                       jnp.where(exists, switch(barrier_from_uniform), 0.0))
-    p_uniform_from_cluster = jnp.where(exists & ~unstable_uniform, switch(barrier_from_cluster), 0.0)
-    # Finite time: where a clustered start that did not switch has got to.
-    x_frozen = _flow_on_line(line, jnp.asarray(0.0), lambda t: B, A_T)
-    x_cluster_end = jnp.where(clustered_start, x_frozen, x_c)
+                                       jnp.where(exists, switch(barrier_from_uniform, prefactor_u), 0.0))
+    p_uniform_from_cluster = jnp.where(exists & ~unstable_uniform,
+                                       switch(barrier_from_cluster, prefactor_c), 0.0)
+    # Finite time. A clustered start that did not switch is where the flow from (1, 0, ..)
+    # has got to; a uniform start that clustered has drained its low boxes from just past
+    # the saddle (or from the uniform state, above B_bif) for the shaking time. Both
+    # approaches are slow (the flux out of a nearly empty box is ~ n^2), so the
+    # equilibrium itself would misread the counts.
+    x_start = jnp.where(clustered_start, 0.0, jnp.minimum(x_s, uniform) - 0.5 / jnp.sqrt(P))
+    x_cluster_end = _flow_on_line(line, x_start, lambda t: B, A_T)
     p_cluster = jnp.where(clustered_start, 1 - p_uniform_from_cluster, p_cluster_from_uniform)
     g_low = curvature(line, x_cluster_end, B)
     g_high = curvature(line, 1 - (N - 1) * x_cluster_end, B)

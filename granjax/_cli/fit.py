@@ -19,7 +19,7 @@ def register(subparsers) -> None:
     p.add_argument("--free", default="kappa,beta,rate,spin_down",
                    help="comma-separated parameters to fit, from kappa,gamma,beta,alpha,rate,spin_down")
     p.add_argument("--no-spin-down", action="store_true", help="model counting without the spin-down bias")
-    p.add_argument("--starts", type=int, default=4, help="optimiser starts (run side by side)")
+    p.add_argument("--starts", type=int, default=6, help="optimiser starts (run side by side)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     p.add_argument("--shake-time", type=float, default=60.0,
                    help="shaking time (s) for rows without shake_time_s")
@@ -84,10 +84,13 @@ def fold_B(line, B_bif):
 
     from granjax._likelihood import line_equilibria
 
+    import jax
+
+    exists = jax.jit(lambda b: line_equilibria(line, b)[2])
     lo, hi = 0.05 * B_bif, B_bif
     for _ in range(60):
         mid = 0.5 * (lo + hi)
-        if bool(line_equilibria(line, jnp.asarray(mid))[2]):
+        if bool(exists(jnp.asarray(mid))):
             hi = mid
         else:
             lo = mid
@@ -109,12 +112,11 @@ def _plot(path, dataset, p, line, B_sn, B_bif, line_equilibria):
     ax.plot(f[clustered], peak[clustered], "x", color="tab:red", ms=5, label="start clustered (crosses)")
     f_grid = np.linspace(f.min() * 0.9, f.max() * 1.1, 300)
     B_grid = p["kappa"] / f_grid ** p["gamma"]
-    xc, xs = [], []
-    for B in B_grid:
-        c, s, ok = line_equilibria(line, jnp.asarray(B))
-        xc.append(float(c) if bool(ok) else np.nan)
-        xs.append(float(s) if bool(ok) and B < B_bif else np.nan)
-    xc, xs = np.asarray(xc), np.asarray(xs)
+    import jax
+
+    c, s, ok = (np.asarray(a) for a in jax.jit(jax.vmap(lambda b: line_equilibria(line, b)))(jnp.asarray(B_grid)))
+    xc = np.where(ok, c, np.nan)
+    xs = np.where(ok & (B_grid < B_bif), s, np.nan)
     high = lambda x: 1 - (N - 1) * x  # noqa: E731
     ax.plot(f_grid, high(xc), "k-", lw=1.5, label="fitted stable cluster")
     ax.plot(f_grid, high(xs), "k--", lw=1, label="fitted unstable (saddle)")
