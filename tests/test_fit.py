@@ -71,10 +71,10 @@ def _small_dataset():
 def test_likelihood_gradient_matches_finite_differences():
     problem = build_problem(_small_dataset())
     theta = jnp.asarray([np.log(640.0), 2.05, np.log(0.8), np.log(0.6)])
-    g = jax.grad(negative_log_likelihood)(theta, problem)
+    g = jax.jit(jax.grad(negative_log_likelihood))(theta, problem)
+    nll = jax.jit(negative_log_likelihood)
     for j in range(4):
-        fd = central_difference(lambda t: negative_log_likelihood(theta.at[j].set(t), problem),
-                                float(theta[j]), rel_step=1e-6)
+        fd = central_difference(lambda t: nll(theta.at[j].set(t), problem), float(theta[j]), rel_step=1e-6)
         np.testing.assert_allclose(g[j], fd, rtol=1e-5, atol=1e-6)
 
 
