@@ -19,13 +19,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
     for name in ACTIONS:
-        try:
-            module = importlib.import_module(f"granjax._cli.{name}")
-        except ModuleNotFoundError as err:
-            if err.name == f"granjax._cli.{name}":
-                continue  # action not built yet
-            raise
-        module.register(sub)
+        importlib.import_module(f"granjax._cli.{name}").register(sub)
     return parser
 
 
