@@ -43,11 +43,6 @@ class GranularModel(eqx.Module):
         B_wall = B * self.topology.wall_factors
         return self.flux(n[walls[:, 0]], B_wall, N), self.flux(n[walls[:, 1]], B_wall, N)
 
-    def flux_scale(self, n, B):
-        """Largest one-wall flux at `n`: the scale against which 'at rest' is judged."""
-        out_src, out_dst = self.wall_fluxes(n, B)
-        return jnp.maximum(jnp.max(out_src), jnp.max(out_dst))
-
     def uniform_state(self):
         N = self.topology.n_boxes
         return jnp.full((N,), 1.0 / N)
