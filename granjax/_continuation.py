@@ -19,6 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ._linalg import eigvals
 from ._checks import as_float64, check_positive_B, require_x64
 from ._model import GranularModel, mass_residual, tangent_jacobian
 
@@ -138,7 +139,7 @@ def correct(model, z_pred, normal, *, tol, max_steps):
 
 def _point_data(model, z):
     n, B = z[:-1], z[-1]
-    eig = jnp.linalg.eigvals(tangent_jacobian(model, n, B)).real
+    eig = eigvals(tangent_jacobian(model, n, B)).real
     n_unstable = jnp.sum(eig > 1e-9)
     near_zero = eig[jnp.argmin(jnp.abs(eig))]
     residual = jnp.max(jnp.abs(model.vector_field(n, B)))

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
+from ._linalg import eigvals
 from ._checks import as_float64, check_positive_B, require_x64
 from ._model import GranularModel, mass_residual, tangent_jacobian
 
@@ -92,7 +93,7 @@ def stability(model: GranularModel, n, B, *, tol: float = 1e-12) -> Stability:
     require_x64("stability")
     n = as_float64("stability", "n", n)
     Jt = tangent_jacobian(model, n, B)
-    eig = jnp.linalg.eigvals(Jt)
+    eig = eigvals(Jt)
     eig = eig[jnp.argsort(-eig.real)]
     n_unstable = jnp.sum(eig.real > tol)
     stable = jnp.all(eig.real < -tol)

@@ -16,6 +16,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ._linalg import eig
 from ._checks import as_float64, check_fractions, check_positive_B, require_x64
 from ._equilibria import equilibrium, stability
 from ._model import GranularModel, mass_residual, tangent_basis, tangent_jacobian
@@ -78,7 +79,7 @@ def _at_rest(t, y, args, **kwargs):
 def _kick_direction(model: GranularModel, n, B):
     """Real part of the most unstable tangent eigenvector, as a unit vector in R^N."""
     Jt = tangent_jacobian(model, n, B)
-    values, vectors = jnp.linalg.eig(Jt)
+    values, vectors = eig(Jt)
     v = vectors[:, jnp.argmax(values.real)].real
     direction = jnp.asarray(tangent_basis(model.n_boxes)) @ v
     # Deterministic sign: the largest component points into the box that gains.

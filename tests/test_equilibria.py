@@ -108,3 +108,17 @@ def test_bad_inputs_are_named():
         gj.settle(model, 0.8, jnp.array([0.5, 0.5]))
     with pytest.raises(ValueError, match="unknown start 'peaked'"):
         gj.initial_state(model, "peaked")
+
+
+def test_host_eigen_path_matches_native():
+    # The accelerator path (numpy on the host through pure_callback) must give the same
+    # spectrum as XLA's CPU routine, also under vmap.
+    from granjax._linalg import eig, eigvals
+
+    rng = np.random.default_rng(3)
+    J = jnp.asarray(rng.normal(size=(5, 4, 4)))
+    native = jax.vmap(lambda a: eigvals(a, host=False))(J)
+    host = jax.jit(jax.vmap(lambda a: eigvals(a, host=True)))(J)
+    np.testing.assert_allclose(np.sort_complex(np.asarray(host)), np.sort_complex(np.asarray(native)), rtol=1e-12)
+    w, v = eig(J[0], host=True)
+    np.testing.assert_allclose(J[0] @ v, v * w[None, :], atol=1e-12)
