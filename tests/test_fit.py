@@ -30,10 +30,10 @@ def test_line_roots_are_the_full_model_equilibria():
     assert float(LINE3.B_bif()) == pytest.approx(1.0, abs=1e-15)
 
 
-def test_fold_on_the_line_is_the_seed_saddle_node():
-    from granjax._cli.fit import fold_B
-
-    assert fold_B(LINE3, 1.0) == pytest.approx(0.728078156873723, abs=1e-9)
+def test_cluster_root_appears_at_the_seed_saddle_node():
+    B_sn = 0.728078156873723
+    assert bool(line_equilibria(LINE3, jnp.asarray(B_sn + 1e-9))[2])
+    assert not bool(line_equilibria(LINE3, jnp.asarray(B_sn - 1e-9))[2])
 
 
 def test_quasi_potential_matches_exact_product_form():

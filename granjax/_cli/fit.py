@@ -45,8 +45,11 @@ def run(args) -> int:
                  seed=args.seed, progress=not args.quiet, default_shake_time_s=args.shake_time)
     p = result.parameters
     line = LineModel(N=dataset.n_boxes, alpha=np.float64(p["alpha"]), beta=np.float64(p["beta"]))
-    B_bif = float(line.B_bif())
-    B_sn = fold_B(line, B_bif) if dataset.n_boxes >= 3 else B_bif
+    topology = gj.Topology.from_name(dataset.topology or "cyclic", dataset.n_boxes)
+    model = gj.GranularModel(topology, gj.PowerFlux(alpha=p["alpha"], beta=p["beta"]))
+    B_bif = float(gj.bifurcation_B(model)[0])
+    # N = 2 has a pitchfork (no fold): the two transitions coincide.
+    B_sn = float(gj.single_peak_fold(model).B) if dataset.n_boxes >= 3 else B_bif
     f_of = lambda B: (p["kappa"] / B) ** (1 / p["gamma"])  # noqa: E731
     payload = {
         "file": args.file,
@@ -76,25 +79,6 @@ def run(args) -> int:
         print(f"B_sn = {B_sn:.6g} (f = {payload['f_sn_hz']:.4g} Hz), B_bif = {B_bif:.6g} "
               f"(f = {payload['f_bif_hz']:.4g} Hz), loss = {result.loss:.6g}, converged = {result.converged}")
     return 0
-
-
-def fold_B(line, B_bif):
-    """B_sn on the one-high line: the smallest B with a cluster root (bisection)."""
-    import jax.numpy as jnp
-
-    from granjax._likelihood import line_equilibria
-
-    import jax
-
-    exists = jax.jit(lambda b: line_equilibria(line, b)[2])
-    lo, hi = 0.05 * B_bif, B_bif
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        if bool(exists(jnp.asarray(mid))):
-            hi = mid
-        else:
-            lo = mid
-    return 0.5 * (lo + hi)
 
 
 def _plot(path, dataset, p, line, B_sn, B_bif, line_equilibria):
