@@ -47,6 +47,8 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.special import logsumexp
 
+from ._flux import PowerFlux
+
 
 # The low-box fraction is kept above this in the counting model, so a run that found a
 # bead in a box the model calls (almost) empty costs a large but finite likelihood.
@@ -61,8 +63,7 @@ class LineModel(eqx.Module):
     beta: jax.Array
 
     def F(self, n, B):
-        n = jnp.maximum(n, 1e-300)
-        return jnp.exp(self.alpha * jnp.log(n) - self.N**2 * B * jnp.exp(self.beta * jnp.log(n)))
+        return PowerFlux(A=1.0, alpha=self.alpha, beta=self.beta)(n, B, self.N)
 
     def h(self, x, B):
         """dx/dt on the line: the low boxes gain F(high) - F(low) (pair and 3-ring)."""
