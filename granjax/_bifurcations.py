@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import optimistix as optx
 
 from ._checks import as_float64, check_positive_B, require_x64
-from ._continuation import Branch, _H, correct
+from ._continuation import Branch, _H, _solve_equilibrated, correct
 from ._model import GranularModel, mass_residual
 
 
@@ -135,7 +135,7 @@ class SpecialPoints(eqx.Module):
 
     **Fields:** `kind` [K] — 0 none, 1 fold, 2 branch point; `B` [K]; `n` [K, N];
     `v` [K, N] (fold null vector; zeros otherwise); `sigma` [K] — σ_min(H_z) at the point;
-    `converged` [K]; `index` [K] — the branch point index the candidate came from.
+    `converged` [K]; `index` [K] — the first branch point of the bracket the candidate came from.
     """
 
     kind: jax.Array
@@ -186,18 +186,62 @@ def _minimise_sigma(model, z_a, t_a, s_hi, guess_of, *, tol, max_steps, iteratio
     return jnp.where(best, zc, zd), jnp.minimum(fc, fd)
 
 
+def _branch_point_residual(y, model):
+    r"""Extended system of a simple branch point in $y = (z, \varphi, \mu)$, 2N+2 equations:
+    $H(z) + \mu\,\varphi = 0$, $H_z(z)^T\varphi = 0$, $\varphi\cdot\varphi = 1$.
+
+    The unfolding parameter $\mu$ makes it square; at a branch point $\mu = 0$ and
+    $\varphi$ is the left null vector of $H_z$. The Jacobian is nonsingular at a simple
+    branch point whose algebraic bifurcation equation has two distinct roots (transcritical,
+    and symmetry-breaking pitchforks: there the quadratic form is purely off-diagonal), so
+    Newton converges quadratically where the corrector along the branch (singular exactly
+    at the point) cannot; not at the multiple point of the uniform state with equal walls.
+    """
+    N = model.n_boxes
+    z, phi, mu = y[: N + 1], y[N + 1: 2 * N + 1], y[-1]
+    h, pullback = jax.vjp(lambda x: _H(x, model), z)
+    return jnp.concatenate([h + mu * phi, pullback(phi)[0], (jnp.dot(phi, phi) - 1.0)[None]])
+
+
+def _polish_branch_point(model, z, *, max_steps=8):
+    """Newton on `_branch_point_residual` from a point near a branch point (host-free).
+
+    Returns (z, ok): ok when Newton's last step is at rounding level and μ ≈ 0; otherwise
+    the caller keeps its own estimate.
+    """
+    N = model.n_boxes
+    _, _, Vt = jnp.linalg.svd(jax.jacfwd(_H)(z, model).T)
+    y0 = jnp.concatenate([z, Vt[-1], jnp.zeros(1)])
+
+    def body(carry):
+        y, _, k = carry
+        dy = _solve_equilibrated(jax.jacfwd(_branch_point_residual)(y, model), -_branch_point_residual(y, model))
+        dy = jnp.where(jnp.all(jnp.isfinite(dy)), dy, 0.0)
+        return y + dy, jnp.max(jnp.abs(dy[: N + 1])) <= 1e-14 * jnp.max(jnp.abs(y[: N + 1])), k + 1
+
+    y, small, _ = jax.lax.while_loop(lambda c: ~c[1] & (c[2] < max_steps), body,
+                                     (y0, jnp.array(False), 0))
+    r = _branch_point_residual(y, model)
+    ok = (small & jnp.all(jnp.isfinite(y)) & (jnp.max(jnp.abs(r)) < 1e-12) & (jnp.abs(y[-1]) < 1e-12)
+          & (jnp.max(jnp.abs(y[: N + 1] - z)) < 1e-5))
+    return jnp.where(ok, y[: N + 1], z), ok
+
+
 def detect_special_points(model: GranularModel, branch: Branch, *, max_points: int = 8,
                           bp_tol: float = 1e-6, newton_tol: float = 1e-13,
                           iterations: int = 64) -> SpecialPoints:
     r"""Flag, refine and classify the folds and branch points of one `Branch`.
 
-    Flags (vectorised over the buffers): a sign change of $\tau_B$ (possible fold),
-    a change in the number of unstable directions, or a local minimum of
-    $\sigma_{\min}(H_z)$ below a tenth of its neighbours' (possible branch point, also
-    when several eigenvalues cross at once and no count or sign changes). Each flagged
-    window of two steps is refined; the refined point is a branch point if
-    $\sigma_{\min}(H_z) <$ `bp_tol` times the branch's largest $\sigma_{\min}$, else a
-    fold if $\tau_B$ changed sign (then polished by `locate_fold`), else dropped.
+    Flags (vectorised over the buffers): a sign change of $\tau_B$ (possible fold) or a
+    change in the number of unstable directions over one step — bracketed by that step
+    alone, so that special points in consecutive steps are refined separately — and a
+    local minimum of $\sigma_{\min}(H_z)$ below half its neighbours' (possible branch
+    point, also when several eigenvalues cross at once and no count or sign changes),
+    bracketed by the two neighbouring steps. Each bracket is refined by golden section on
+    $\sigma_{\min}$; the refined point is a branch point if $\sigma_{\min}(H_z) <$ `bp_tol`
+    times the branch's largest $\sigma_{\min}$ (then polished on the branch-point extended
+    system, `_branch_point_residual`), else a fold if $\tau_B$ changed sign in the bracket
+    (then polished on the Moore–Spence system), else dropped.
     Pure; jit/vmap safe; at most `max_points` candidates per branch.
     """
     N = model.n_boxes
@@ -210,28 +254,26 @@ def detect_special_points(model: GranularModel, branch: Branch, *, max_points: i
     pair = valid[:-1] & valid[1:]
     turn = pair & (jnp.sign(tB[:-1]) != jnp.sign(tB[1:]))
     count = pair & (branch.n_unstable[:-1] != branch.n_unstable[1:])
-    # A local minimum of σ at i (interior point): flag the step (i-1, i) ... (i, i+1) at i.
     interior = valid[:-2] & valid[1:-1] & valid[2:]
     local_min = interior & (sig[1:-1] < 0.5 * jnp.minimum(sig[:-2], sig[2:]))
-    # Candidate centre i: a window from point i-1 to point i+1 around the event.
-    flag_step = turn | count  # event between i and i+1 -> centre i (window i-1..i+1) or i+1
-    centre = jnp.zeros(S, bool).at[1:].set(flag_step).at[1:-1].max(local_min)
-    centre = centre.at[0].set(False)
-    idx = jnp.nonzero(centre, size=max_points, fill_value=0)[0]
-    used = jnp.arange(max_points) < jnp.sum(centre)
+    # Candidates: steps (k, k+1) with an event, then local minima at i (bracket i-1 .. i+1).
+    flags = jnp.concatenate([turn | count, local_min])
+    first = jnp.concatenate([jnp.arange(S - 1), jnp.arange(S - 2)])
+    last = jnp.concatenate([jnp.arange(1, S), jnp.arange(2, S)])
+    pick = jnp.nonzero(flags, size=max_points, fill_value=0)[0]
+    used = jnp.arange(max_points) < jnp.sum(flags)
     sig_scale = jnp.max(jnp.where(valid, sig, 0.0))
+    zs = jnp.concatenate([branch.n, branch.B[:, None]], axis=1)
 
-    def refine(i, use):
-        i = jnp.clip(i, 1, S - 2)
-        j = jnp.where(valid[i + 1], i + 1, i)
-        zs = jnp.concatenate([branch.n, branch.B[:, None]], axis=1)
-        z_a, z_m, z_b = zs[i - 1], zs[i], zs[j]
-        t_a = branch.tangent[i - 1]
+    def refine(a, b):
+        m = (a + b) // 2
+        z_a, z_m, z_b = zs[a], zs[m], zs[b]
+        t_a = branch.tangent[a]
         s_m, s_b = jnp.dot(t_a, z_m - z_a), jnp.dot(t_a, z_b - z_a)
 
         def guess_of(s):
             # Piecewise-linear interpolation of the recorded points, then onto the hyperplane.
-            w1 = jnp.clip(s / s_m, 0.0, 1.0)
+            w1 = jnp.clip(s / jnp.where(s_m > 0, s_m, 1.0), 0.0, 1.0)
             w2 = jnp.clip((s - s_m) / (s_b - s_m), 0.0, 1.0)
             g = jnp.where(s <= s_m, z_a + w1 * (z_m - z_a), z_m + w2 * (z_b - z_m))
             return g + (s - jnp.dot(t_a, g - z_a)) * t_a
@@ -239,26 +281,31 @@ def detect_special_points(model: GranularModel, branch: Branch, *, max_points: i
         z_bp, sig_bp = _minimise_sigma(model, z_a, t_a, s_b, guess_of, tol=newton_tol,
                                        max_steps=12, iterations=iterations)
         is_bp = sig_bp < bp_tol * sig_scale
-        window_turn = turn[i - 1] | turn[jnp.minimum(i, S - 2)]
-        k = jnp.argmin(jnp.abs(jnp.array([tB[i - 1], tB[i], tB[j]])))
+        window_turn = turn[a] | turn[jnp.minimum(b - 1, S - 2)]
+        k = jnp.argmin(jnp.abs(jnp.array([tB[a], tB[m], tB[b]])))
         z_f = jnp.stack([z_a, z_m, z_b])[k]
-        t_f = jnp.stack([t_a, branch.tangent[i], branch.tangent[j]])[k]
-        fold = _polish_fold(model, z_f[:-1], z_f[-1], t_f[:-1])
-        kind = jnp.where(~use, 0, jnp.where(is_bp, 2, jnp.where(window_turn, 1, 0)))
-        B = jnp.where(kind == 2, z_bp[-1], fold.B)
-        n = jnp.where(kind == 2, z_bp[:-1], fold.n)
-        v = jnp.where(kind == 1, fold.v, 0.0)
-        sigma = jnp.where(kind == 2, sig_bp, sigma_min(model, fold.n, fold.B))
-        conv = jnp.where(kind == 1, fold.converged & (sigma >= bp_tol * sig_scale),
-                         kind == 2)
-        return kind, B, n, v, sigma, conv, i
+        t_f = jnp.stack([t_a, branch.tangent[m], branch.tangent[b]])[k]
+
+        def as_bp(_):
+            z, _ = _polish_branch_point(model, z_bp)
+            return z, jnp.zeros(N), sigma_min(model, z[:-1], z[-1]), jnp.array(True)
+
+        def as_fold(_):
+            fold = _polish_fold(model, z_f[:-1], z_f[-1], t_f[:-1])
+            z = jnp.concatenate([fold.n, fold.B[None]])
+            sigma = sigma_min(model, fold.n, fold.B)
+            return z, fold.v, sigma, fold.converged & (sigma >= bp_tol * sig_scale)
+
+        z, v, sigma, conv = jax.lax.cond(is_bp, as_bp, as_fold, None)
+        kind = jnp.where(is_bp, 2, jnp.where(window_turn, 1, 0))
+        return kind, z[-1], z[:-1], v, sigma, conv & (kind > 0), a
 
     def refine_or_skip(args):
-        i, use = args
+        j, use = args
         # Sequential map + cond: unused slots cost nothing (a vmap would run them all).
         skip = lambda a: (jnp.array(0), jnp.asarray(jnp.nan), jnp.full(N, jnp.nan), jnp.zeros(N),
-                          jnp.asarray(jnp.nan), jnp.array(False), a[0])
-        return jax.lax.cond(use, lambda a: refine(*a), skip, (i, use))
+                          jnp.asarray(jnp.nan), jnp.array(False), first[a])
+        return jax.lax.cond(use, lambda a: refine(first[a], last[a]), skip, j)
 
-    out = jax.lax.map(refine_or_skip, (idx, used))
+    out = jax.lax.map(refine_or_skip, (pick, used))
     return SpecialPoints(*out)

@@ -30,6 +30,7 @@ from ._bifurcations import detect_special_points
 from ._checks import require_x64
 from ._continuation import _H, Branch, ContinuationSettings, _continuation, correct
 from ._model import GranularModel, tangent_basis, tangent_jacobian
+from ._diagram_seeds import seed_equilibria
 from ._diagram_points import _dedupe, _numpy_branch, _on_family, _specials, _two_level_direction
 from ._symmetry import _equal_walls, automorphisms, orbit_states, subset_orbits
 
@@ -91,20 +92,44 @@ def _jacobian_at(model, n, B):
 
 
 @eqx.filter_jit
-def _null_space_starts(model, z_bp, eps):
-    """At a simple branch point off the uniform state: H_z has a 2-d kernel holding both
-    branch tangents. From each kernel vector ±w, Newton on the hyperplane w·(z - z_bp) = eps
-    lands on every branch whose tangent has a component along w (a branch orthogonal to w
-    meets that hyperplane only far away), so the 4 starts reach both branches."""
+def _branch_point_starts(model, z_bp, t_known, eps):
+    """Starts on the branches through a simple branch point off the uniform state.
+
+    H_z has a 2-d kernel {q1, q2} there and the branch tangents are the roots ξ of the
+    algebraic bifurcation equation ξᵀ A ξ = 0, A_ij = φᵀ H_zz[q_i, q_j] (φ: left null
+    vector). A is indefinite at a simple point: in its eigenbasis λ₁u² + λ₂w² = 0 gives the
+    two tangents. The one closer to `t_known` (the branch the point was found on) is
+    dropped; from the other, ±, Newton on the hyperplane t·(z - z_bp) = eps. Should the
+    form be degenerate (|λ₂/λ₁| tiny: a multiple point), the kernel direction orthogonal to
+    `t_known` is used instead.
+    """
     Hz = jax.jacfwd(_H)(z_bp, model)
-    _, _, Vt = jnp.linalg.svd(Hz)
-    W = jnp.concatenate([Vt[-2:], -Vt[-2:]])
+    U, _, Vt = jnp.linalg.svd(Hz)
+    phi, Q = U[:, -1], Vt[-2:]
+
+    def second(a, b):
+        inner = lambda x: jax.jvp(lambda y: _H(y, model), (x,), (b,))[1]
+        return jnp.dot(phi, jax.jvp(inner, (z_bp,), (a,))[1])
+
+    A = jnp.array([[second(Q[0], Q[0]), second(Q[0], Q[1])], [second(Q[1], Q[0]), second(Q[1], Q[1])]])
+    lam, E = jnp.linalg.eigh(0.5 * (A + A.T))  # ascending: lam[0] <= lam[1]
+    roots = jnp.stack([jnp.sqrt(jnp.abs(lam[0])) * E[:, 1] + s * jnp.sqrt(jnp.abs(lam[1])) * E[:, 0]
+                       for s in (1.0, -1.0)])
+    roots = roots / jnp.linalg.norm(roots, axis=1, keepdims=True)
+    tangents = roots @ Q
+    k = jnp.argmin(jnp.abs(tangents @ t_known))
+    simple = (lam[0] < 0) & (lam[1] > 0) & (jnp.minimum(-lam[0], lam[1]) > 1e-6 * jnp.max(jnp.abs(lam)))
+    c = Q @ t_known
+    ortho = jnp.array([-c[1], c[0]]) @ Q
+    t = jnp.where(simple, tangents[k], ortho / jnp.linalg.norm(ortho))
+    # Deep in the clustered regime a step of eps could leave the simplex.
+    eps = jnp.minimum(eps, 0.2 * jnp.min(z_bp[:-1]))
 
     def one(w):
         z, ok, _ = correct(model, z_bp + eps * w, w, tol=1e-13, max_steps=30)
         return z, ok & (jnp.min(z[:-1]) >= 0), w
 
-    return jax.vmap(one)(W)
+    return jax.vmap(one)(jnp.stack([t, -t]))
 
 
 @eqx.filter_jit
@@ -119,17 +144,18 @@ def _switch_starts(model, z_bp, directions, eps):
     return jax.vmap(one)(directions)
 
 
-@eqx.filter_jit
-def _seed_equilibria(model, guesses, B):
-    # Newton at fixed B (the hyperplane normal e_B), as the continuation's first step.
-    N = model.n_boxes
-    e_B = jnp.zeros(N + 1).at[-1].set(1.0)
+def _unstable_count(model, z):
+    J = np.asarray(_jacobian_at(model, jnp.asarray(z[:-1]), jnp.asarray(z[-1])))
+    return int(np.sum(np.linalg.eigvals(J).real > 1e-9))
 
-    def one(g):
-        z, ok, _ = correct(model, jnp.concatenate([g, B[None]]), e_B, tol=1e-13, max_steps=50)
-        return z[:-1], ok & (jnp.min(z[:-1]) >= -1e-12)
 
-    return jax.vmap(one)(guesses)
+def _multiplicity(fam, group) -> int:
+    """|G| / |stabiliser of the family as a set| (probes at 1/4, 1/2, 3/4 of its points)."""
+    probes = [len(fam.B) * q // 4 for q in (1, 2, 3)]
+    one = np.arange(fam.n.shape[1])[None]
+    stab = sum(all(_on_family(fam.n[i][np.argsort(p)], fam.B[i], fam, one, tol=1e-4) for i in probes)
+               for p in group)
+    return len(group) // max(stab, 1)
 
 
 def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float = 2.0, *,
@@ -156,9 +182,9 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
     # 1. The uniform branch.
     br, sp = _run(model, jnp.full((1, N), 1.0 / N), jnp.array([B_min]), jnp.asarray(e_B)[None], settings)
     converged &= bool(br.converged[0])
-    B, n, u = _numpy_branch(br, 0)
+    B, n, u = _numpy_branch(br, sp, 0)
     families = [Family("uniform", (), 1, "uniform", B, n, u, [])]
-    bps = _specials(sp, 0, (2,))
+    bps = _specials(br, sp, 0, (2,))
     folds: list[dict] = []
 
     # 2. Branch switching at each branch point of the uniform branch.
@@ -202,13 +228,12 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
         converged &= bool(np.all(br.converged))
         for a in range(0, len(meta), 2):
             S, mult, _ = meta[a]
-            Bp, npl, up = _numpy_branch(br, a)
-            Bm, nm, um = _numpy_branch(br, a + 1)
+            Bp, npl, up = _numpy_branch(br, sp, a)
+            Bm, nm, um = _numpy_branch(br, sp, a + 1)
             z_bp = z_bps[a]
-            u_bp = np.array([int(np.sum(np.linalg.eigvals(np.asarray(
-                _jacobian_at(model, jnp.asarray(z_bp[:-1]), jnp.asarray(z_bp[-1])))).real > 1e-9))])
-            fam_folds = _dedupe(_specials(sp, a, (1,)) + _specials(sp, a + 1, (1,)), group)
-            bps += _specials(sp, a, (2,)) + _specials(sp, a + 1, (2,))
+            u_bp = np.array([_unstable_count(model, z_bp)])
+            fam_folds = _dedupe(_specials(br, sp, a, (1,)) + _specials(br, sp, a + 1, (1,)), group)
+            bps += _specials(br, sp, a, (2,)) + _specials(br, sp, a + 1, (2,))
             label = "high " + ",".join(str(k + 1) for k in S) if S else "kernel"
             families.append(Family(label, tuple(S), mult, "switch",
                                    np.concatenate([Bp[::-1], [z_bp[-1]], Bm]),
@@ -216,73 +241,90 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
                                    np.concatenate([up[::-1], u_bp, um]), fam_folds))
 
     # 2b. Switching at the branch points found off the uniform state (with unequal walls,
-    # e.g. where one wall's equation F(n_i) = F(n_j) has its n_i = n_j root), repeated on
-    # the branch points of the new branches, up to `max_rounds` rounds.
+    # e.g. where one wall's equation F(n_i) = F(n_j) has its n_i = n_j root, or where a
+    # symmetric branch breaks its symmetry), repeated on the branch points of the new
+    # branches, up to `max_rounds` rounds.
     done: list[dict] = []
-    for _ in range(max_rounds):
-        secondary = [b for b in _dedupe(bps, group)
-                     if np.max(np.abs(np.asarray(b["n"]) - 1.0 / N)) > 1e-6
-                     and not any(abs(b["B"] - d["B"]) < 1e-6 and np.max(np.abs(np.subtract(b["n"], d["n"]))) < 1e-5
-                                 for d in done)]
-        done += secondary
-        sec_starts, sec_meta = [], []
-        for b in secondary:
-            z_bp = np.concatenate([b["n"], [b["B"]]])
-            zs, oks, ws = jax.device_get(_null_space_starts(model, jnp.asarray(z_bp), 20 * eps))
-            for z, ok, w in zip(zs, oks, ws):
-                if ok and not any(_on_family(z[:-1], z[-1], f, group, tol=2 * eps) for f in families):
-                    if not any(np.max(np.abs(z - z2)) < 2 * eps for z2, _ in sec_starts):
-                        sec_starts.append((z, w))
-                        sec_meta.append(b)
-        if not sec_starts:
-            break
-        starts2 = np.array([z for z, _ in sec_starts for _ in (0, 1)])
-        tang2 = np.array([sg * w for _, w in sec_starts for sg in (1.0, -1.0)])
-        br, sp = _run(model, starts2[:, :-1], starts2[:, -1], tang2, settings)
-        converged &= bool(np.all(br.converged[: len(starts2)]))
-        for a in range(0, len(starts2), 2):
-            Bp, npl, up = _numpy_branch(br, a)
-            Bm, nm, um = _numpy_branch(br, a + 1)
-            fam_folds = _dedupe(_specials(sp, a, (1,)) + _specials(sp, a + 1, (1,)), group)
-            bps += _specials(sp, a, (2,)) + _specials(sp, a + 1, (2,))
-            families.append(Family(f"secondary at B={sec_meta[a // 2]['B']:.6g}", (), 1, "switch",
-                                   np.concatenate([Bp[::-1], Bm]), np.concatenate([npl[::-1], nm]),
-                                   np.concatenate([up[::-1], um]), fam_folds))
 
-    # 3. Seeds: clustered two-level guesses, one per orbit of (ordered) subsets, at B_max
-    # and at two interior values (continued both ways), for branches that no branch point
-    # connects to (with unequal walls, e.g. ones that end in folds on both sides).
+    def switch_secondary():
+        nonlocal converged
+        for _ in range(max_rounds):
+            secondary = [b for b in _dedupe(bps, group)
+                         if np.max(np.abs(np.asarray(b["n"]) - 1.0 / N)) > 1e-6
+                         and not any(abs(b["B"] - d["B"]) < 1e-6 and np.max(np.abs(np.subtract(b["n"], d["n"]))) < 1e-5
+                                     for d in done)]
+            done.extend(secondary)
+            sec_starts, sec_meta = [], []
+            for b in secondary:
+                z_bp = np.concatenate([b["n"], [b["B"]]])
+                zs, oks, ws = jax.device_get(_branch_point_starts(model, jnp.asarray(z_bp), jnp.asarray(b["t"]), eps))
+                # The start is eps·|t| from the point along the new tangent: a tolerance well
+                # below that tells the new branch from the known one (a false "new" only costs
+                # a run; the duplicate is removed below).
+                if not np.all(oks) or any(_on_family(zs[0][:-1], zs[0][-1], f, group, tol=0.1 * eps)
+                                          for f in families):
+                    continue
+                sec_starts += [(zs[0], ws[0]), (zs[1], ws[1])]
+                sec_meta.append((b, z_bp))
+            if not sec_starts:
+                return
+            starts2 = np.array([z for z, _ in sec_starts])
+            tang2 = np.array([w for _, w in sec_starts])
+            br, sp = _run(model, starts2[:, :-1], starts2[:, -1], tang2, settings)
+            converged &= bool(np.all(br.converged[: len(starts2)]))
+            for a in range(0, len(starts2), 2):
+                Bp, npl, up = _numpy_branch(br, sp, a)
+                Bm, nm, um = _numpy_branch(br, sp, a + 1)
+                b, z_bp = sec_meta[a // 2]
+                fam_folds = _dedupe(_specials(br, sp, a, (1,)) + _specials(br, sp, a + 1, (1,)), group)
+                bps.extend(_specials(br, sp, a, (2,)) + _specials(br, sp, a + 1, (2,)))
+                fam = Family(f"secondary at B={b['B']:.6g}", (), 1, "switch",
+                             np.concatenate([Bm[::-1], [z_bp[-1]], Bp]), np.concatenate([nm[::-1], [z_bp[:-1]], npl]),
+                             np.concatenate([um[::-1], [_unstable_count(model, z_bp)], up]), fam_folds)
+                fam.multiplicity = _multiplicity(fam, group)
+                families.append(fam)
+
+    switch_secondary()
+
+    # 3. Seeds: two-level guesses (`_diagram_seeds`), one per orbit of (ordered) subsets, at
+    # several B (continued both ways), for branches that no branch point connects to (with
+    # unequal walls, e.g. ones that end in folds on both sides); then switching at the
+    # branch points of the new branches.
     subsets = subset_orbits(model.topology, unordered=False)
-    guesses = np.full((len(subsets), N), 1e-3)
+    masks = np.zeros((len(subsets), N))
     for i, (S, _) in enumerate(subsets):
-        guesses[i, list(S)] = (1.0 - 1e-3 * (N - len(S))) / len(S)
-    for B_seed in (B_max, B_min + 0.6 * (B_max - B_min), B_min + 0.35 * (B_max - B_min)):
-        eq_n, eq_ok = jax.device_get(_seed_equilibria(model, jnp.asarray(guesses), jnp.asarray(B_seed, dtype=jnp.float64)))
+        masks[i, list(S)] = 1.0
+    B_seeds = B_min + (B_max - B_min) * np.array([1.0, 0.8, 0.6, 0.45, 0.3, 0.15])
+    seed_n, seed_ok = jax.device_get(seed_equilibria(model, jnp.asarray(masks), jnp.asarray(B_seeds)))
+    for j, B_seed in enumerate(B_seeds):
         new = []
-        for i, (S, mult) in enumerate(subsets):
-            if not bool(eq_ok[i]):
+        for i in range(seed_n.shape[1]):
+            if not bool(seed_ok[j, i]):
                 continue
-            ni = np.asarray(eq_n[i])
-            if any(_on_family(ni, B_seed, f, group) for f in families) or np.allclose(ni, 1.0 / N, atol=1e-8):
+            ni = np.asarray(seed_n[j, i])
+            if np.allclose(ni, 1.0 / N, atol=1e-8) or any(_on_family(ni, B_seed, f, group) for f in families):
                 continue
-            if any(np.min(np.max(np.abs(orbit_states(ni, group) - np.asarray(eq_n[j])), axis=-1)) < 1e-6 for j, _, _ in new):
+            if any(np.min(np.max(np.abs(orbit_states(ni, group) - seed_n[j, i2]), axis=-1)) < 1e-6 for i2 in new):
                 continue
-            new.append((i, S, mult))
+            new.append(i)
         if not new:
             continue
-        idx = [i for i, _, _ in new for _ in (0, 1)]
+        idx = [i for i in new for _ in (0, 1)]
         tang = np.array([sg * e_B for _ in new for sg in (-1.0, 1.0)])
-        br, sp = _run(model, np.asarray(eq_n)[idx], np.full(len(idx), B_seed), tang, settings)
+        br, sp = _run(model, seed_n[j][idx], np.full(len(idx), B_seed), tang, settings)
         converged &= bool(np.all(br.converged[: len(idx)]))
-        for a, (_, S, mult) in enumerate(new):
-            Bd, nd, ud = _numpy_branch(br, 2 * a)
-            Bu, nu, uu = _numpy_branch(br, 2 * a + 1)
-            fam = Family("seed high " + ",".join(str(k + 1) for k in S), tuple(S), mult, "seed",
+        for a, i in enumerate(new):
+            Bd, nd, ud = _numpy_branch(br, sp, 2 * a)
+            Bu, nu, uu = _numpy_branch(br, sp, 2 * a + 1)
+            high = tuple(int(k) for k in np.nonzero(seed_n[j, i] > 1.0 / N)[0])
+            fam = Family("seed high " + ",".join(str(k + 1) for k in high), high, 1, "seed",
                          np.concatenate([Bd[::-1], Bu[1:]]), np.concatenate([nd[::-1], nu[1:]]),
                          np.concatenate([ud[::-1], uu[1:]]),
-                         _dedupe(_specials(sp, 2 * a, (1,)) + _specials(sp, 2 * a + 1, (1,)), group))
-            bps += _specials(sp, 2 * a, (2,)) + _specials(sp, 2 * a + 1, (2,))
+                         _dedupe(_specials(br, sp, 2 * a, (1,)) + _specials(br, sp, 2 * a + 1, (1,)), group))
+            fam.multiplicity = _multiplicity(fam, group)
+            bps.extend(_specials(br, sp, 2 * a, (2,)) + _specials(br, sp, 2 * a + 1, (2,)))
             families.append(fam)
+    switch_secondary()
 
     # A branch reached from two branch points is computed twice: keep the first copy
     # (a family is a duplicate when points at 1/4, 1/2 and 3/4 of it lie on an earlier one).
@@ -290,7 +332,7 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
     for fam in families:
         probes = [len(fam.B) * q // 4 for q in (1, 2, 3)]
         if fam.origin != "uniform" and any(
-                all(_on_family(fam.n[i], fam.B[i], g, group, tol=1e-4) for i in probes) for g in unique):
+                all(_on_family(fam.n[i], fam.B[i], g, group, tol=2e-3) for i in probes) for g in unique):
             continue
         unique.append(fam)
     families = unique
