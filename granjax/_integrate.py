@@ -87,6 +87,48 @@ def _kick_direction(model: GranularModel, n, B):
     return direction / jnp.linalg.norm(direction)
 
 
+def _conclude_round(model, B, y_end, t_end, t_used, at_rest, time_limit, max_steps_hit, kicks, steps,
+                    new_steps, *, t_max, steady_tol, max_kicks, kick_min, kick_max):
+    """What `settle` does when one integration round ends (shared with `settle_many`).
+
+    The end state `y_end` (after `t_end` more time; `at_rest`, `time_limit`,
+    `max_steps_hit` say why the round ended, none of them: the solver failed) is polished
+    by `equilibrium` and classified by `stability`. At an unstable rest point with kicks
+    and time left, `retry` is set and `y_next` is the kicked state to integrate from.
+    Returns a dict of `retry, y_next, final, converged, stable, status, t_used, kicks, steps`.
+    """
+    t_used = t_used + t_end
+    eq = equilibrium(model, B, y_end)
+    # The polished point must be the rest point we reached, not a far-away root.
+    near = jnp.max(jnp.abs(eq.n - y_end)) < 1e-4
+    converged = at_rest & eq.converged & near
+    stab = stability(model, eq.n, B)
+    stable = converged & stab.stable
+    unstable_rest = converged & (stab.n_unstable > 0)
+    status = jnp.select(
+        [stable, converged | at_rest, time_limit, max_steps_hit],
+        [STATUS_STEADY, STATUS_NOT_AN_ATTRACTOR, STATUS_TIME_LIMIT, STATUS_MAX_STEPS],
+        default=STATUS_SOLVER_FAILED,
+    )
+    direction = _kick_direction(model, eq.n, B)
+    size = jnp.clip(100 * steady_tol, kick_min, kick_max)
+    # Keep the kicked state inside the simplex.
+    room = jnp.min(jnp.where(direction < 0, eq.n / jnp.maximum(-direction, 1e-300), jnp.inf))
+    size = jnp.minimum(size, 0.5 * room)
+    retry = unstable_rest & (kicks < max_kicks) & (t_used < t_max)
+    return dict(
+        retry=retry,
+        y_next=jnp.where(retry, eq.n + size * direction, y_end),
+        final=jnp.where(converged, eq.n, y_end),
+        converged=converged,
+        stable=stable,
+        status=status,
+        t_used=t_used,
+        kicks=kicks + retry,
+        steps=steps + new_steps,
+    )
+
+
 def settle(
     model: GranularModel,
     B,
@@ -143,35 +185,16 @@ def settle(
     def body(carry):
         y, t_used, kicks, _, _, _, (_, _, steps) = carry
         y_end, t_end, result, new_steps = integrate_from(y, t_used)
-        t_used = t_used + t_end
-        at_rest = result == diffrax.RESULTS.event_occurred
-        eq = equilibrium(model, B, y_end)
-        # The polished point must be the rest point we reached, not a far-away root.
-        near = jnp.max(jnp.abs(eq.n - y_end)) < 1e-4
-        converged = at_rest & eq.converged & near
-        stab = stability(model, eq.n, B)
-        stable = converged & stab.stable
-        unstable_rest = converged & (stab.n_unstable > 0)
-        status = jnp.select(
-            [
-                stable,
-                converged | at_rest,
-                result == diffrax.RESULTS.successful,
-                result == diffrax.RESULTS.max_steps_reached,
-            ],
-            [STATUS_STEADY, STATUS_NOT_AN_ATTRACTOR, STATUS_TIME_LIMIT, STATUS_MAX_STEPS],
-            default=STATUS_SOLVER_FAILED,
+        c = _conclude_round(
+            model, B, y_end, t_end, t_used,
+            result == diffrax.RESULTS.event_occurred,
+            result == diffrax.RESULTS.successful,
+            result == diffrax.RESULTS.max_steps_reached,
+            kicks, steps, new_steps,
+            t_max=t_max, steady_tol=steady_tol, max_kicks=max_kicks, kick_min=kick_min, kick_max=kick_max,
         )
-        direction = _kick_direction(model, eq.n, B)
-        size = jnp.clip(100 * steady_tol, kick_min, kick_max)
-        # Keep the kicked state inside the simplex.
-        room = jnp.min(jnp.where(direction < 0, eq.n / jnp.maximum(-direction, 1e-300), jnp.inf))
-        size = jnp.minimum(size, 0.5 * room)
-        retry = unstable_rest & (kicks < max_kicks) & (t_used < t_max)
-        y_next = jnp.where(retry, eq.n + size * direction, y_end)
-        final = jnp.where(converged, eq.n, y_end)
-        steps = steps + new_steps
-        return (y_next, t_used, kicks + retry, retry, (final, y_end), converged, (stable, status, steps))
+        return (c["y_next"], c["t_used"], c["kicks"], c["retry"], (c["final"], y_end), c["converged"],
+                (c["stable"], c["status"], c["steps"]))
 
     def cond(carry):
         return carry[3]

@@ -1,8 +1,12 @@
-"""Batched sweeps: many (B, start) pairs settled in one compiled, vmapped call.
+"""Batched sweeps: many (B, start) pairs settled in compiled calls with persistent lanes.
 
-The batch is cut into equal chunks (one compilation serves them all, and progress can
-be reported between chunks); when several JAX devices are present each chunk is split
-across them with `jax.sharding`. Nothing here assumes a CPU.
+Each compiled call settles a chunk of elements with `settle_many` (a fixed number of lanes
+that refill as elements finish, instead of a vmapped `settle` that runs until its slowest
+element is done; see `granjax/_lanes.py`). All chunks have one shape, so one compilation
+serves them, and progress is reported between chunks. When several JAX devices are
+present each chunk is split across them with `jax.sharding` (`jax.shard_map`: each device
+runs its own lanes on its own block, so no step waits on another device). Nothing here
+assumes a CPU.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ._checks import as_float64, check_fractions, check_positive_B, require_x64
 from ._integrate import Settled, settle
+from ._lanes import _settle_groups, default_lanes
 from ._model import GranularModel
 
 
@@ -50,19 +55,19 @@ def initial_state(model: GranularModel, start, *, key=None, perturbation: float 
 
 
 def default_chunk_size() -> int:
-    """Elements per compiled call: small on CPUs, large on accelerators.
+    """Elements per compiled call: 32 x `default_lanes()` (8192 on CPU, 524288 on accelerators).
 
-    A vmapped integration runs until its slowest element is done, and on a CPU the cost
-    of each step grows with the batch, so small chunks waste least there (measured in
-    experiments/bench_sweep.py: 256 is ~30x faster than 8192 for the seed sweep). On a
-    GPU a step costs about the same for any batch up to many thousands, so one large
-    chunk is best.
+    With persistent lanes a bigger chunk costs nothing but progress granularity (the lanes
+    refill within the call); each call ends with a tail where lanes run empty, so chunks
+    much longer than the lanes waste least.
     """
-    return 256 if jax.default_backend() == "cpu" else 16384
+    return 32 * default_lanes()
 
 
 @functools.partial(jax.jit, static_argnames=("options",))
 def _settle_batch(model, B, n0, options):
+    """The vmapped `settle` on one chunk (the implementation before persistent lanes; kept
+    as the baseline of experiments/bench_sweep.py and as a reference in the tests)."""
     return jax.vmap(lambda b, y: settle(model, b, y, **dict(options)))(B, n0)
 
 
@@ -72,12 +77,35 @@ def _shard(batch_arrays, n_devices):
     return [jax.device_put(x, sharding) for x in batch_arrays]
 
 
+@functools.partial(jax.jit, static_argnames=("options", "lanes", "n_devices", "with_stats"))
+def _settle_chunk(model, B, n0, count, options, lanes, n_devices=1, with_stats=False):
+    """`settle_many` on one chunk of fixed shape, its first `count` elements real. With
+    `n_devices` > 1 the chunk is cut into equal blocks, one lane group per device, and the
+    engine's carry is sharded along the group axis (GSPMD partitions the loop; the groups
+    only meet in a few scalar reductions per step)."""
+    G = n_devices
+    m = B.shape[0] // G
+    counts = jnp.clip(count - m * jnp.arange(G), 0, m)
+    if G == 1:
+        constrain = lambda x: x  # noqa: E731
+    else:
+        mesh = Mesh(np.asarray(jax.devices()[:G]), ("batch",))
+        sharding = NamedSharding(mesh, PartitionSpec("batch"))
+        constrain = lambda x: jax.tree_util.tree_map(  # noqa: E731
+            lambda a: jax.lax.with_sharding_constraint(a, sharding), x)
+    out, stats = _settle_groups(model, B.reshape(G, m), n0.reshape(G, m, -1), counts, lanes=lanes,
+                                constrain=constrain, **dict(options))
+    out = jax.tree_util.tree_map(lambda x: x.reshape((G * m,) + x.shape[2:]), out)
+    return (out, stats) if with_stats else out
+
+
 def sweep(
     model: GranularModel,
     B,
     n0,
     *,
     chunk_size: int | None = None,
+    lanes: int | None = None,
     progress: Callable[[int], None] | None = None,
     **settle_options,
 ) -> Settled:
@@ -85,11 +113,13 @@ def sweep(
 
     **Arguments:** `B` — shape (M,) (or a scalar, broadcast); `n0` — shape (M, N) or
     (N,) (broadcast); `chunk_size` — elements per compiled call (default
-    `default_chunk_size()`); `progress` — called
-    with the number of elements done after each chunk.
+    `default_chunk_size()`); `lanes` — persistent integrator lanes per device (default
+    `default_lanes()`; see `settle_many`); `progress` — called with the number of elements
+    done after each chunk.
 
     **Returns:** `Settled` with a leading axis of length M (host-side numpy-backed
-    arrays). Errors for one element never stop the others: read `status`.
+    arrays), the same answers as settling each element with `settle` (up to rounding).
+    Errors for one element never stop the others: read `status`.
     """
     require_x64("sweep")
     N = model.n_boxes
@@ -103,18 +133,20 @@ def sweep(
     n_devices = jax.device_count()
     chunk = min(chunk_size or default_chunk_size(), M)
     chunk = -(-chunk // n_devices) * n_devices  # a multiple of the device count
+    lanes = min(lanes or default_lanes(), chunk // n_devices)
     pieces = []
     for start in range(0, M, chunk):
         stop = min(start + chunk, M)
         Bc, nc = B[start:stop], n0[start:stop]
         pad = chunk - (stop - start)
         if pad:
-            # Pad with copies of the last element so every chunk has one compiled shape.
+            # Pad with copies of the last element so every chunk has one compiled shape;
+            # only the first `count` elements are settled.
             Bc = jnp.concatenate([Bc, jnp.repeat(Bc[-1:], pad)])
             nc = jnp.concatenate([nc, jnp.repeat(nc[-1:], pad, axis=0)])
         if n_devices > 1:
             Bc, nc = _shard([Bc, nc], n_devices)
-        out = _settle_batch(model, Bc, nc, options)
+        out = _settle_chunk(model, Bc, nc, jnp.asarray(stop - start), options, lanes, n_devices)
         out = jax.tree_util.tree_map(lambda x: np.asarray(x)[: stop - start], out)
         pieces.append(out)
         if progress is not None:
