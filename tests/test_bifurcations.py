@@ -168,23 +168,28 @@ def test_brute_force_finds_nothing_the_branches_miss(N, diagram3):
             assert min(np.max(np.abs(r - s)) for s in states) < 5e-3, (B, r)
 
 
+UNEVEN_RING4 = gj.Topology.from_walls(4, [(0, 1), (1, 2), (2, 3), (3, 0)], [1.0, 1.3, 1.0, 0.8], name="uneven ring")
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("topology", [
     gj.Topology.row(4),
     gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.6], name="uneven row"),
-    pytest.param(gj.Topology.from_walls(4, [(0, 1), (1, 2), (2, 3), (3, 0)], [1.0, 1.3, 1.0, 0.8],
-                                        name="uneven ring"),
-                 marks=pytest.mark.xfail(reason="known gap: misses a branch that meets the others only "
-                                         "at a branch point within 2e-3 in B of two others near B = 1 "
-                                         "(detection resolves one special point per continuation step)",
-                                         strict=False)),
-], ids=["row4", "uneven-row3", "uneven-ring4"])
+    # Two symmetry-breaking branch points 3.7e-3 apart in B on one branch near B = 1.
+    UNEVEN_RING4,
+    gj.Topology.from_walls(4, [(0, 1), (1, 2), (2, 3)], [1.0, 1.4, 0.85], name="uneven row"),
+    # No symmetry: the pitchforks unfold and most branches end in folds on both sides.
+    gj.Topology.from_walls(5, [(0, 1), (1, 2), (2, 3), (3, 4), (4, 0)], [1.0, 1.2, 0.9, 1.1, 0.8],
+                           name="uneven ring"),
+], ids=["row4", "uneven-row3", "uneven-ring4", "uneven-row4", "uneven-ring5"])
 def test_brute_force_other_topologies(topology):
     model = gj.GranularModel(topology)
     diagram = gj.bifurcation_diagram(model, 0.05, 2.0)
     assert diagram.converged
     group = gj.automorphisms(topology)
-    found = _brute_force(model, np.array([0.5, 0.8, 1.1, 1.6]), 300, jax.random.key(2))
+    Bs = np.array([0.3, 0.5, 0.65, 0.8, 0.95, 1.05, 1.1, 1.3, 1.6, 1.95])
+    found = _brute_force(model, Bs, 400, jax.random.key(2))
+    assert sum(len(u) for _, u in found) > 2 * len(Bs)
     for B, roots in found:
         states = _branch_states_at(diagram, B, group)
         for r in roots:
@@ -192,6 +197,54 @@ def test_brute_force_other_topologies(topology):
     for fam in diagram.families:
         f = np.asarray(jax.vmap(model.vector_field)(jnp.asarray(fam.n), jnp.asarray(fam.B)))
         assert np.max(np.abs(f)) < 1e-12
+
+
+def mp_symmetry_breaking_points(guesses):
+    """Branch points on the mirror-symmetric branch n = (x, y, y, x), x + y = 1/2, of
+    `UNEVEN_RING4` (walls (1,2), (3,4) at factor 1; the mirror swaps 1<->4, 2<->3), in mpmath:
+    F(x; B) = F(y; B) and the Jacobian restricted to the antisymmetric vectors (a, b, -b, -a)
+    singular. The Jacobian is written out by hand from the wall list."""
+    walls, factors = [(0, 1), (1, 2), (2, 3), (3, 0)], [1, mp.mpf("1.3"), 1, mp.mpf("0.8")]
+    dF = lambda t, B: 2 * t * mp.exp(-16 * B * t**2) * (1 - 16 * B * t**2)
+
+    def eqs(x, B):
+        y = mp.mpf(1) / 2 - x
+        n = [x, y, y, x]
+        J = mp.zeros(4, 4)
+        for (i, j), c in zip(walls, factors):
+            J[i, i] -= dF(n[i], c * B)
+            J[i, j] += dF(n[j], c * B)
+            J[j, i] += dF(n[i], c * B)
+            J[j, j] -= dF(n[j], c * B)
+        Q = mp.matrix([[1, 0], [0, 1], [0, -1], [-1, 0]])
+        h = lambda t: 2 * mp.log(t) - 16 * B * t**2
+        return [h(x) - h(y), mp.det(Q.T * J * Q)]
+
+    return [mp.findroot(eqs, (mp.mpf(x), mp.mpf(B))) for x, B in guesses]
+
+
+def test_branch_points_off_the_uniform_state_to_1e12():
+    # One continuation run down the mirror-symmetric branch from B = 1.03 (it passes both
+    # points and the uniform state at B = 1) and detection on it. Steps are kept below the
+    # 3.7e-3 between the two points: two crossings of one eigenvalue within one step leave
+    # no trace at its ends (the diagram reaches them with the small first steps of a run
+    # switched at B = 1).
+    model = gj.GranularModel(UNEVEN_RING4)
+    settings = gj.ContinuationSettings(max_points=80, B_min=0.5, B_max=1.04, ds_max=2e-3)
+    run = jax.jit(lambda: gj.detect_special_points(
+        model, gj.continuation(model, jnp.array([0.32, 0.18, 0.18, 0.32]), 1.03, settings, direction=-1.0)))
+    sp = run()
+    found = []  # overlapping brackets may refine one point twice
+    for k in np.argsort(np.asarray(sp.B)):
+        if int(sp.kind[k]) == 2 and bool(sp.converged[k]) and float(sp.B[k]) > 1.0 + 1e-6:
+            if not found or abs(float(sp.B[k]) - found[-1][0]) > 1e-9:
+                found.append((float(sp.B[k]), np.asarray(sp.n[k])))
+    refs = mp_symmetry_breaking_points([(0.265, 1.0012), (0.28, 1.0049)])
+    assert len(found) == 2
+    for (B, n), (x_ref, B_ref) in zip(found, refs):
+        assert abs(B - float(B_ref)) < 1e-12, (B, B_ref)
+        np.testing.assert_allclose(n, [float(x_ref), 0.5 - float(x_ref), 0.5 - float(x_ref), float(x_ref)],
+                                   atol=1e-12, rtol=0)
 
 
 @pytest.mark.slow
