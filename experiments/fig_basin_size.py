@@ -1,6 +1,12 @@
-"""Area fraction of the uniform state's basin against B over (B_sn, 1): N = 3 ring and row
-(adaptive lattice at two refinements, and ray search for the ring), and N = 4 ring and row
-as a fraction of the 3-simplex (Monte Carlo starts, binomial error bars).
+"""Area fraction of the uniform state's basin against B over (B_sn, 1).
+
+N = 3 ring and row: the area enclosed by the saddles' stable manifolds
+(`uniform_basin_separatrices`, Green's theorem along the traced branches), with its
+refinement change (start 10x nearer the saddle, tolerances 100x tighter) as the error
+estimate, checked against two independent estimators that settle starts forward in time:
+adaptive ray bisection (ring: the basin is star-shaped there) and the adaptive lattice
+(`basin_map`, at two refinements). A log-log panel shows how the basin vanishes as
+B -> 1. N = 4 ring and row: Monte Carlo fraction of the 3-simplex with binomial error bars.
 
 Writes output/fig_basin_size.png and .json. Usage: python experiments/fig_basin_size.py [--quick]
 """
@@ -15,6 +21,7 @@ import json  # noqa: E402
 import pathlib  # noqa: E402
 import time  # noqa: E402
 
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
@@ -24,51 +31,88 @@ from granjax import _plots_phase as pp  # noqa: E402
 OUT = pathlib.Path(__file__).parent / "output"
 
 
+def separatrix_curve(model, Bs):
+    fine = jax.vmap(lambda B: gj.uniform_basin_separatrices(model, B, eps=1e-7, rtol=1e-12, atol=1e-14))(Bs)
+    coarse = jax.vmap(lambda B: gj.uniform_basin_separatrices(model, B, eps=1e-5, rtol=1e-10, atol=1e-12))(Bs)
+    f, c = np.asarray(fine.fraction), np.asarray(coarse.fraction)
+    return f, np.abs(f - c), bool(np.all(np.asarray(fine.ok) & np.asarray(coarse.ok)))
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--quick", action="store_true", help="few B values, coarse lattices")
+    parser.add_argument("--quick", action="store_true", help="few B values, coarse checks")
     args = parser.parse_args()
     OUT.mkdir(exist_ok=True)
     ring3 = gj.GranularModel(gj.Topology.cyclic(3))
     B_sn = float(gj.symmetry_line_fold(ring3)[1])
-    count = 6 if args.quick else 16
-    B3 = np.linspace(B_sn + 0.002, 0.995, count)
-    resolution, refine = (16, 2) if args.quick else (32, 3)
-    report = {"B_sn": B_sn, "resolution": resolution, "refine": [refine, refine + 1], "N3": {}, "N4": {}}
-    fig, (a3, a4) = pp.plt.subplots(1, 2, figsize=(11.0, 4.2))
-    for name in ("cyclic", "row"):
+    # Dense in B, and geometric in 1 - B towards 1 (the basin vanishes there).
+    B3 = np.unique(np.concatenate([np.linspace(B_sn + 1e-3, 0.95, 40 if not args.quick else 12),
+                                   1 - np.geomspace(0.05, 1e-4, 25 if not args.quick else 8)]))
+    B_check = (0.8, 0.9, 0.95, 0.98, 0.99) if not args.quick else (0.9, 0.98)
+    B_lattice = (0.8, 0.9, 0.95) if not args.quick else (0.9,)
+    resolution, refine = (48, 4) if not args.quick else (24, 2)
+    report = {"B_sn": B_sn, "N3": {}, "N4": {}}
+    fig, (a3, alog, a4) = pp.plt.subplots(1, 3, figsize=(15.0, 4.2))
+    for name, style in (("cyclic", "-"), ("row", "--")):
         model = gj.GranularModel(gj.Topology.from_name(name, 3))
         t0 = time.perf_counter()
-        coarse, fine, unresolved, rays = [], [], [], []
-        for B in B3:
-            c = gj.basin_map(model, B, resolution=resolution, refine=refine)
-            f = gj.basin_map(model, B, resolution=resolution, refine=refine + 1)
-            coarse.append(c.fractions.get(0, 0.0))
-            fine.append(f.fractions.get(0, 0.0))
-            unresolved.append(f.unresolved)
-            if name == "cyclic":
-                r = gj.uniform_basin_rays(model, B, rays=90 if args.quick else 360)
-                rays.append(r.fraction)
-        coarse, fine = np.array(coarse), np.array(fine)
-        change = np.abs(fine - coarse)
-        report["N3"][name] = {"B": B3.tolist(), "fraction": fine.tolist(), "fraction_coarse": coarse.tolist(),
-                              "refinement_change": change.tolist(), "unresolved_area": unresolved,
-                              "fraction_rays": rays, "monotone": bool(np.all(np.diff(fine) < 0)),
-                              "seconds": time.perf_counter() - t0}
-        a3.plot(B3, fine, "o-" if name == "cyclic" else "s--", ms=3, label=f"N=3 {name} (lattice)")
-        if rays:
-            a3.plot(B3, rays, "x", color="k", ms=5, label="N=3 cyclic (ray search)")
-        print(f"N=3 {name}: fraction {np.round(fine, 5).tolist()}")
-        print(f"   refinement change max {change.max():.2e} (relative {np.max(change / np.maximum(fine, 1e-300)):.2e});"
-              f" monotone decreasing: {report['N3'][name]['monotone']}; {time.perf_counter() - t0:.1f} s")
-        if rays:
-            print(f"   rays - lattice max {np.max(np.abs(np.array(rays) - fine)):.2e}")
-    a3.axvline(B_sn, color="0.5", ls=":", lw=0.8)
-    a3.axvline(1.0, color="0.5", ls=":", lw=0.8)
-    a3.set_xlabel("B")
-    a3.set_ylabel("area fraction of the uniform basin")
-    a3.legend(fontsize=8)
-    a3.set_title("N = 3 (triangle)", fontsize=9)
+        frac, err, ok = separatrix_curve(model, jnp.asarray(B3))
+        entry = {"B": B3.tolist(), "fraction": frac.tolist(), "refinement_change": err.tolist(),
+                 "max_relative_refinement_change": float(np.max(err / frac)), "all_ok": ok,
+                 "monotone": bool(np.all(np.diff(frac) < 0)), "seconds_separatrices": time.perf_counter() - t0}
+        near = (1 - B3) <= 0.01
+        slope = np.polyfit(np.log(1 - B3[near]), np.log(frac[near]), 1)[0]
+        entry["exponent_near_1"] = float(slope)  # fraction ~ (1 - B)^exponent for 1 - B <= 0.01
+        a3.plot(B3, frac, style, color="k", lw=1.2, label=f"N=3 {name}: separatrices")
+        alog.loglog(1 - B3, frac, style, color="k", lw=1.2,
+                    label=f"N=3 {name}  (slope {slope:.2f} for 1-B ≤ 0.01)")
+        # Independent check 1: adaptive rays (star-shaped basin: ring only; for the row the
+        # curved arms are not star-shaped and rays undercount, reported as violations).
+        t0 = time.perf_counter()
+        rays = [gj.uniform_basin_rays(model, B, chunk_size=256) for B in B_check]
+        ref = np.array([float(gj.uniform_basin_separatrices(model, B).fraction) for B in B_check])
+        entry["rays"] = {"B": list(B_check), "fraction": [r.fraction for r in rays],
+                         "relative_to_separatrices": [r.fraction / s - 1 for r, s in zip(rays, ref)],
+                         "last_refinement_change": [abs(r.fraction_levels[-1] / r.fraction_levels[-2] - 1)
+                                                    for r in rays],
+                         "rays_used": [len(r.angles) for r in rays],
+                         "star_violations": [r.star_violations for r in rays],
+                         "seconds": time.perf_counter() - t0}
+        marker = "x" if name == "cyclic" else "+"
+        a3.plot(B_check, [r.fraction for r in rays], marker, color="C0", ms=7, label=f"{name}: adaptive rays")
+        alog.loglog(1 - np.array(B_check), [r.fraction for r in rays], marker, color="C0", ms=7)
+        # Independent check 2: the adaptive lattice at two refinements.
+        t0 = time.perf_counter()
+        lat = [[gj.basin_map(model, B, resolution=resolution, refine=r, chunk_size=256).fractions.get(0, 0.0)
+                for r in (refine, refine + 1)] for B in B_lattice]
+        ref_l = np.array([float(gj.uniform_basin_separatrices(model, B).fraction) for B in B_lattice])
+        entry["lattice"] = {"B": list(B_lattice), "resolution": resolution, "refine": [refine, refine + 1],
+                            "fraction": lat, "relative_to_separatrices": [[x / s - 1 for x in pair]
+                                                                          for pair, s in zip(lat, ref_l)],
+                            "seconds": time.perf_counter() - t0}
+        a3.plot(B_lattice, [p[1] for p in lat], "o" if name == "cyclic" else "s", mfc="none", color="C3",
+                ms=6, label=f"{name}: lattice")
+        report["N3"][name] = entry
+        print(f"N=3 {name}: separatrix fraction at B = {[round(b, 4) for b in B3[-6:]]}: "
+              f"{[f'{x:.4g}' for x in frac[-6:]]}")
+        print(f"   max relative refinement change {entry['max_relative_refinement_change']:.1e}; "
+              f"monotone {entry['monotone']}; ok {ok}; exponent near 1: {slope:.3f}")
+        print(f"   rays - separatrices (relative): "
+              f"{[f'{x:+.1e}' for x in entry['rays']['relative_to_separatrices']]}, star violations "
+              f"{entry['rays']['star_violations']}")
+        print(f"   lattice - separatrices (relative, refine {refine}, {refine + 1}): "
+              f"{[[f'{x:+.1e}' for x in p] for p in entry['lattice']['relative_to_separatrices']]}")
+    for ax in (a3,):
+        ax.axvline(B_sn, color="0.5", ls=":", lw=0.8)
+        ax.axvline(1.0, color="0.5", ls=":", lw=0.8)
+        ax.set_xlabel("B")
+        ax.set_ylabel("area fraction of the uniform basin")
+        ax.legend(fontsize=7)
+        ax.set_title("N = 3 (triangle); relative error < 1e-5", fontsize=9)
+    alog.set_xlabel("1 - B")
+    alog.set_ylabel("area fraction of the uniform basin")
+    alog.legend(fontsize=7)
+    alog.set_title("N = 3: the basin vanishes as B -> 1", fontsize=9)
     samples = 512 if args.quick else 4096
     B4 = np.linspace(0.42, 0.995, 5 if args.quick else 14)  # N = 4 uniform basin is everything below ~0.45
     key = jax.random.key(4)

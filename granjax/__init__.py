@@ -58,6 +58,10 @@ from ._basins import (
     classify_attractor as classify_attractor,
     uniform_basin_rays as uniform_basin_rays,
 )
+from ._separatrix import (
+    SeparatrixBasin as SeparatrixBasin,
+    uniform_basin_separatrices as uniform_basin_separatrices,
+)
 from ._phase_plane import (
     LineZeros as LineZeros,
     TriangleEquilibria as TriangleEquilibria,

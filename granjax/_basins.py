@@ -170,67 +170,117 @@ def basin_map(model: GranularModel, B, *, resolution: int = 48, refine: int = 3,
 
 @dataclasses.dataclass(frozen=True)
 class RayBasin:
-    """Result of `uniform_basin_rays`: `angles`, boundary `radius` and `edge` distance per
-    ray (in the plane of `to_cartesian`); `fraction` = sum r^2 / sum edge^2 (the same
-    quadrature for basin and triangle, so the whole triangle gives exactly 1);
-    `star_violations` — rays on which the uniform label is not one unbroken piece from
-    the centre (0 means the star-shape assumption held on every ray)."""
+    """Result of `uniform_basin_rays`: `angles` (sorted), boundary `radius` and `edge`
+    distance per ray (in the plane of `to_cartesian`); `fraction` — area of the polygon
+    through the boundary points over that of the polygon through the edge points at the
+    same angles (so the whole triangle gives exactly 1); `fraction_levels` — the fraction
+    after each refinement pass (the last is `fraction`; their last change is the
+    refinement error estimate); `star_violations` — rays on which the uniform label is
+    not one unbroken piece from the centre among the samples (0 means the star-shape
+    assumption held on every ray)."""
 
     angles: np.ndarray
     radius: np.ndarray
     edge: np.ndarray
     fraction: float
+    fraction_levels: tuple
     star_violations: int
 
 
-def uniform_basin_rays(model: GranularModel, B, *, rays: int = 180, samples: int = 16,
-                       sections: int = 7, steps: int = 8, tol: float = 1e-3, chunk_size: int = 1024,
-                       **settle_options) -> RayBasin:
+def _polygon_area(theta, r):
+    """Area of the polygon through (r_i cos θ_i, r_i sin θ_i), θ sorted over one turn."""
+    dtheta = np.diff(np.concatenate([theta, theta[:1] + 2.0 * np.pi]))
+    return 0.5 * float(np.sum(r * np.roll(r, -1) * np.sin(dtheta)))
+
+
+def uniform_basin_rays(model: GranularModel, B, *, rays: int = 60, samples: int = 16,
+                       sections: int = 7, steps: int = 6, refine: int = 16, max_chord: float = 0.01,
+                       area_tol: float = 1e-5,
+                       tol: float = 1e-3, chunk_size: int = 1024, **settle_options) -> RayBasin:
     r"""Area fraction of the uniform state's basin by bisection along rays from $n_k = 1/3$.
 
     Each ray is first sampled at `samples` points out to the triangle's edge (the star-
     shape check, and the bracket of the first exit); each of `steps` passes then settles
     `sections` equally spaced points inside every ray's bracket (all rays in one batch)
-    and keeps the sub-interval of the exit, shrinking it (sections + 1)-fold per pass. Area by the polar formula
-    $\tfrac12\oint r^2\,d\theta$ on equally spaced angles.
+    and keeps the sub-interval of the exit, shrinking it (sections + 1)-fold per pass.
+    The area is that of the polygon through the boundary points. `refine` passes then
+    add a ray halfway (in angle) between neighbours whose boundary points are more than
+    `max_chord` apart, on both sides of every local maximum of the radius, and on both
+    sides of a vertex where the polygon turns so sharply that the triangle it makes with
+    its neighbours exceeds `area_tol` of the area: near B = 1 the basin is thin arms along the symmetry lines, the
+    boundary radius jumps from the centre's scale to the edge within a tiny angle, and
+    uniform angles would miss most of the arms' area.
     """
     B = _check("uniform_basin_rays", model, B)
-    theta = (np.arange(rays) + 0.5) * 2.0 * np.pi / rays
     centre = np.full(3, 1.0 / 3.0)
-    direction = from_cartesian(to_cartesian(centre) + np.stack([np.cos(theta), np.sin(theta)], -1)) - centre
-    with np.errstate(divide="ignore"):
-        reach = np.where(direction < 0, centre / -direction, np.inf)
-    edge = reach.min(axis=1)
+    frac = np.arange(1, sections + 1) / (sections + 1)
 
     def points(t, d):
         n = np.clip(centre + t[..., None] * d, 0.0, None)
         return n / n.sum(axis=-1, keepdims=True)
 
-    t = edge[:, None] * np.arange(1, samples + 1) / samples
-    lab = settle_labels(model, B, points(t, direction[:, None, :]).reshape(-1, 3), chunk_size=chunk_size, tol=tol,
-                        **settle_options).reshape(rays, samples)
-    inside = lab == UNIFORM
-    first_out = np.where(inside.all(1), samples, np.argmin(inside, axis=1))
-    violations = int(np.sum(inside & (np.arange(samples) > first_out[:, None])))
-    t_pad = np.concatenate([np.zeros((rays, 1)), t], axis=1)
-    lo, hi = t_pad[np.arange(rays), first_out], t_pad[np.arange(rays), np.minimum(first_out + 1, samples)]
-    open_ray = first_out < samples
-    frac = np.arange(1, sections + 1) / (sections + 1)
-    for _ in range(steps):
-        lo_o, hi_o = lo[open_ray], hi[open_ray]
-        probe = lo_o[:, None] + (hi_o - lo_o)[:, None] * frac
-        inside_p = settle_labels(model, B, points(probe, direction[open_ray][:, None, :]).reshape(-1, 3),
-                                 chunk_size=chunk_size, tol=tol, **settle_options).reshape(probe.shape) == UNIFORM
-        # The exit lies after the last probe still inside the basin (star-shaped ray).
-        last_in = np.where(inside_p.any(1), sections - 1 - np.argmax(inside_p[:, ::-1], axis=1), -1)
-        grid = np.concatenate([lo_o[:, None], probe, hi_o[:, None]], axis=1)
-        rows = np.arange(len(lo_o))
-        lo[open_ray], hi[open_ray] = grid[rows, last_in + 1], grid[rows, last_in + 2]
-    radius = np.where(open_ray, 0.5 * (lo + hi), edge)
-    # `direction` is a unit step in the Cartesian plane, so t is already a length there.
-    r, e = radius, edge
-    return RayBasin(angles=theta, radius=r, edge=e, fraction=float(np.sum(r**2) / np.sum(e**2)),
-                    star_violations=violations)
+    def settle_inside(n):
+        lab = settle_labels(model, B, n.reshape(-1, 3), chunk_size=chunk_size, tol=tol, **settle_options)
+        return lab.reshape(n.shape[:-1]) == UNIFORM
+
+    def boundary(theta):
+        direction = from_cartesian(to_cartesian(centre) + np.stack([np.cos(theta), np.sin(theta)], -1)) - centre
+        with np.errstate(divide="ignore"):
+            reach = np.where(direction < 0, centre / -direction, np.inf)
+        edge = reach.min(axis=1)
+        m = len(theta)
+        t = edge[:, None] * np.arange(1, samples + 1) / samples
+        inside = settle_inside(points(t, direction[:, None, :]))
+        first_out = np.where(inside.all(1), samples, np.argmin(inside, axis=1))
+        violations = int(np.sum(np.any(inside & (np.arange(samples) > first_out[:, None]), axis=1)))
+        t_pad = np.concatenate([np.zeros((m, 1)), t], axis=1)
+        lo, hi = t_pad[np.arange(m), first_out], t_pad[np.arange(m), np.minimum(first_out + 1, samples)]
+        open_ray = first_out < samples
+        for _ in range(steps):
+            lo_o, hi_o = lo[open_ray], hi[open_ray]
+            probe = lo_o[:, None] + (hi_o - lo_o)[:, None] * frac
+            inside_p = settle_inside(points(probe, direction[open_ray][:, None, :]))
+            # The exit lies after the last probe still inside the basin (star-shaped ray).
+            last_in = np.where(inside_p.any(1), sections - 1 - np.argmax(inside_p[:, ::-1], axis=1), -1)
+            grid = np.concatenate([lo_o[:, None], probe, hi_o[:, None]], axis=1)
+            rows = np.arange(len(lo_o))
+            lo[open_ray], hi[open_ray] = grid[rows, last_in + 1], grid[rows, last_in + 2]
+        # `direction` is a unit step in the Cartesian plane, so t is already a length there.
+        return np.where(open_ray, 0.5 * (lo + hi), edge), edge, violations
+
+    theta = (np.arange(rays) + 0.5) * 2.0 * np.pi / rays
+    radius, edge, violations = boundary(theta)
+    levels = [_polygon_area(theta, radius) / _polygon_area(theta, edge)]
+    for _ in range(refine):
+        xy = radius[:, None] * np.stack([np.cos(theta), np.sin(theta)], -1)
+        chord = np.linalg.norm(np.roll(xy, -1, axis=0) - xy, axis=1)
+        # Also both sides of every local maximum of r: an arm that fell between two rays
+        # shows only as a slightly raised radius on the nearest one.
+        peak = (radius >= np.roll(radius, 1)) & (radius >= np.roll(radius, -1)) & (radius < edge)
+        # And both sides of every sharp turn of the polygon: the area of the triangle of a
+        # vertex and its two neighbours measures how much the chords cut off there
+        # (the concave corners where an arm leaves the central lobe).
+        prev, nxt = np.roll(xy, 1, axis=0), np.roll(xy, -1, axis=0)
+        a, b = xy - prev, nxt - xy
+        turn = 0.5 * np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+        bent = turn > area_tol * _polygon_area(theta, radius)
+        width = np.mod(np.roll(theta, -1) - theta, 2.0 * np.pi)
+        flag = peak | bent
+        split = np.flatnonzero(((chord > max_chord) | flag | np.roll(flag, -1)) & (width > 1e-9))
+        if len(split) == 0:
+            break
+        nxt = np.roll(theta, -1)[split] + np.where(split == len(theta) - 1, 2.0 * np.pi, 0.0)
+        new_theta = np.mod(0.5 * (theta[split] + nxt), 2.0 * np.pi)
+        new_radius, new_edge, new_violations = boundary(new_theta)
+        violations += new_violations
+        theta = np.concatenate([theta, new_theta])
+        order = np.argsort(theta)
+        theta = theta[order]
+        radius = np.concatenate([radius, new_radius])[order]
+        edge = np.concatenate([edge, new_edge])[order]
+        levels.append(_polygon_area(theta, radius) / _polygon_area(theta, edge))
+    return RayBasin(angles=theta, radius=radius, edge=edge, fraction=levels[-1],
+                    fraction_levels=tuple(levels), star_violations=violations)
 
 
 def basin_fractions_monte_carlo(model: GranularModel, B, *, samples: int, key, tol: float = 1e-3,
