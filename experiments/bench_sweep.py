@@ -1,14 +1,21 @@
 """Benchmark: N = 3 cyclic sweep over 4096 B values from both starts, to steady state.
 
-Baseline, in the same process: a scipy.integrate.solve_ivp (RK45) loop with the same
-tolerances (rtol 1e-8, atol 1e-10) and the same rest test (Newton step < 1e-7, as a
-terminal event), on an evenly spaced subset, scaled to the full batch.
+Timed, in one process:
+- `granjax.sweep` (persistent lanes, `granjax/_lanes.py`): compile time of its one chunk
+  shape, warm time (best of `--repeats`, range printed), lane utilisation;
+- the baseline it replaced: a vmapped `settle` over chunks of 256 (`_settle_batch`), which
+  runs each chunk until its slowest element is done (compile and warm);
+- a scipy.integrate.solve_ivp (RK45) loop with the same tolerances (rtol 1e-8, atol 1e-10)
+  and the same rest test (Newton step < 1e-7, as a terminal event), on an evenly spaced
+  subset, scaled to the full batch.
 
-Prints compile time and warm time separately, both ratios, and the floor: one batched
-right-hand-side evaluation (per chunk) times the stages (6 Tsit5 + 1 rest test) and the
-steps of each chunk's slowest element (a vmapped loop runs until its last element is done).
+Floors: one batched right-hand-side evaluation, timed inside a compiled loop at the
+batch width the solver uses, times 7 (6 Tsit5 stages + 1 rest test) times the number of
+batched steps needed. For lanes that is ceil(sum(steps) / lanes) (perfect packing); for the
+baseline, the sum over chunks of each chunk's slowest element (what a vmapped loop must run).
+Utilisation = lane-steps that advanced an element / (loop iterations x lanes).
 
-    python experiments/bench_sweep.py [--count 4096] [--subset 48]
+    python experiments/bench_sweep.py [--count 4096] [--subset 128] [--lanes L] [--repeats 3]
 """
 
 import jax
@@ -24,7 +31,11 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax._sweep import _settle_batch, default_chunk_size  # noqa: E402
+from granjax._lanes import default_lanes  # noqa: E402
+from granjax._sweep import _settle_batch, _settle_chunk, default_chunk_size  # noqa: E402
+
+
+BASELINE_CHUNK = 256
 
 
 def scipy_settle(B, n0, *, rtol, atol, steady_tol, t_max):
@@ -58,11 +69,46 @@ def scipy_settle(B, n0, *, rtol, atol, steady_tol, t_max):
     return sol.y[:, -1], sol.nfev
 
 
+def rhs_eval_seconds(model, n0, B, width, reps=2000):
+    """One batched vector-field evaluation at `width` elements, inside a compiled loop."""
+
+    @jax.jit
+    def rhs_loop(n, b):
+        f = jax.vmap(lambda y, c: model.vector_field(y, c))
+        return jax.lax.fori_loop(0, reps, lambda i, y: y + 1e-30 * f(y, b), n)
+
+    jax.block_until_ready(rhs_loop(n0[:width], B[:width]))
+    best = np.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        jax.block_until_ready(rhs_loop(n0[:width], B[:width]))
+        best = min(best, (time.perf_counter() - t0) / reps)
+    return best
+
+
+def baseline_sweep(model, B, n0, options):
+    """The pre-lanes sweep: vmapped settle over padded chunks of BASELINE_CHUNK."""
+    pieces = []
+    M = B.shape[0]
+    for start in range(0, M, BASELINE_CHUNK):
+        stop = min(start + BASELINE_CHUNK, M)
+        Bc, nc = B[start:stop], n0[start:stop]
+        pad = BASELINE_CHUNK - (stop - start)
+        if pad:
+            Bc = jnp.concatenate([Bc, jnp.repeat(Bc[-1:], pad)])
+            nc = jnp.concatenate([nc, jnp.repeat(nc[-1:], pad, axis=0)])
+        out = _settle_batch(model, Bc, nc, options)
+        pieces.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[: stop - start], out))
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *pieces)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--count", type=int, default=4096)
     parser.add_argument("--subset", type=int, default=128)
-    parser.add_argument("--chunk-size", type=int, default=None, help="default: granjax.sweep's")
+    parser.add_argument("--lanes", type=int, default=None, help="default: granjax.sweep's")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--no-baseline", action="store_true", help="skip the vmapped-settle baseline")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
@@ -70,87 +116,116 @@ def main():
     B = np.linspace(0.5, 1.5, args.count)
     u = np.asarray(gj.initial_state(model, "uniform", key=jax.random.key(0)))
     c = np.asarray(gj.initial_state(model, "clustered"))
+    M = 2 * args.count
     all_B = jnp.asarray(np.concatenate([B, B]))
     n0 = jnp.asarray(np.concatenate([np.repeat(u[None], args.count, 0), np.repeat(c[None], args.count, 0)]))
-    options = (("atol", 1e-10), ("rtol", 1e-8))
+    tolerances = dict(rtol=1e-8, atol=1e-10)
+    options = tuple(sorted(tolerances.items()))
 
-    chunk = min(args.chunk_size or default_chunk_size(), 2 * args.count)
+    # --- persistent lanes (granjax.sweep) ---
+    chunk = min(default_chunk_size(), M)
+    lanes = min(args.lanes or default_lanes(), chunk)
+    count = jnp.asarray(chunk)
     t0 = time.perf_counter()
-    # Compile once, ahead of time, for the chunk shape every call uses.
-    _settle_batch.lower(model, all_B[:chunk], n0[:chunk], options).compile()
+    # Compile once, ahead of time, for the chunk shape every call of the sweep uses.
+    compiled = _settle_chunk.lower(model, all_B[:chunk], n0[:chunk], count, options, lanes).compile()
     compile_s = time.perf_counter() - t0
+    _, stats = compiled(model, all_B[:chunk], n0[:chunk], count)
+    stats = {k: int(v) for k, v in stats.items()}
     t0 = time.perf_counter()
-    out = gj.sweep(model, all_B, n0, chunk_size=chunk, rtol=1e-8, atol=1e-10)
+    out = gj.sweep(model, all_B, n0, lanes=lanes, **tolerances)
     first_run_s = time.perf_counter() - t0
     warm = []
-    for _ in range(2):
+    for _ in range(args.repeats):
         t0 = time.perf_counter()
-        gj.sweep(model, all_B, n0, chunk_size=chunk, rtol=1e-8, atol=1e-10)
+        gj.sweep(model, all_B, n0, lanes=lanes, **tolerances)
         warm.append(time.perf_counter() - t0)
     warm_s = min(warm)
     ok = np.asarray(out.converged & out.stable)
-
-    # Floor: one batched RHS evaluation x (6 Tsit5 stages + 1 rest test) x max steps.
-    rhs = jax.jit(jax.vmap(lambda n, b: model.vector_field(n, b)))
-    jax.block_until_ready(rhs(n0, all_B))
-    reps = 200
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        y = rhs(n0, all_B)
-    jax.block_until_ready(y)
-    rhs_s = (time.perf_counter() - t0) / reps
-    # Each chunk runs until its slowest element is done: the floor counts that.
     steps = np.asarray(out.steps)
-    chunk_max = [steps[i:i + chunk].max() for i in range(0, len(steps), chunk)]
-    max_steps = int(steps.max())
-    # Per-evaluation cost inside a compiled loop (no dispatch overhead), on one chunk.
-    loop_reps = 2000
+    utilisation = stats["busy"] / (stats["iterations"] * stats["lanes"])
 
-    @jax.jit
-    def rhs_loop(n, b):
-        f = jax.vmap(lambda y, c: model.vector_field(y, c))
-        return jax.lax.fori_loop(0, loop_reps, lambda i, y: y + 1e-30 * f(y, b), n)
+    rhs_lanes_s = rhs_eval_seconds(model, n0, all_B, lanes)
+    packed = sum(np.ceil(steps[i:i + chunk].sum() / lanes) for i in range(0, M, chunk))
+    floor_s = rhs_lanes_s * 7 * packed
 
-    jax.block_until_ready(rhs_loop(n0[:chunk], all_B[:chunk]))
-    t0 = time.perf_counter()
-    jax.block_until_ready(rhs_loop(n0[:chunk], all_B[:chunk]))
-    rhs_chunk_s = (time.perf_counter() - t0) / loop_reps
-    floor_s = rhs_chunk_s * 7 * float(np.sum(chunk_max))
+    report = {
+        "device": str(jax.devices()[0]),
+        "elements": M,
+        "converged_fraction": float(ok.mean()),
+        "lanes": lanes,
+        "chunk_size": chunk,
+        "compile_s": compile_s,
+        "first_run_s": first_run_s,
+        "warm_s": warm_s,
+        "warm_s_range": [min(warm), max(warm)],
+        "max_steps": int(steps.max()),
+        "mean_steps": float(steps.mean()),
+        "loop_iterations": stats["iterations"],
+        "services": stats["services"],
+        "lane_utilisation": utilisation,
+        "batched_rhs_s_lanes": rhs_lanes_s,
+        "floor_s": floor_s,
+        "warm_over_floor": warm_s / floor_s,
+    }
 
-    idx = np.linspace(0, 2 * args.count - 1, args.subset).astype(int)
+    # --- baseline: vmapped settle over chunks of 256 ---
+    if not args.no_baseline:
+        t0 = time.perf_counter()
+        _settle_batch.lower(model, all_B[:BASELINE_CHUNK], n0[:BASELINE_CHUNK], options).compile()
+        base_compile_s = time.perf_counter() - t0
+        base = baseline_sweep(model, all_B, n0, options)
+        base_warm = []
+        for _ in range(max(1, args.repeats - 1)):
+            t0 = time.perf_counter()
+            baseline_sweep(model, all_B, n0, options)
+            base_warm.append(time.perf_counter() - t0)
+        bsteps = np.asarray(base.steps)
+        chunk_max = [bsteps[i:i + BASELINE_CHUNK].max() for i in range(0, M, BASELINE_CHUNK)]
+        rhs_chunk_s = rhs_eval_seconds(model, n0, all_B, BASELINE_CHUNK)
+        base_floor = rhs_chunk_s * 7 * float(np.sum(chunk_max))
+        report.update({
+            "baseline_compile_s": base_compile_s,
+            "baseline_warm_s": min(base_warm),
+            "baseline_warm_s_range": [min(base_warm), max(base_warm)],
+            "baseline_floor_s": base_floor,
+            "baseline_utilisation": float(bsteps.sum() / (BASELINE_CHUNK * np.sum(chunk_max))),
+            "lanes_speedup_over_baseline_warm": min(base_warm) / warm_s,
+            "agreement_max_abs_final": float(np.max(np.abs(np.asarray(out.final) - base.final))),
+            "agreement_status": bool(np.all(np.asarray(out.status) == base.status)),
+            "agreement_stable": bool(np.all(np.asarray(out.stable) == base.stable)),
+        })
+
+    # --- scipy loop on a subset, scaled ---
+    idx = np.linspace(0, M - 1, args.subset).astype(int)
     t0 = time.perf_counter()
     scipy_final = []
     for i in idx:
         y, _ = scipy_settle(float(all_B[i]), np.asarray(n0[i]), rtol=1e-8, atol=1e-10, steady_tol=1e-7, t_max=1e7)
         scipy_final.append(y)
-    scipy_s = (time.perf_counter() - t0) * (2 * args.count) / args.subset
+    scipy_s = (time.perf_counter() - t0) * M / args.subset
     agree = np.mean(np.abs(np.max(np.asarray(out.final)[idx], 1) - np.max(np.array(scipy_final), 1)) < 1e-3)
-
-    report = {
-        "device": str(jax.devices()[0]),
-        "elements": 2 * args.count,
-        "converged_fraction": float(ok.mean()),
-        "compile_s": compile_s,
-        "first_run_s": first_run_s,
-        "warm_s": warm_s,
+    report.update({
         "scipy_loop_s_scaled": scipy_s,
         "scipy_subset": args.subset,
         "speedup_warm": scipy_s / warm_s,
         "speedup_including_compile": scipy_s / (compile_s + warm_s),
-        "max_steps": max_steps,
-        "mean_steps": float(np.mean(out.steps)),
-        "chunk_size": chunk,
-        "batched_rhs_s_full_batch": rhs_s,
-        "batched_rhs_s_chunk": rhs_chunk_s,
-        "floor_s": floor_s,
-        "warm_over_floor": warm_s / floor_s,
         "subset_agreement_with_scipy": float(agree),
-    }
+    })
+    if "baseline_warm_s" in report:
+        report["baseline_speedup_warm"] = scipy_s / report["baseline_warm_s"]
+        report["baseline_speedup_including_compile"] = scipy_s / (report["baseline_compile_s"] + report["baseline_warm_s"])
+
     if args.json:
         print(json.dumps(report))
     else:
         for k, v in report.items():
-            print(f"{k:>28}: {v:.4g}" if isinstance(v, float) else f"{k:>28}: {v}")
+            if isinstance(v, float):
+                print(f"{k:>36}: {v:.4g}")
+            elif isinstance(v, list):
+                print(f"{k:>36}: {v[0]:.4g} .. {v[1]:.4g}")
+            else:
+                print(f"{k:>36}: {v}")
         print(f"targets: warm >= 200x scipy loop ({report['speedup_warm']:.0f}x), "
               f">= 10x including compile ({report['speedup_including_compile']:.1f}x)")
 

@@ -46,22 +46,28 @@ from ._integrate import STATUS_SOLVER_FAILED, Settled, _conclude_round, _field
 from ._model import GranularModel, mass_residual
 
 
-# Lane phases (`outcome`): RUNNING steps; the others wait for service.
-_EMPTY = -1
+# Lane phases (`outcome`): FRESH and RUNNING step; the positive ones wait for service.
+_EMPTY = -2
+_FRESH = -1  # a new round: its first iteration only tests rest at t = 0
 _RUNNING = 0
 _AT_REST = 1
 _TIME_LIMIT = 2
 _MAX_STEPS = 3
 _FAILED = 4
+_LOAD = 5  # an unused lane at the start: the first service gives it an element
 
 _TABLEAU = diffrax.Tsit5.tableau
 _ERROR_ORDER = diffrax.Tsit5().error_order(diffrax.ODETerm(_field))
 
 
 def default_lanes() -> int:
-    """Lanes per device: 256 on CPUs (a step's cost grows with the batch there), 16384 on
-    accelerators (a step costs about the same for any batch up to many thousands)."""
-    return 256 if jax.default_backend() == "cpu" else 16384
+    """Lanes per device: 128 on CPUs, 16384 on accelerators.
+
+    On a CPU a step costs about c0 + c1·lanes (measured with experiments/bench_sweep.py:
+    c0 ~ 20 us, c1 ~ 0.25 us), so idle lanes cost nearly in full and few lanes keep the
+    tail (the last, slowest elements) cheap; 128 beat 64 and 256 on the seed sweep. On a
+    GPU a step costs about the same for any batch up to many thousands."""
+    return 128 if jax.default_backend() == "cpu" else 16384
 
 
 def _solve_small(A, b):
@@ -117,23 +123,27 @@ def _prev_ulps(t, n):
 
 
 def _round_init(model, B, y0, t_used, controller, t_max, steady_tol):
-    """Start one integration round at t = 0 towards t1 = t_max - t_used, as diffeqsolve does."""
+    """Start one integration round at t = 0 towards t1 = t_max - t_used, as diffeqsolve does.
+
+    (diffeqsolve also tests a boolean event at t0 and stops with no step if it holds; here
+    that test is the lane's first iteration, `_FRESH`, so that one compiled rest test serves.)
+    """
     term = diffrax.ODETerm(_field)
     args = (model, B, steady_tol)
     t1 = t_max - t_used
     tnext, (inv, prev, _) = controller.init(term, 0.0, t1, y0, None, args, diffrax.Tsit5().func, _ERROR_ORDER)
     tnext = jnp.minimum(tnext, t1)
-    f0 = model.vector_field(y0, B)
-    # diffeqsolve tests a boolean event at t0 too, and stops with no step if it holds.
-    rest = _at_rest_fast(model, B, y0, f0, steady_tol)
-    outcome = jnp.where(rest, _AT_REST, jnp.where(0.0 < t1, _RUNNING, _TIME_LIMIT))
-    return dict(y=y0, f=f0, tprev=jnp.zeros(()), tnext=tnext, t1=t1, t1_floor=_prev_ulps(t1, 100),
-                inv=inv, prev=prev, round_steps=jnp.zeros((), jnp.int64), outcome=outcome.astype(jnp.int64))
+    outcome = jnp.where(0.0 < t1, _FRESH, _TIME_LIMIT)
+    return dict(y=y0, f=model.vector_field(y0, B), tprev=jnp.zeros(()), tnext=tnext, t1=t1,
+                t1_floor=_prev_ulps(t1, 100), inv=inv, prev=prev, round_steps=jnp.zeros((), jnp.int64),
+                outcome=outcome.astype(jnp.int64))
 
 
 def _advance(model, B, lane, controller, steady_tol, max_steps):
-    """One step of one lane (accepted or rejected), with diffeqsolve's bookkeeping."""
+    """One step of one lane (accepted or rejected), with diffeqsolve's bookkeeping; a
+    `_FRESH` lane only tests whether it is at rest already (the step is discarded)."""
     y, tprev, tnext, t1 = lane["y"], lane["tprev"], lane["tnext"], lane["t1"]
+    fresh = lane["outcome"] == _FRESH
     y1, error, f1 = _tsit5_step(model, B, tnext - tprev, y, lane["f"])
     error = jnp.where(jnp.isnan(error), jnp.inf, error)
     keep, tprev_new, tnext_new, _, (inv, prev, _), result = controller.adapt_step_size(
@@ -145,17 +155,20 @@ def _advance(model, B, lane, controller, steady_tol, max_steps):
     y_new = jnp.where(keep, y1, y)
     f_new = jnp.where(keep, f1, lane["f"])
     steps = lane["round_steps"] + 1
-    rest = keep & _at_rest_fast(model, B, y_new, f_new, steady_tol)
+    rest = (keep | fresh) & _at_rest_fast(model, B, jnp.where(fresh, y, y_new), jnp.where(fresh, lane["f"], f_new),
+                                          steady_tol)
     failed = result != diffrax.RESULTS.successful
     outcome = jnp.select(
         [rest, failed, tprev_new >= t1, steps >= max_steps],
         [_AT_REST, _FAILED, _TIME_LIMIT, _MAX_STEPS],
         default=_RUNNING,
-    ).astype(jnp.int64)
+    )
     new = dict(y=y_new, f=f_new, tprev=tprev_new, tnext=tnext_new, t1=t1, t1_floor=lane["t1_floor"],
                inv=inv, prev=prev, round_steps=steps, outcome=outcome)
-    running = lane["outcome"] == _RUNNING
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(running, a, b), new, lane)
+    first = dict(lane, outcome=jnp.where(rest, _AT_REST, _RUNNING))
+    return jax.tree_util.tree_map(
+        lambda a, f, b: jnp.where(lane["outcome"] == _RUNNING, a, jnp.where(fresh, f, b)).astype(b.dtype),
+        new, first, lane)
 
 
 def settle_many(
@@ -166,7 +179,7 @@ def settle_many(
     count=None,
     lanes: int | None = None,
     service: int | None = None,
-    patience: int = 16,
+    patience: int = 32,
     t_max: float = 1e7,
     rtol: float = 1e-8,
     atol: float = 1e-10,
@@ -183,7 +196,7 @@ def settle_many(
     elements are settled (may be traced, so one compiled shape serves any count <= M; the
     rest of the output is unspecified); `lanes` — integrator slots (default
     `default_lanes()`, at most M); `service` — most lanes concluded per service (default
-    max(1, lanes // 8)); `patience` — most steps a finished lane waits for service while
+    max(1, lanes // 4)); `patience` — most steps a finished lane waits for service while
     others run. The other options are `settle`'s, with the same meaning and defaults.
 
     **Returns:** `Settled` with a leading axis M, element i in row i whatever the order in
@@ -210,7 +223,7 @@ def settle_many(
     return (out, stats) if with_stats else out
 
 
-def _settle_groups(model, B, n0, count, *, lanes=None, service=None, patience=16, t_max=1e7, rtol=1e-8,
+def _settle_groups(model, B, n0, count, *, lanes=None, service=None, patience=32, t_max=1e7, rtol=1e-8,
                    atol=1e-10, steady_tol=1e-7, max_steps=100_000, max_kicks=None, kick_min=1e-6, kick_max=1e-3,
                    constrain=lambda x: x):
     """The engine on G independent groups (one per device in a sharded sweep): B (G, m),
@@ -220,7 +233,7 @@ def _settle_groups(model, B, n0, count, *, lanes=None, service=None, patience=16
     `constrain` pins the sharding of the carry (identity on one device)."""
     G, M, N = n0.shape
     L = min(lanes or default_lanes(), M)
-    D = min(service or max(1, L // 8), L)
+    D = min(service or max(1, L // 4), L)
     count = jnp.minimum(count, M)
     max_kicks = N if max_kicks is None else max_kicks
     controller = diffrax.PIDController(rtol=rtol, atol=atol)
@@ -232,22 +245,22 @@ def _settle_groups(model, B, n0, count, *, lanes=None, service=None, patience=16
     def init_rounds(Bs, ys, t_used):
         return per_lane(lambda b, y, t: _round_init(model, b, y, t, controller, t_max, steady_tol))(Bs, ys, t_used)
 
-    def init_group(B, n0, count):
-        elem = jnp.arange(L, dtype=jnp.int64)
-        lane = init_rounds(B[:L], n0[:L], jnp.zeros(L))
-        lane["outcome"] = jnp.where(elem < count, lane["outcome"], _EMPTY)
-        lane.update(elem=elem, B=B[:L], t_used=jnp.zeros(L), kicks=jnp.zeros(L, jnp.int64),
-                    steps=jnp.zeros(L, jnp.int64))
+    def init_group(B, n0):
+        # Unused lanes, filled by the first services (one compiled round start serves all).
+        lane = jax.eval_shape(lambda: init_rounds(B[:L], n0[:L], jnp.zeros(L)))
+        lane = {k: jnp.zeros(v.shape, v.dtype) for k, v in lane.items()}
+        lane.update(y=n0[:L], outcome=jnp.full(L, _LOAD, jnp.int64), elem=jnp.full(L, M, jnp.int64), B=B[:L],
+                    t_used=jnp.zeros(L), kicks=jnp.zeros(L, jnp.int64), steps=jnp.zeros(L, jnp.int64))
         return lane
 
-    lane = per_group(init_group)(B, n0, count)
+    lane = per_group(init_group)(B, n0)
     out = Settled(
         final=jnp.zeros((G, M, N)), integrated=jnp.zeros((G, M, N)), time=jnp.zeros((G, M)),
         converged=jnp.zeros((G, M), bool), stable=jnp.zeros((G, M), bool),
         status=jnp.full((G, M), STATUS_SOLVER_FAILED, jnp.int64), kicks=jnp.zeros((G, M), jnp.int64),
         steps=jnp.zeros((G, M), jnp.int64),
     )
-    next_elem = jnp.full((G,), L, jnp.int64)
+    next_elem = jnp.zeros((G,), jnp.int64)
     since = jnp.zeros((G,), jnp.int64)
     lane, out, next_elem, since = constrain((lane, out, next_elem, since))
     stats = dict(iterations=jnp.zeros((), jnp.int64), stepping=jnp.zeros((), jnp.int64),
@@ -264,9 +277,10 @@ def _settle_groups(model, B, n0, count, *, lanes=None, service=None, patience=16
             model, b, y, t, tu, rest, tl, ms, k, s, rs, **conclude_options))(
             g["B"], g["y"], g["tprev"], g["t_used"], o == _AT_REST, o == _TIME_LIMIT, o == _MAX_STEPS,
             g["kicks"], g["steps"], g["round_steps"])
-        retry = c["retry"] & valid
-        done = valid & ~c["retry"]
-        target = jnp.where(done, g["elem"], M)
+        load = o == _LOAD
+        retry = c["retry"] & valid & ~load
+        done = valid & ~retry
+        target = jnp.where(done & ~load, g["elem"], M)
         values = dict(final=c["final"], integrated=g["y"], time=c["t_used"], converged=c["converged"],
                       stable=c["stable"], status=c["status"], kicks=c["kicks"], steps=c["steps"])
         out = Settled(**{k: getattr(out, k).at[target].set(v.astype(getattr(out, k).dtype), mode="drop")
@@ -292,14 +306,14 @@ def _settle_groups(model, B, n0, count, *, lanes=None, service=None, patience=16
 
     def body(carry):
         lane, out, next_elem, since, stats = carry
-        running = lane["outcome"] == _RUNNING
+        running = lane["outcome"] == _RUNNING  # (a _FRESH lane does not advance its element)
         stepped = per_group(per_lane(lambda b, ln: _advance(model, b, ln, controller, steady_tol, max_steps)))(
             lane["B"], {k: lane[k] for k in _STEP_KEYS})
         lane = dict(lane, **stepped)
         stats = dict(stats, iterations=stats["iterations"] + 1, stepping=stats["stepping"] + jnp.any(running),
                      busy=stats["busy"] + jnp.sum(running))
         n_wait = jnp.sum(lane["outcome"] > _RUNNING, axis=1)
-        n_run = jnp.sum(lane["outcome"] == _RUNNING, axis=1)
+        n_run = jnp.sum((lane["outcome"] == _RUNNING) | (lane["outcome"] == _FRESH), axis=1)
         since = since + 1
         due = (n_wait >= D) | ((n_wait > 0) & ((since >= patience) | (n_run == 0)))
         carry = (lane, out, next_elem, since, due, stats)

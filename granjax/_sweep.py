@@ -77,9 +77,10 @@ def _shard(batch_arrays, n_devices):
     return [jax.device_put(x, sharding) for x in batch_arrays]
 
 
-@functools.partial(jax.jit, static_argnames=("options", "lanes", "n_devices", "with_stats"))
-def _settle_chunk(model, B, n0, count, options, lanes, n_devices=1, with_stats=False):
-    """`settle_many` on one chunk of fixed shape, its first `count` elements real. With
+@functools.partial(jax.jit, static_argnames=("options", "lanes", "n_devices"))
+def _settle_chunk(model, B, n0, count, options, lanes, n_devices=1):
+    """`settle_many` on one chunk of fixed shape, its first `count` elements real, and the
+    engine's counters (see `settle_many(with_stats=True)`). With
     `n_devices` > 1 the chunk is cut into equal blocks, one lane group per device, and the
     engine's carry is sharded along the group axis (GSPMD partitions the loop; the groups
     only meet in a few scalar reductions per step)."""
@@ -96,7 +97,7 @@ def _settle_chunk(model, B, n0, count, options, lanes, n_devices=1, with_stats=F
     out, stats = _settle_groups(model, B.reshape(G, m), n0.reshape(G, m, -1), counts, lanes=lanes,
                                 constrain=constrain, **dict(options))
     out = jax.tree_util.tree_map(lambda x: x.reshape((G * m,) + x.shape[2:]), out)
-    return (out, stats) if with_stats else out
+    return out, stats
 
 
 def sweep(
@@ -146,7 +147,7 @@ def sweep(
             nc = jnp.concatenate([nc, jnp.repeat(nc[-1:], pad, axis=0)])
         if n_devices > 1:
             Bc, nc = _shard([Bc, nc], n_devices)
-        out = _settle_chunk(model, Bc, nc, jnp.asarray(stop - start), options, lanes, n_devices)
+        out, _ = _settle_chunk(model, Bc, nc, jnp.asarray(stop - start), options, lanes, n_devices)
         out = jax.tree_util.tree_map(lambda x: np.asarray(x)[: stop - start], out)
         pieces.append(out)
         if progress is not None:
