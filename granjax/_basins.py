@@ -27,7 +27,7 @@ import numpy as np
 from ._checks import check_positive_B, require_x64
 from ._model import GranularModel
 from ._phase_plane import from_cartesian, to_cartesian
-from ._sweep import sweep
+from ._sweep import default_chunk_size, sweep
 
 
 UNIFORM = 0
@@ -46,13 +46,15 @@ def classify_attractor(final, settled, *, tol: float = 1e-3):
     return jnp.where(jnp.asarray(settled), label, UNSETTLED)
 
 
-def settle_labels(model: GranularModel, B, starts, *, chunk_size: int = 1024, tol: float = 1e-3,
+def settle_labels(model: GranularModel, B, starts, *, chunk_size: int | None = None, tol: float = 1e-3,
                   **settle_options) -> np.ndarray:
     """Settle each start (M, N) at one `B` and return its label (M,).
 
-    The batch is padded to a multiple of `chunk_size`, so calls with different M reuse
-    one compilation.
+    The batch is padded to a multiple of `chunk_size` (default `default_chunk_size()`:
+    small on CPUs, large on accelerators), so calls with different M reuse one
+    compilation.
     """
+    chunk_size = chunk_size or default_chunk_size()
     starts = np.asarray(starts, dtype=np.float64)
     M = starts.shape[0]
     if M == 0:
@@ -99,7 +101,7 @@ class BasinMap:
 
 
 def basin_map(model: GranularModel, B, *, resolution: int = 48, refine: int = 3, tol: float = 1e-3,
-              chunk_size: int = 1024, **settle_options) -> BasinMap:
+              chunk_size: int | None = None, **settle_options) -> BasinMap:
     r"""Basins of the N = 3 triangle at `B` on an adaptively refined triangular lattice.
 
     A lattice of `resolution` cells per side is settled; each cell whose three corners
@@ -196,7 +198,7 @@ def _polygon_area(theta, r):
 def uniform_basin_rays(model: GranularModel, B, *, rays: int = 60, samples: int = 16,
                        sections: int = 7, steps: int = 6, refine: int = 16, max_chord: float = 0.01,
                        area_tol: float = 1e-5,
-                       tol: float = 1e-3, chunk_size: int = 1024, **settle_options) -> RayBasin:
+                       tol: float = 1e-3, chunk_size: int | None = None, **settle_options) -> RayBasin:
     r"""Area fraction of the uniform state's basin by bisection along rays from $n_k = 1/3$.
 
     Each ray is first sampled at `samples` points out to the triangle's edge (the star-
@@ -284,7 +286,7 @@ def uniform_basin_rays(model: GranularModel, B, *, rays: int = 60, samples: int 
 
 
 def basin_fractions_monte_carlo(model: GranularModel, B, *, samples: int, key, tol: float = 1e-3,
-                                chunk_size: int = 1024, **settle_options):
+                                chunk_size: int | None = None, **settle_options):
     """Basin fractions on the (N-1)-simplex from `samples` starts drawn uniformly
     (Dirichlet(1, ..., 1)) with `key`. Returns `(fractions, stderr)`: dicts {label: value},
     stderr = sqrt(p(1-p)/samples), the binomial standard error."""

@@ -86,6 +86,14 @@ def plot_flow_triangle(ax, field, equilibria, *, basin=None, grid: int = 60, tit
         ax.set_title(title, fontsize=9)
 
 
+def plot_separatrices(ax, separatrices, *, colour="C3", lw=0.9):
+    """The saddles' stable manifolds bounding the uniform basin (a `SeparatrixBasin`),
+    drawn over a flow triangle."""
+    for path in np.asarray(separatrices.paths).reshape(-1, *np.asarray(separatrices.paths).shape[-2:]):
+        xy = to_cartesian(path[np.all(np.isfinite(path), axis=1)])
+        ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=lw, zorder=3)
+
+
 def plot_ramp_loop(ax, ramps, labels, *, B_bif=1.0, B_sn=None):
     """Hysteresis loop: max n against B, up-leg solid with '>' arrows, down-leg dashed."""
     colours = plt.cm.viridis(np.linspace(0.1, 0.85, max(len(ramps), 1)))

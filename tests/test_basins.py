@@ -96,7 +96,7 @@ def test_separatrix_matches_lattice_at_078(separatrices):
     # the basin is a fat region and its refinement levels agree to 0.1%.
     name, model, _, pick = separatrices
     s = pick(2 * len(NEAR_ONE) + 2)
-    lattice = gj.basin_map(model, 0.78, resolution=24, refine=3, chunk_size=256).fractions[UNIFORM]
+    lattice = gj.basin_map(model, 0.78, resolution=24, refine=3).fractions[UNIFORM]
     assert bool(s.ok)
     assert abs(float(s.fraction) / lattice - 1) < 0.005
 
@@ -130,7 +130,7 @@ def test_separatrix_is_the_settled_boundary(separatrices):
     s = pick(len(NEAR_ONE) + 2)  # B = 0.98
     inside, outside = separatrix_probes(model, 0.98, s, per_branch=6)
     assert len(inside) >= 30
-    labels = settle_labels(model, 0.98, np.concatenate([inside, outside]), chunk_size=256)
+    labels = settle_labels(model, 0.98, np.concatenate([inside, outside]))
     assert np.all(labels[: len(inside)] == UNIFORM)
     assert np.all(labels[len(inside):] >= 1)
 
@@ -142,7 +142,7 @@ def test_separatrix_is_the_settled_boundary_fine(name, B):
     model = MODELS[name]
     s = gj.uniform_basin_separatrices(model, B)
     inside, outside = separatrix_probes(model, B, s, per_branch=25)
-    labels = settle_labels(model, B, np.concatenate([inside, outside]), chunk_size=256)
+    labels = settle_labels(model, B, np.concatenate([inside, outside]))
     assert np.all(labels[: len(inside)] == UNIFORM) and np.all(labels[len(inside):] >= 1)
 
 
@@ -156,7 +156,7 @@ def test_rays_find_thin_arms_and_agree_with_separatrices(separatrices):
     if name == "row":
         pytest.skip("the row's basin is not star-shaped (checked by the lattice instead)")
     s = float(pick(len(NEAR_ONE) + 2).fraction)  # B = 0.98
-    rays = gj.uniform_basin_rays(model, 0.98, chunk_size=256)
+    rays = gj.uniform_basin_rays(model, 0.98)
     assert rays.star_violations == 0
     assert abs(rays.fraction / s - 1) < 0.01
     assert rays.fraction_levels[0] < 0.9 * s  # the unrefined 60 rays miss the arms
@@ -167,7 +167,7 @@ def test_rays_find_thin_arms_and_agree_with_separatrices(separatrices):
 @pytest.mark.parametrize("B", [0.95, 0.98, 0.99])
 def test_rays_agree_with_separatrices_near_one(B):
     s = float(gj.uniform_basin_separatrices(RING, B).fraction)
-    rays = gj.uniform_basin_rays(RING, B, chunk_size=256)  # defaults: 60 rays, 16 passes
+    rays = gj.uniform_basin_rays(RING, B)  # defaults: 60 rays, 16 passes
     assert rays.star_violations == 0
     assert abs(rays.fraction / s - 1) < 0.002
     assert abs(rays.fraction_levels[-1] / rays.fraction_levels[-2] - 1) < 0.002
@@ -181,7 +181,7 @@ def test_lattice_converges_to_separatrices(name):
     model = MODELS[name]
     for B in (0.95, 0.98):
         s = float(gj.uniform_basin_separatrices(model, B).fraction)
-        errors = [abs(gj.basin_map(model, B, resolution=48, refine=r, chunk_size=256).fractions[UNIFORM] / s - 1)
+        errors = [abs(gj.basin_map(model, B, resolution=48, refine=r).fractions[UNIFORM] / s - 1)
                   for r in (3, 5, 7)]
         assert errors[2] < 0.002 and errors[2] < errors[0]
 
@@ -192,7 +192,7 @@ def test_monte_carlo_agrees_with_separatrices(name):
     model = MODELS[name]
     for B in (0.85, 0.95):
         s = float(gj.uniform_basin_separatrices(model, B).fraction)
-        mc, err = gj.basin_fractions_monte_carlo(model, B, samples=16384, key=jax.random.key(7), chunk_size=256)
+        mc, err = gj.basin_fractions_monte_carlo(model, B, samples=16384, key=jax.random.key(7))
         assert abs(mc.get(UNIFORM, 0.0) - s) < 4 * max(err.get(UNIFORM, 0.0), np.sqrt(s / 16384))
 
 
@@ -212,8 +212,7 @@ def test_n4_monte_carlo_error_is_honest_and_matches_sobol():
     B, batches, size = 0.8, 8, 512
     estimates = []
     for k in range(batches):
-        frac, err = gj.basin_fractions_monte_carlo(model, B, samples=size, key=jax.random.key(100 + k),
-                                                   chunk_size=256)
+        frac, err = gj.basin_fractions_monte_carlo(model, B, samples=size, key=jax.random.key(100 + k))
         estimates.append(frac.get(UNIFORM, 0.0))
     p = float(np.mean(estimates))
     assert 0.05 < p < 0.95
@@ -224,7 +223,7 @@ def test_n4_monte_carlo_error_is_honest_and_matches_sobol():
     # Pooled, the error falls as 1/sqrt(samples); randomised quasi-Monte Carlo (4 scrambles
     # of 1024) is an independent estimate of the same fraction.
     pooled_err = np.sqrt(p * (1 - p) / (batches * size))
-    qmc = [np.mean(settle_labels(model, B, sobol_simplex(1024, seed), chunk_size=256) == UNIFORM)
+    qmc = [np.mean(settle_labels(model, B, sobol_simplex(1024, seed)) == UNIFORM)
            for seed in range(4)]
     qmc_err = np.std(qmc, ddof=1) / 2.0 + 1e-3
     assert abs(np.mean(qmc) - p) < 4 * np.hypot(pooled_err, qmc_err)
@@ -234,7 +233,7 @@ def test_n4_basin_limits():
     # Independent anchors: below the N = 4 fold the uniform state is the only attractor;
     # above B = 1 it is unstable.
     model = gj.GranularModel(gj.Topology.cyclic(4))
-    low, _ = gj.basin_fractions_monte_carlo(model, 0.3, samples=256, key=jax.random.key(0), chunk_size=256)
-    high, _ = gj.basin_fractions_monte_carlo(model, 1.2, samples=256, key=jax.random.key(0), chunk_size=256)
+    low, _ = gj.basin_fractions_monte_carlo(model, 0.3, samples=256, key=jax.random.key(0))
+    high, _ = gj.basin_fractions_monte_carlo(model, 1.2, samples=256, key=jax.random.key(0))
     assert low == {UNIFORM: 1.0}
     assert UNIFORM not in high

@@ -39,6 +39,11 @@ def test_flow_json_and_plot(capsys, tmp_path):
     # Same numbers as the library call with the same lattice.
     direct = gj.basin_map(model, 0.78, resolution=8, refine=2)
     assert fractions["uniform"] == pytest.approx(direct.fractions[0], abs=1e-12)
+    # The separatrix area is the library's, and lies within the coarse lattice's own
+    # error bound (the area of its still-mixed cells).
+    sep = out["uniform_basin_fraction_separatrices"]
+    assert sep == pytest.approx(float(gj.uniform_basin_separatrices(model, 0.78).fraction), rel=1e-12)
+    assert abs(sep - fractions["uniform"]) < out["basin_unresolved_area"]
 
 
 @pytest.mark.slow

@@ -13,7 +13,9 @@ def register(subparsers) -> None:
         help="triangular flow diagram of the 3-box model: equilibria and basins of attraction",
         description="Find every equilibrium of the N=3 model at one B (zeros of seed eq. 6 on "
         "the symmetry lines, Newton-polished), classify them by their eigenvalues, and settle a "
-        "refined triangular lattice of starts to measure each attractor's basin area.",
+        "refined triangular lattice of starts to measure each attractor's basin area. The uniform "
+        "state's basin is also measured from its boundary, the saddles' stable manifolds traced "
+        "backwards (accurate to ~1e-6 relative even where the basin is thin arms, near B = 1).",
     )
     add_model_arguments(p)
     p.add_argument("--B", required=True, help="the shaking parameter B (> 0)")
@@ -35,6 +37,7 @@ def run(args) -> int:
     import granjax as gj
     from granjax._basins import basin_map
     from granjax._phase_plane import symmetry_line_zeros, triangle_equilibria
+    from granjax._separatrix import uniform_basin_separatrices
 
     B = parse_number(args.B, "--B")
     if not B > 0:
@@ -60,6 +63,8 @@ def run(args) -> int:
             "residual": float(residual[k]),
         })
     basins = basin_map(model, B, resolution=args.resolution, refine=args.refine)
+    separatrices = uniform_basin_separatrices(model, B)
+    uniform_by_separatrices = float(separatrices.fraction) if bool(separatrices.ok) else None
     if args.plot:
         from granjax import _plots_phase as pp
 
@@ -78,6 +83,8 @@ def run(args) -> int:
                                           np.asarray(eq.n_unstable)[valid]), basin=basins,
                               title=f"{model.topology.name}, uniform basin "
                                     f"{basins.fractions.get(0, 0.0):.4f}")
+        if uniform_by_separatrices is not None and 0.0 < uniform_by_separatrices < 1.0:
+            pp.plot_separatrices(a2, separatrices)
         pp.save(fig, args.plot)
     if args.json:
         emit_json({
@@ -87,6 +94,8 @@ def run(args) -> int:
             "equilibria": equilibria,
             "basin_fraction": {_attractor_name(k): v for k, v in sorted(basins.fractions.items())},
             "basin_unresolved_area": basins.unresolved,
+            # The uniform basin from its boundary (null where the construction did not hold).
+            "uniform_basin_fraction_separatrices": uniform_by_separatrices,
             "lattice_scale": basins.scale,
             "starts_settled": basins.starts,
         })
@@ -96,4 +105,6 @@ def run(args) -> int:
         for k, v in sorted(basins.fractions.items()):
             print(f"basin {_attractor_name(k)}: {v:.5f}")
         print(f"(cells still mixed at the finest level: {basins.unresolved:.2e} of the area)")
+        if uniform_by_separatrices is not None:
+            print(f"basin uniform from the separatrices: {uniform_by_separatrices:.7f}")
     return 0
