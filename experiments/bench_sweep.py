@@ -13,7 +13,8 @@ Floors: one batched right-hand-side evaluation, timed inside a compiled loop at 
 batch width the solver uses, times 7 (6 Tsit5 stages + 1 rest test) times the number of
 batched steps needed. For lanes that is ceil(sum(steps) / lanes) (perfect packing); for the
 baseline, the sum over chunks of each chunk's slowest element (what a vmapped loop must run).
-Utilisation = lane-steps that advanced an element / (loop iterations x lanes).
+Utilisation = lane-steps that advanced an element / (loop iterations x lanes). CPU (process)
+times are printed next to wall times: on a shared machine they are the steadier measure.
 
     python experiments/bench_sweep.py [--count 4096] [--subset 128] [--lanes L] [--repeats 3]
 """
@@ -130,16 +131,26 @@ def main():
     # Compile once, ahead of time, for the chunk shape every call of the sweep uses.
     compiled = _settle_chunk.lower(model, all_B[:chunk], n0[:chunk], count, options, lanes).compile()
     compile_s = time.perf_counter() - t0
-    _, stats = compiled(model, all_B[:chunk], n0[:chunk], count)
-    stats = {k: int(v) for k, v in stats.items()}
+    # The engine's counters, summed over the sweep's chunks (same compiled call).
+    stats = {}
+    for start in range(0, M, chunk):
+        Bc, nc = all_B[start:start + chunk], n0[start:start + chunk]
+        real = Bc.shape[0]
+        if real < chunk:
+            Bc = jnp.concatenate([Bc, jnp.repeat(Bc[-1:], chunk - real)])
+            nc = jnp.concatenate([nc, jnp.repeat(nc[-1:], chunk - real, axis=0)])
+        _, st = compiled(model, Bc, nc, jnp.asarray(real))
+        for k, v in st.items():
+            stats[k] = stats.get(k, 0) + int(v) if k != "lanes" else int(v)
     t0 = time.perf_counter()
     out = gj.sweep(model, all_B, n0, lanes=lanes, **tolerances)
     first_run_s = time.perf_counter() - t0
-    warm = []
+    warm, warm_cpu = [], []
     for _ in range(args.repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         gj.sweep(model, all_B, n0, lanes=lanes, **tolerances)
         warm.append(time.perf_counter() - t0)
+        warm_cpu.append(time.process_time() - c0)
     warm_s = min(warm)
     ok = np.asarray(out.converged & out.stable)
     steps = np.asarray(out.steps)
@@ -159,9 +170,11 @@ def main():
         "first_run_s": first_run_s,
         "warm_s": warm_s,
         "warm_s_range": [min(warm), max(warm)],
+        "warm_cpu_s": min(warm_cpu),
         "max_steps": int(steps.max()),
         "mean_steps": float(steps.mean()),
         "loop_iterations": stats["iterations"],
+        "lane_steps": stats["busy"],
         "services": stats["services"],
         "lane_utilisation": utilisation,
         "batched_rhs_s_lanes": rhs_lanes_s,
@@ -175,11 +188,12 @@ def main():
         _settle_batch.lower(model, all_B[:BASELINE_CHUNK], n0[:BASELINE_CHUNK], options).compile()
         base_compile_s = time.perf_counter() - t0
         base = baseline_sweep(model, all_B, n0, options)
-        base_warm = []
+        base_warm, base_cpu = [], []
         for _ in range(max(1, args.repeats - 1)):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             baseline_sweep(model, all_B, n0, options)
             base_warm.append(time.perf_counter() - t0)
+            base_cpu.append(time.process_time() - c0)
         bsteps = np.asarray(base.steps)
         chunk_max = [bsteps[i:i + BASELINE_CHUNK].max() for i in range(0, M, BASELINE_CHUNK)]
         rhs_chunk_s = rhs_eval_seconds(model, n0, all_B, BASELINE_CHUNK)
@@ -188,6 +202,7 @@ def main():
             "baseline_compile_s": base_compile_s,
             "baseline_warm_s": min(base_warm),
             "baseline_warm_s_range": [min(base_warm), max(base_warm)],
+            "baseline_warm_cpu_s": min(base_cpu),
             "baseline_floor_s": base_floor,
             "baseline_utilisation": float(bsteps.sum() / (BASELINE_CHUNK * np.sum(chunk_max))),
             "lanes_speedup_over_baseline_warm": min(base_warm) / warm_s,

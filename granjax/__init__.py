@@ -41,6 +41,7 @@ from ._integrate import (
     settle as settle,
     trajectory as trajectory,
 )
+from ._lanes import default_lanes as default_lanes, settle_many as settle_many
 from ._sweep import (
     STARTS as STARTS,
     default_chunk_size as default_chunk_size,

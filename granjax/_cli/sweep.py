@@ -24,7 +24,7 @@ def register(subparsers) -> None:
     p.add_argument("--rtol", type=float, default=1e-8, help="ODE relative tolerance")
     p.add_argument("--atol", type=float, default=1e-10, help="ODE absolute tolerance")
     p.add_argument("--t-max", type=float, default=1e7, help="longest integration time (model units)")
-    p.add_argument("--chunk-size", type=int, default=None, help="elements per compiled call (default: 256 on CPU, 16384 on GPU)")
+    p.add_argument("--chunk-size", type=int, default=None, help="elements per compiled call (default: 32 x lanes: 4096 on CPU, 524288 on GPU)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", metavar="FILE", help="draw the largest fraction against B to FILE (PNG)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
