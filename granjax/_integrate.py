@@ -154,6 +154,8 @@ def settle(
     times (default N: each kick can lose one unstable direction).
 
     Pure; jit/vmap safe; failures are per-element `status` codes, never exceptions.
+    For many elements use `settle_many` (or `sweep`): the same answers, without a vmapped
+    loop's wait for its slowest element.
     """
     require_x64("settle")
     B = check_positive_B("settle", B)

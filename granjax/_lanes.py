@@ -240,7 +240,15 @@ def _settle_groups(model, B, n0, count, *, lanes=None, service=None, patience=32
     conclude_options = dict(t_max=t_max, steady_tol=steady_tol, max_kicks=max_kicks, kick_min=kick_min,
                             kick_max=kick_max)
     per_lane = jax.vmap
-    per_group = jax.vmap
+    if G == 1:
+        # One group: no batch axis, so the `lax.cond`s inside a service stay conditionals.
+        def per_group(f):
+            def one(*args):
+                out = f(*jax.tree_util.tree_map(lambda x: x[0], args))
+                return jax.tree_util.tree_map(lambda x: x[None], out)
+            return one
+    else:
+        per_group = jax.vmap
 
     def init_rounds(Bs, ys, t_used):
         return per_lane(lambda b, y, t: _round_init(model, b, y, t, controller, t_max, steady_tol))(Bs, ys, t_used)
