@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import optimistix as optx
 
 from ._checks import as_float64, check_positive_B, require_x64
-from ._continuation import Branch, _H, _solve_equilibrated, correct
+from ._continuation import Branch, _H, _sigma_min, _solve_equilibrated, correct
 from ._model import GranularModel, mass_residual
 
 
@@ -126,8 +126,7 @@ def _polish_fold(model, n_guess, B_guess, v_guess, *, max_steps=30):
 
 def sigma_min(model: GranularModel, n, B):
     """Smallest singular value of H_z = [H_n | H_B]: zero exactly at branch points."""
-    z = jnp.concatenate([n, jnp.asarray(B)[None]])
-    return jnp.linalg.svd(jax.jacfwd(_H)(z, model), compute_uv=False)[-1]
+    return _sigma_min(jnp.concatenate([n, jnp.asarray(B)[None]]), model)
 
 
 class SpecialPoints(eqx.Module):
@@ -150,8 +149,8 @@ class SpecialPoints(eqx.Module):
 _GOLDEN = 0.5 * (jnp.sqrt(5.0) - 1.0)
 
 
-def _minimise_sigma(model, z_a, t_a, s_hi, guess_of, *, tol, max_steps, iterations):
-    """Golden-section search of σ_min(H_z) over the branch points z(s) on the hyperplanes
+def _minimise_sigma(model, z_a, t_a, s_hi, guess_of, *, tol, max_steps):
+    """(start, resume) of a golden-section search of σ_min(H_z) over the branch points z(s) on the hyperplanes
     t_aᵀ(z - z_a) = s, s in [0, s_hi].
 
     Near a branch point the corrector's Jacobian is nearly singular, so each new point
@@ -176,14 +175,21 @@ def _minimise_sigma(model, z_a, t_a, s_hi, guess_of, *, tol, max_steps, iteratio
         fc, fd = jnp.where(left, f_new, fd), jnp.where(left, fc, f_new)
         return a, b, c, d, fc, fd, zc, zd
 
-    a, b = 0.0 * s_hi, s_hi
-    c, d = b - _GOLDEN * (b - a), a + _GOLDEN * (b - a)
-    zc, fc = point(c, guess_of(c))
-    zd, fd = point(d, guess_of(d))
-    a, b, c, d, fc, fd, zc, zd = jax.lax.fori_loop(
-        0, iterations, body, (a, b, c, d, fc, fd, zc, zd))
-    best = fc < fd
-    return jnp.where(best, zc, zd), jnp.minimum(fc, fd)
+    def start():
+        a, b = 0.0 * s_hi, s_hi
+        c, d = b - _GOLDEN * (b - a), a + _GOLDEN * (b - a)
+        zc, fc = point(c, guess_of(c))
+        zd, fd = point(d, guess_of(d))
+        return a, b, c, d, fc, fd, zc, zd
+
+    def resume(carry, n):
+        # Returns (best z, best σ, carry to resume from): a coarse search first, refined
+        # further only where the extended-system polish cannot take over.
+        carry = jax.lax.fori_loop(0, n, body, carry)
+        _, _, _, _, fc, fd, zc, zd = carry
+        return jnp.where(fc < fd, zc, zd), jnp.minimum(fc, fd), carry
+
+    return start, resume
 
 
 def _branch_point_residual(y, model):
@@ -223,13 +229,13 @@ def _polish_branch_point(model, z, *, max_steps=8):
                                      (y0, jnp.array(False), 0))
     r = _branch_point_residual(y, model)
     ok = (small & jnp.all(jnp.isfinite(y)) & (jnp.max(jnp.abs(r)) < 1e-12) & (jnp.abs(y[-1]) < 1e-12)
-          & (jnp.max(jnp.abs(y[: N + 1] - z)) < 1e-5))
+          & (jnp.max(jnp.abs(y[: N + 1] - z)) < 1e-4))
     return jnp.where(ok, y[: N + 1], z), ok
 
 
 def detect_special_points(model: GranularModel, branch: Branch, *, max_points: int = 8,
                           bp_tol: float = 1e-6, newton_tol: float = 1e-13,
-                          iterations: int = 64) -> SpecialPoints:
+                          iterations: int = 64, coarse_iterations: int = 24) -> SpecialPoints:
     r"""Flag, refine and classify the folds and branch points of one `Branch`.
 
     Flags (vectorised over the buffers): a sign change of $\tau_B$ (possible fold) or a
@@ -237,25 +243,26 @@ def detect_special_points(model: GranularModel, branch: Branch, *, max_points: i
     alone, so that special points in consecutive steps are refined separately — and a
     local minimum of $\sigma_{\min}(H_z)$ below half its neighbours' (possible branch
     point, also when several eigenvalues cross at once and no count or sign changes),
-    bracketed by the two neighbouring steps. Each bracket is refined by golden section on
-    $\sigma_{\min}$; the refined point is a branch point if $\sigma_{\min}(H_z) <$ `bp_tol`
-    times the branch's largest $\sigma_{\min}$ (then polished on the branch-point extended
-    system, `_branch_point_residual`), else a fold if $\tau_B$ changed sign in the bracket
-    (then polished on the Moore–Spence system), else dropped.
+    bracketed by the two neighbouring steps. Each bracket is searched by golden section on
+    $\sigma_{\min}$ (`coarse_iterations`); where σ is small there, the point is polished on
+    the branch-point extended system (`_branch_point_residual`), or, where that fails (a
+    multiple point), the search goes on to `iterations`. The point is a branch point if
+    $\sigma_{\min}(H_z) <$ `bp_tol` times the branch's largest $\sigma_{\min}$, else a
+    fold if $\tau_B$ changed sign in the bracket (then polished on the Moore–Spence
+    system), else dropped.
     Pure; jit/vmap safe; at most `max_points` candidates per branch.
     """
     N = model.n_boxes
     S = branch.B.shape[0]
     valid = branch.valid
-    sig = jax.vmap(lambda n, B: sigma_min(model, n, B))(jnp.nan_to_num(branch.n, nan=1.0 / N),
-                                                       jnp.nan_to_num(branch.B, nan=1.0))
-    sig = jnp.where(valid, sig, jnp.inf)
+    sig = jnp.where(valid, branch.sigma_min, jnp.inf)
     tB = branch.tangent[:, -1]
     pair = valid[:-1] & valid[1:]
     turn = pair & (jnp.sign(tB[:-1]) != jnp.sign(tB[1:]))
     count = pair & (branch.n_unstable[:-1] != branch.n_unstable[1:])
     interior = valid[:-2] & valid[1:-1] & valid[2:]
-    local_min = interior & (sig[1:-1] < 0.5 * jnp.minimum(sig[:-2], sig[2:]))
+    # A local minimum next to a step whose count changed is that step's branch point.
+    local_min = interior & (sig[1:-1] < 0.5 * jnp.minimum(sig[:-2], sig[2:])) & ~count[:-1] & ~count[1:]
     # Candidates: steps (k, k+1) with an event, then local minima at i (bracket i-1 .. i+1).
     flags = jnp.concatenate([turn | count, local_min])
     first = jnp.concatenate([jnp.arange(S - 1), jnp.arange(S - 2)])
@@ -278,8 +285,20 @@ def detect_special_points(model: GranularModel, branch: Branch, *, max_points: i
             g = jnp.where(s <= s_m, z_a + w1 * (z_m - z_a), z_m + w2 * (z_b - z_m))
             return g + (s - jnp.dot(t_a, g - z_a)) * t_a
 
-        z_bp, sig_bp = _minimise_sigma(model, z_a, t_a, s_b, guess_of, tol=newton_tol,
-                                       max_steps=12, iterations=iterations)
+        start, resume = _minimise_sigma(model, z_a, t_a, s_b, guess_of, tol=newton_tol, max_steps=12)
+        z_g, sig_g, carry = resume(start(), coarse_iterations)
+
+        def fine(_):
+            z_p, ok = _polish_branch_point(model, z_g)
+            # A multiple point (the uniform state with equal walls) defeats the polish: there
+            # the golden section goes on to `iterations` in all (|s - s*| ~ 0.618^iterations).
+            z_r, sig_r, _ = jax.lax.cond(ok, lambda c: (z_p, sigma_min(model, z_p[:-1], z_p[-1]), c),
+                                         lambda c: resume(c, iterations - coarse_iterations), carry)
+            return z_r, sig_r
+
+        # After the coarse search σ is below ~1e-4 of the bracket's scale at a branch point
+        # and O(σ_max) at a fold: the threshold only decides whether to refine further.
+        z_bp, sig_bp = jax.lax.cond(sig_g < 1e-3 * sig_scale, fine, lambda _: (z_g, sig_g), None)
         is_bp = sig_bp < bp_tol * sig_scale
         window_turn = turn[a] | turn[jnp.minimum(b - 1, S - 2)]
         k = jnp.argmin(jnp.abs(jnp.array([tB[a], tB[m], tB[b]])))
@@ -287,8 +306,7 @@ def detect_special_points(model: GranularModel, branch: Branch, *, max_points: i
         t_f = jnp.stack([t_a, branch.tangent[m], branch.tangent[b]])[k]
 
         def as_bp(_):
-            z, _ = _polish_branch_point(model, z_bp)
-            return z, jnp.zeros(N), sigma_min(model, z[:-1], z[-1]), jnp.array(True)
+            return z_bp, jnp.zeros(N), sig_bp, jnp.array(True)
 
         def as_fold(_):
             fold = _polish_fold(model, z_f[:-1], z_f[-1], t_f[:-1])

@@ -65,8 +65,9 @@ class Branch(eqx.Module):
 
     **Fields:** `B` [S]; `n` [S, N]; `tangent` [S, N+1] (unit, oriented along the run);
     `n_unstable` [S] — eigenvalues of the tangent-space Jacobian with Re > 1e-9;
-    `eigenvalue_near_zero` [S] — the real part of the eigenvalue closest to 0 (the
-    branch-point test function); `residual` [S] — max|dn/dt|; `valid` [S]; `n_valid`;
+    `eigenvalue_near_zero` [S] — the real part of the eigenvalue closest to 0;
+    `sigma_min` [S] — the smallest singular value of $H_z$ (zero exactly at branch points,
+    the test function detection refines); `residual` [S] — max|dn/dt|; `valid` [S]; `n_valid`;
     `converged` — the start converged and no corrector failed below `ds_min`.
     """
 
@@ -75,6 +76,7 @@ class Branch(eqx.Module):
     tangent: jax.Array
     n_unstable: jax.Array
     eigenvalue_near_zero: jax.Array
+    sigma_min: jax.Array
     residual: jax.Array
     valid: jax.Array
     n_valid: jax.Array
@@ -137,13 +139,18 @@ def correct(model, z_pred, normal, *, tol, max_steps):
     return z, ok, k
 
 
+def _sigma_min(z, model):
+    """Smallest singular value of H_z = [H_n | H_B] at z = (n, B)."""
+    return jnp.linalg.svd(jax.jacfwd(_H)(z, model), compute_uv=False)[-1]
+
+
 def _point_data(model, z):
     n, B = z[:-1], z[-1]
     eig = eigvals(tangent_jacobian(model, n, B)).real
     n_unstable = jnp.sum(eig > 1e-9)
     near_zero = eig[jnp.argmin(jnp.abs(eig))]
     residual = jnp.max(jnp.abs(model.vector_field(n, B)))
-    return n_unstable, near_zero, residual
+    return n_unstable, near_zero, _sigma_min(z, model), residual
 
 
 def continuation(
@@ -196,13 +203,13 @@ def _continuation(model, n0, B0, settings, tangent_guess) -> Branch:
     t0 = _tangent(z0, model, tangent_guess)
 
     def record(buffers, i, z, t):
-        nu, nz, res = _point_data(model, z)
-        Bb, nb, tb, ub, eb, rb = buffers
+        nu, nz, sg, res = _point_data(model, z)
+        Bb, nb, tb, ub, eb, sb, rb = buffers
         return (Bb.at[i].set(z[-1]), nb.at[i].set(z[:-1]), tb.at[i].set(t),
-                ub.at[i].set(nu), eb.at[i].set(nz), rb.at[i].set(res))
+                ub.at[i].set(nu), eb.at[i].set(nz), sb.at[i].set(sg), rb.at[i].set(res))
 
     buffers = (jnp.full(S, jnp.nan), jnp.full((S, N), jnp.nan), jnp.full((S, N + 1), jnp.nan),
-               jnp.zeros(S, dtype=jnp.int64), jnp.full(S, jnp.nan), jnp.full(S, jnp.nan))
+               jnp.zeros(S, dtype=jnp.int64), jnp.full(S, jnp.nan), jnp.full(S, jnp.nan), jnp.full(S, jnp.nan))
     buffers = record(buffers, 0, z0, t0)
 
     def outside(z):
@@ -232,7 +239,7 @@ def _continuation(model, n0, B0, settings, tangent_guess) -> Branch:
     init = (jnp.array(1), z0, t0, jnp.asarray(s.ds, dtype=jnp.float64), buffers,
             ~ok0 | outside(z0), ~ok0, jnp.array(0))
     i, _, _, _, buffers, _, failed, _ = jax.lax.while_loop(cond, body, init)
-    Bb, nb, tb, ub, eb, rb = buffers
+    Bb, nb, tb, ub, eb, sb, rb = buffers
     valid = jnp.arange(S) < jnp.where(ok0, i, 0)
-    return Branch(B=Bb, n=nb, tangent=tb, n_unstable=ub, eigenvalue_near_zero=eb, residual=rb,
+    return Branch(B=Bb, n=nb, tangent=tb, n_unstable=ub, eigenvalue_near_zero=eb, sigma_min=sb, residual=rb,
                   valid=valid, n_valid=jnp.sum(valid), converged=ok0 & ~failed)

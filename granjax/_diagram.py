@@ -79,10 +79,16 @@ def _run(model, n0, B0, tangents, settings):
     # Host numpy in, strong float64 out: weak-typed inputs would compile a second program.
     k = n0.shape[0]
     size = max(2, 1 << (k - 1).bit_length())
-    pad = lambda x: jnp.asarray(np.concatenate([np.asarray(x, np.float64),
-                                                np.repeat(np.asarray(x[:1], np.float64), size - k, axis=0)]))
+    # Numpy, not eager jnp (each eager op is a dispatch of its own).
+    pad = lambda x: np.concatenate([np.asarray(x, np.float64), np.repeat(np.asarray(x[:1], np.float64), size - k, axis=0)])
     # One transfer to host numpy: indexing device arrays element by element is slow.
-    return jax.device_get(_run_padded(model, pad(n0), pad(B0), pad(tangents), settings))
+    return jax.device_get(_run_padded(model, pad(n0), pad(B0), pad(tangents), _traced_floats(settings)))
+
+
+def _traced_floats(settings):
+    # Float fields as arrays: traced, not static, so another B range or step size reuses
+    # the compiled program instead of compiling a new one.
+    return jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64) if isinstance(x, float) else x, settings)
 
 
 @eqx.filter_jit
@@ -145,7 +151,7 @@ def _switch_starts(model, z_bp, directions, eps):
 
 
 def _unstable_count(model, z):
-    J = np.asarray(_jacobian_at(model, jnp.asarray(z[:-1]), jnp.asarray(z[-1])))
+    J = np.asarray(_jacobian_at(model, np.asarray(z[:-1], np.float64), np.asarray(z[-1], np.float64)))
     return int(np.sum(np.linalg.eigvals(J).real > 1e-9))
 
 
@@ -180,7 +186,7 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
     converged = True
 
     # 1. The uniform branch.
-    br, sp = _run(model, jnp.full((1, N), 1.0 / N), jnp.array([B_min]), jnp.asarray(e_B)[None], settings)
+    br, sp = _run(model, np.full((1, N), 1.0 / N), np.array([B_min], np.float64), e_B[None], settings)
     converged &= bool(br.converged[0])
     B, n, u = _numpy_branch(br, sp, 0)
     families = [Family("uniform", (), 1, "uniform", B, n, u, [])]
@@ -193,7 +199,8 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
     starts, meta = [], []
     for bp in bps:
         z_bp = np.concatenate([bp["n"], [bp["B"]]])
-        Jt = np.asarray(_jacobian_at(model, jnp.asarray(bp["n"]), jnp.asarray(bp["B"])))
+        Jt = np.asarray(_jacobian_at(model, np.asarray(bp["n"], np.float64), np.asarray(bp["B"], np.float64)))
+        bp["unstable"] = int(np.sum(np.linalg.eigvals(Jt).real > 1e-9))
         s = np.linalg.svd(Jt, compute_uv=False)
         _, _, Vt = np.linalg.svd(Jt)
         kernel = Q @ Vt[s < 1e-6 * max(1.0, s.max()) + 1e-9].T  # N x k, orthonormal columns
@@ -209,7 +216,7 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
         for S, mult, v in candidates:
             for sign in (1.0, -1.0):
                 starts.append((z_bp, sign * v))
-                meta.append((S, mult, sign))
+                meta.append((S, mult, sign, bp["unstable"]))
     if starts:
         z_bps = np.array([z for z, _ in starts])
         dirs = np.array([d for _, d in starts])
@@ -217,28 +224,27 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
         z1 = []
         for zb in np.unique(z_bps, axis=0):
             sel = np.all(z_bps == zb, axis=1)
-            z, ok = jax.device_get(_switch_starts(model, jnp.asarray(zb), jnp.asarray(dirs[sel]), eps))
+            z, ok = jax.device_get(_switch_starts(model, zb, dirs[sel], eps))
             converged &= bool(np.all(ok))
             z1.append((sel, np.asarray(z)))
         z_start = np.empty_like(z_bps)
         for sel, z in z1:
             z_start[sel] = z
         tangents = np.concatenate([dirs, np.zeros((len(dirs), 1))], axis=1)
-        br, sp = _run(model, jnp.asarray(z_start[:, :-1]), jnp.asarray(z_start[:, -1]), jnp.asarray(tangents), settings)
+        br, sp = _run(model, z_start[:, :-1], z_start[:, -1], tangents, settings)
         converged &= bool(np.all(br.converged))
         for a in range(0, len(meta), 2):
-            S, mult, _ = meta[a]
+            S, mult, _, u_bp = meta[a]
             Bp, npl, up = _numpy_branch(br, sp, a)
             Bm, nm, um = _numpy_branch(br, sp, a + 1)
             z_bp = z_bps[a]
-            u_bp = np.array([_unstable_count(model, z_bp)])
             fam_folds = _dedupe(_specials(br, sp, a, (1,)) + _specials(br, sp, a + 1, (1,)), group)
             bps += _specials(br, sp, a, (2,)) + _specials(br, sp, a + 1, (2,))
             label = "high " + ",".join(str(k + 1) for k in S) if S else "kernel"
             families.append(Family(label, tuple(S), mult, "switch",
                                    np.concatenate([Bp[::-1], [z_bp[-1]], Bm]),
                                    np.concatenate([npl[::-1], [z_bp[:-1]], nm]),
-                                   np.concatenate([up[::-1], u_bp, um]), fam_folds))
+                                   np.concatenate([up[::-1], [u_bp], um]), fam_folds))
 
     # 2b. Switching at the branch points found off the uniform state (with unequal walls,
     # e.g. where one wall's equation F(n_i) = F(n_j) has its n_i = n_j root, or where a
@@ -257,7 +263,7 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
             sec_starts, sec_meta = [], []
             for b in secondary:
                 z_bp = np.concatenate([b["n"], [b["B"]]])
-                zs, oks, ws = jax.device_get(_branch_point_starts(model, jnp.asarray(z_bp), jnp.asarray(b["t"]), eps))
+                zs, oks, ws = jax.device_get(_branch_point_starts(model, z_bp, np.asarray(b["t"], np.float64), eps))
                 # The start is eps·|t| from the point along the new tangent: a tolerance well
                 # below that tells the new branch from the known one (a false "new" only costs
                 # a run; the duplicate is removed below).
@@ -294,8 +300,13 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
     masks = np.zeros((len(subsets), N))
     for i, (S, _) in enumerate(subsets):
         masks[i, list(S)] = 1.0
-    B_seeds = B_min + (B_max - B_min) * np.array([1.0, 0.8, 0.6, 0.45, 0.3, 0.15])
-    seed_n, seed_ok = jax.device_get(seed_equilibria(model, jnp.asarray(masks), jnp.asarray(B_seeds)))
+    # Equal walls, one-humped F: F(n_i) = F(n_j) across every wall allows two levels only,
+    # and a two-level family is one curve in x (B = B(x) from F(x) = F(y)) through the
+    # uniform branch point, which switching covers; one seed B is a check. Unequal walls
+    # unfold the pitchforks into branches that may live in a B window only: six seed B.
+    fractions = [1.0] if _equal_walls(model.topology) else [1.0, 0.8, 0.6, 0.45, 0.3, 0.15]
+    B_seeds = B_min + (B_max - B_min) * np.array(fractions)
+    seed_n, seed_ok = jax.device_get(seed_equilibria(model, masks, B_seeds))
     for j, B_seed in enumerate(B_seeds):
         new = []
         for i in range(seed_n.shape[1]):

@@ -6,8 +6,8 @@ Newton at fixed B from two-level guesses: for a subset S of k boxes high at y an
 others low at x, $k y + (N - k) x = 1$ and (equal walls, mean wall factor) $F(x) = F(y)$.
 The roots of $\log F(x) - \log F(y(x))$ are bracketed on a logarithmic grid in x (the
 low fraction of a deep cluster is ~exp(-N²B/2)) and bisected, so the guess sits on the
-equal-wall branch, which the unequal-wall one deforms; a fixed clustered guess (low
-boxes at 1e-3) is tried as well.
+equal-wall branch, which the unequal-wall one deforms (Newton from there takes a few
+steps, where a fixed clustered guess with the low boxes at 1e-3 took tens).
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ def _two_level_roots(model, k, B):
             left = jnp.sign(g(m)) == jnp.sign(g(a))
             return jnp.where(left, m, a), jnp.where(left, b, m)
 
-        a, b = jax.lax.fori_loop(0, 40, body, (L[i], L[i + 1]))
+        a, b = jax.lax.fori_loop(0, 32, body, (L[i], L[i + 1]))
         return jnp.exp(0.5 * (a + b))
 
     return jnp.where(ok, jax.vmap(bisect)(idx), jnp.nan)
@@ -57,7 +57,7 @@ def _two_level_roots(model, k, B):
 @eqx.filter_jit
 def seed_equilibria(model, masks, Bs):
     """Newton at each B in `Bs` (nB,) from the guesses of every subset in `masks` (M, N;
-    1 on the high boxes). Returns (n [nB, M·(R+1), N], ok [nB, M·(R+1)])."""
+    1 on the high boxes). Returns (n [nB, M·R, N], ok [nB, M·R])."""
     N = model.n_boxes
     sizes = jnp.sum(masks, axis=1)
     e_B = jnp.zeros(N + 1).at[-1].set(1.0)
@@ -66,8 +66,7 @@ def seed_equilibria(model, masks, Bs):
         x = jax.vmap(lambda k: _two_level_roots(model, k, B))(sizes)  # (M, R)
         y = (1.0 - (N - sizes[:, None]) * x) / sizes[:, None]
         level = masks[:, None, :] * y[..., None] + (1 - masks[:, None, :]) * x[..., None]  # (M, R, N)
-        fixed = masks * (1.0 - 1e-3 * (N - sizes[:, None])) / sizes[:, None] + (1 - masks) * 1e-3
-        guesses = jnp.concatenate([level.reshape(-1, N), fixed])
+        guesses = level.reshape(-1, N)
         usable = jnp.all(jnp.isfinite(guesses), axis=1)
         guesses = jnp.where(usable[:, None], guesses, 1.0 / N)
 

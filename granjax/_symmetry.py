@@ -7,6 +7,7 @@ diagram reports each orbit once, with its size as the multiplicity.
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
@@ -19,23 +20,33 @@ def _equal_walls(topology: Topology) -> bool:
     return bool(np.all(f == f[0]))
 
 
+def _key(topology: Topology) -> tuple:
+    return (topology.n_boxes, topology.walls, topology.name, tuple(np.asarray(topology.wall_factors).tolist()))
+
+
 def automorphisms(topology: Topology) -> np.ndarray:
     """All box permutations p (rows, p[k] = image of box k) preserving walls and factors.
 
     Ring and row with equal walls have the dihedral and reflection groups; any other
     graph is searched exhaustively (N <= 9, which covers N! = 362880 candidates).
     """
-    N = topology.n_boxes
-    equal = _equal_walls(topology)
-    if equal and topology.name in ("cyclic", "pair") or (topology.name == "row" and N == 2 and equal):
+    return _automorphisms(_key(topology)).copy()
+
+
+@functools.lru_cache(maxsize=64)
+def _automorphisms(key):
+    # Cached on the wall graph's values (the diagram asks for it several times per call).
+    N, walls, name, factors = key
+    equal = all(c == factors[0] for c in factors)
+    if equal and name in ("cyclic", "pair") or (name == "row" and N == 2 and equal):
         rotations = [np.roll(np.arange(N), k) for k in range(N)]
         return np.unique(np.array(rotations + [r[::-1] for r in rotations]), axis=0)
-    if equal and topology.name == "row":
+    if equal and name == "row":
         return np.array([np.arange(N), np.arange(N)[::-1]])
     if N > 9:
         raise ValueError(f"`automorphisms` searches all N! permutations for custom graphs; N={N} > 9.")
     W = np.zeros((N, N))
-    for (i, j), c in zip(topology.walls, np.asarray(topology.wall_factors)):
+    for (i, j), c in zip(walls, factors):
         W[i, j] = W[j, i] = c
     perms = [p for p in itertools.permutations(range(N)) if np.array_equal(W[np.ix_(p, p)], W)]
     # W[p][:, p] == W means box p[k] plays the role of box k; invert to get images.
@@ -58,8 +69,13 @@ def subset_orbits(topology: Topology, *, unordered: bool) -> list[tuple[tuple[in
     `unordered=True` identifies S with its complement (a two-level family contains both
     halves: S high and S low); the representative then is the smaller side.
     """
-    N = topology.n_boxes
-    group = automorphisms(topology)
+    return list(_subset_orbits(_key(topology), unordered))
+
+
+@functools.lru_cache(maxsize=64)
+def _subset_orbits(key, unordered):
+    N = key[0]
+    group = _automorphisms(key)
     orbits: dict[tuple, set] = {}
     for size in range(1, N):
         for S in itertools.combinations(range(N), size):
