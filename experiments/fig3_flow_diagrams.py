@@ -2,7 +2,8 @@
 with basins of attraction, at B = 0.72, 0.78, 1.0, 1.56 (cyclic N = 3).
 
 Writes output/fig3_flow_diagrams.png and .json: every equilibrium (state, residual, eigenvalues,
-label) and the uniform basin's area fraction at two lattice refinements and by ray search.
+label) and the uniform basin's area fraction at two lattice refinements, by ray search, and
+from the separatrices (the saddles' stable manifolds, drawn in red).
 Usage: python experiments/fig3_flow_diagrams.py [--quick]
 """
 
@@ -32,7 +33,7 @@ def main():
     parser.add_argument("--quick", action="store_true", help="coarse lattices (a smoke run)")
     args = parser.parse_args()
     resolution, refine = (16, 2) if args.quick else (48, 3)
-    rays = 90 if args.quick else 360
+    rays = 30 if args.quick else 60  # starting rays; refined adaptively near the arms
     OUT.mkdir(exist_ok=True)
     model = gj.GranularModel(gj.Topology.cyclic(3))
     fig = pp.plt.figure(figsize=(12.0, 6.6))
@@ -53,11 +54,14 @@ def main():
         basins = gj.basin_map(model, B, resolution=resolution, refine=refine)
         finer = gj.basin_map(model, B, resolution=resolution, refine=refine + 1)
         by_rays = gj.uniform_basin_rays(model, B, rays=rays)
+        separatrices = gj.uniform_basin_separatrices(model, B)
         ax = fig.add_axes([0.02 + 0.245 * k, 0.02, 0.23, 0.5])
         field = jax.jit(jax.vmap(lambda y, B=B: model.vector_field(y, B)))
         pp.plot_flow_triangle(ax, field, (np.asarray(eq.n)[valid], np.asarray(eq.stable)[valid],
                                           np.asarray(eq.n_unstable)[valid]), basin=basins,
                               title=f"{letter}) B = {B:g}: uniform basin {basins.fractions.get(0, 0.0):.4f}")
+        if bool(separatrices.ok) and 0.0 < float(separatrices.fraction) < 1.0:
+            pp.plot_separatrices(ax, separatrices)
         residual = [float(jnp.max(jnp.abs(model.vector_field(y, B)))) for y in np.asarray(eq.n)[valid]]
         panel = {
             "B": B,
@@ -70,6 +74,8 @@ def main():
             "basin_fraction": {str(k): v for k, v in basins.fractions.items()},
             "basin_fraction_finer": {str(k): v for k, v in finer.fractions.items()},
             "uniform_fraction_rays": by_rays.fraction,
+            "uniform_fraction_separatrices": float(separatrices.fraction),
+            "separatrices_ok": bool(separatrices.ok),
             "star_violations": by_rays.star_violations,
             "unresolved_area": [basins.unresolved, finer.unresolved],
             "seconds": time.perf_counter() - t0,
@@ -77,7 +83,7 @@ def main():
         report["panels"].append(panel)
         print(f"B={B:5.2f}: {int(valid.sum())} equilibria, max residual {max(residual):.1e}; uniform basin "
               f"{basins.fractions.get(0, 0.0):.5f} -> {finer.fractions.get(0, 0.0):.5f} (refined), "
-              f"rays {by_rays.fraction:.5f}; kites {[round(basins.fractions.get(j, 0.0), 5) for j in (1, 2, 3)]}"
+              f"rays {by_rays.fraction:.5f}, separatrices {float(separatrices.fraction):.5f}; kites {[round(basins.fractions.get(j, 0.0), 5) for j in (1, 2, 3)]}"
               f" ({panel['seconds']:.1f} s)")
     top.legend(fontsize=8, loc="lower left")
     top.set_title("dn/dt along the symmetry line (seed eq. 6); closed: stable, open: unstable, "

@@ -6,7 +6,8 @@ refinement change (start 10x nearer the saddle, tolerances 100x tighter) as the 
 estimate, checked against two independent estimators that settle starts forward in time:
 adaptive ray bisection (ring: the basin is star-shaped there) and the adaptive lattice
 (`basin_map`, at two refinements). A log-log panel shows how the basin vanishes as
-B -> 1. N = 4 ring and row: Monte Carlo fraction of the 3-simplex with binomial error bars.
+B -> 1. N = 4 ring and row: Monte Carlo fraction of the 3-simplex with binomial error bars,
+and an independent scrambled-Sobol estimate at the same B.
 
 Writes output/fig_basin_size.png and .json. Usage: python experiments/fig_basin_size.py [--quick]
 """
@@ -26,9 +27,17 @@ import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
 from granjax import _plots_phase as pp  # noqa: E402
+from granjax._basins import settle_labels  # noqa: E402
 
 
 OUT = pathlib.Path(__file__).parent / "output"
+
+
+def sobol_simplex(samples, seed):
+    from scipy.stats import qmc  # a benchmark/test dependency
+
+    u = np.sort(qmc.Sobol(d=3, scramble=True, seed=seed).random(samples), axis=1)
+    return np.diff(np.concatenate([np.zeros((samples, 1)), u, np.ones((samples, 1))], axis=1), axis=1)
 
 
 def separatrix_curve(model, Bs):
@@ -119,15 +128,22 @@ def main():
     for name in ("cyclic", "row"):
         model = gj.GranularModel(gj.Topology.from_name(name, 4))
         t0 = time.perf_counter()
-        p, e = [], []
+        p, e, q = [], [], []
         for i, B in enumerate(B4):
             frac, err = gj.basin_fractions_monte_carlo(model, B, samples=samples, key=jax.random.fold_in(key, i))
             p.append(frac.get(0, 0.0))
             e.append(err.get(0, 0.0))
+            # Independent estimate: scrambled Sobol starts (sorted spacings map the cube
+            # onto the simplex, measure preserving).
+            q.append(float(np.mean(settle_labels(model, B, sobol_simplex(samples, seed=i)) == 0)))
+        z = np.abs(np.array(p) - np.array(q)) / np.maximum(np.sqrt(2) * np.array(e), 1.0 / samples)
         report["N4"][name] = {"B": B4.tolist(), "fraction": p, "stderr": e, "samples": samples,
+                              "fraction_sobol": q, "max_difference_in_stderr": float(z.max()),
                               "seconds": time.perf_counter() - t0}
         a4.errorbar(B4, p, yerr=e, fmt="o-" if name == "cyclic" else "s--", ms=3, capsize=2, label=f"N=4 {name}")
-        print(f"N=4 {name} (Monte Carlo, {samples} starts): {np.round(p, 4).tolist()} ({time.perf_counter() - t0:.1f} s)")
+        a4.plot(B4, q, "x", color="k", ms=5, label="Sobol starts" if name == "row" else None)
+        print(f"N=4 {name} (Monte Carlo, {samples} starts): {np.round(p, 4).tolist()}; Sobol {np.round(q, 4).tolist()}"
+              f" (max |MC - Sobol| = {z.max():.1f} s.e.; {time.perf_counter() - t0:.1f} s)")
     a4.axvline(1.0, color="0.5", ls=":", lw=0.8)
     a4.set_xlabel("B")
     a4.set_ylabel("fraction of the 3-simplex")

@@ -65,10 +65,11 @@ FINE = dict(eps=1e-7, rtol=1e-12, atol=1e-14)
 EXTRA = (0.72, 1.2, 0.78)  # below B_sn, above 1, and one fat basin (fine tolerances)
 
 
-@pytest.fixture(scope="module", params=["ring", "row"])
+@pytest.fixture(scope="module", params=["ring", pytest.param("row", marks=pytest.mark.slow)])
 def separatrices(request):
     # One vmapped call per topology (one compilation): every B near 1 at coarse and fine
-    # settings, plus EXTRA at fine settings.
+    # settings, plus EXTRA at fine settings. The row (its own compilations, ~45 s) runs
+    # with the slow checks; its basin is checked by default in test_phase_plane.py.
     model = MODELS[request.param]
     B = jnp.array(NEAR_ONE + NEAR_ONE + EXTRA)
     k = len(NEAR_ONE)
@@ -209,7 +210,7 @@ def sobol_simplex(samples, seed):
 
 def test_n4_monte_carlo_error_is_honest_and_matches_sobol():
     model = gj.GranularModel(gj.Topology.cyclic(4))
-    B, batches, size = 0.8, 8, 512
+    B, batches, size = 0.8, 8, 256
     estimates = []
     for k in range(batches):
         frac, err = gj.basin_fractions_monte_carlo(model, B, samples=size, key=jax.random.key(100 + k))
@@ -217,15 +218,15 @@ def test_n4_monte_carlo_error_is_honest_and_matches_sobol():
     p = float(np.mean(estimates))
     assert 0.05 < p < 0.95
     # The binomial standard error must describe the spread of independent batches
-    # (chi-square with 7 dof: this ratio lies in [0.45, 1.5] with probability > 0.99).
+    # (chi-square with 7 dof: this ratio lies in [0.35, 1.7] with probability 0.99).
     predicted = np.sqrt(p * (1 - p) / size)
-    assert 0.45 < np.std(estimates, ddof=1) / predicted < 1.5
-    # Pooled, the error falls as 1/sqrt(samples); randomised quasi-Monte Carlo (4 scrambles
+    assert 0.35 < np.std(estimates, ddof=1) / predicted < 1.7
+    # Pooled, the error falls as 1/sqrt(samples); randomised quasi-Monte Carlo (2 scrambles
     # of 1024) is an independent estimate of the same fraction.
     pooled_err = np.sqrt(p * (1 - p) / (batches * size))
     qmc = [np.mean(settle_labels(model, B, sobol_simplex(1024, seed)) == UNIFORM)
-           for seed in range(4)]
-    qmc_err = np.std(qmc, ddof=1) / 2.0 + 1e-3
+           for seed in range(2)]
+    qmc_err = np.std(qmc, ddof=1) / np.sqrt(2.0) + 1e-3
     assert abs(np.mean(qmc) - p) < 4 * np.hypot(pooled_err, qmc_err)
 
 

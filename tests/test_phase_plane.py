@@ -181,17 +181,18 @@ def test_basins_extremes():
     assert kites.sum() == pytest.approx(1.0, abs=1e-12)
 
 
-def test_uniform_basin_refinement_and_rays_agree():
-    # Grid at two resolutions, and an independent estimate by ray bisection.
+def test_uniform_basin_refinement_and_row_separatrices():
+    # Grid at two refinements, and (for the row, whose curved arms rays cannot follow) the
+    # independent separatrix area; the ring's is checked in tests/test_basins.py.
     B = 0.85
-    coarse = gj.basin_map(RING, B, resolution=24, refine=2)
-    fine = gj.basin_map(RING, B, resolution=24, refine=4)
+    coarse = gj.basin_map(ROW, B, resolution=24, refine=2)
+    fine = gj.basin_map(ROW, B, resolution=24, refine=4)
     change = abs(fine.fractions[UNIFORM] - coarse.fractions[UNIFORM])
     assert change < 0.01 * fine.fractions[UNIFORM]
     assert fine.unresolved < coarse.unresolved
-    rays = gj.uniform_basin_rays(RING, B, rays=240, sections=7, steps=6)
-    assert rays.star_violations == 0
-    assert abs(rays.fraction - fine.fractions[UNIFORM]) < 0.01 * fine.fractions[UNIFORM]
+    s = gj.uniform_basin_separatrices(ROW, B)
+    assert bool(s.ok)
+    assert abs(float(s.fraction) / fine.fractions[UNIFORM] - 1) < 0.005
 
 
 def test_uniform_basin_decreases_between_fold_and_one():
@@ -221,12 +222,14 @@ def test_basin_errors():
 
 @pytest.mark.slow
 def test_kites_equal_and_basin_accuracy_fine():
-    # Relative 1% while the basin is a fat region; as B -> 1 it shrinks to thin arms along
-    # the symmetry lines and only the absolute change (fraction of the triangle) stays small.
-    for B, relative in ((0.78, True), (0.9, True), (0.94, True), (0.97, False)):
-        a = gj.basin_map(RING, B, resolution=48, refine=3).fractions[UNIFORM]
-        b = gj.basin_map(RING, B, resolution=48, refine=5).fractions[UNIFORM]
-        assert abs(a - b) < (0.01 * b if relative else 1e-3)
+    # The lattice against the separatrix area (its own refinement changes it by < 1e-5,
+    # tests/test_basins.py): relative 1% along the curve, given cells finer than the arms,
+    # which thin as B -> 1 (at 0.98 a cell must be 1/6144 of a side; at 0.99 such cells
+    # still overestimate by 1%, see experiments/fig_basin_size.py).
+    for B, refine in ((0.78, 3), (0.9, 3), (0.94, 5), (0.97, 5), (0.98, 7)):
+        s = float(gj.uniform_basin_separatrices(RING, B).fraction)
+        lattice = gj.basin_map(RING, B, resolution=48, refine=refine).fractions[UNIFORM]
+        assert abs(lattice / s - 1) < 0.01
     late = gj.basin_map(RING, 1.56, resolution=48, refine=5)
     kites = np.array([late.fractions[k] for k in (1, 2, 3)])
     assert np.max(np.abs(kites / kites.mean() - 1)) < 0.002
