@@ -18,6 +18,8 @@ along the branch (it vanishes there like $|s - s^*|$, so no derivative is needed
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -146,7 +148,7 @@ class SpecialPoints(eqx.Module):
     index: jax.Array
 
 
-_GOLDEN = 0.5 * (jnp.sqrt(5.0) - 1.0)
+_GOLDEN = 0.5 * (math.sqrt(5.0) - 1.0)  # a Python float: no device work at import
 
 
 def _minimise_sigma(model, z_a, t_a, s_hi, guess_of, *, tol, max_steps):

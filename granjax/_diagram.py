@@ -31,6 +31,7 @@ from ._checks import require_x64
 from ._continuation import _H, Branch, ContinuationSettings, _continuation, correct
 from ._model import GranularModel, tangent_basis, tangent_jacobian
 from ._diagram_seeds import seed_equilibria
+from ._exported import exported_jit
 from ._diagram_points import _dedupe, _numpy_branch, _on_family, _specials, _two_level_direction
 from ._symmetry import _equal_walls, automorphisms, orbit_states, subset_orbits
 
@@ -66,7 +67,7 @@ class Diagram:
     converged: bool
 
 
-@eqx.filter_jit
+@exported_jit
 def _run_padded(model, n0, B0, tangents, settings):
     branches = jax.vmap(lambda n, B, t: _continuation(model, n, B, settings, t))(n0, B0, tangents)
     # Detection branch by branch (lax.map), so that its conds really skip unused slots.
@@ -91,13 +92,13 @@ def _traced_floats(settings):
     return jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64) if isinstance(x, float) else x, settings)
 
 
-@eqx.filter_jit
+@exported_jit
 def _jacobian_at(model, n, B):
     # Jitted: an eager jacfwd dispatches dozens of tiny programs (~0.1 s per call).
     return tangent_jacobian(model, n, B)
 
 
-@eqx.filter_jit
+@exported_jit
 def _branch_point_starts(model, z_bp, t_known, eps):
     """Starts on the branches through a simple branch point off the uniform state.
 
@@ -138,7 +139,7 @@ def _branch_point_starts(model, z_bp, t_known, eps):
     return jax.vmap(one)(jnp.stack([t, -t]))
 
 
-@eqx.filter_jit
+@exported_jit
 def _switch_starts(model, z_bp, directions, eps):
     """Points on the emanating branches at distance eps from the branch point along v."""
 

@@ -12,11 +12,11 @@ steps, where a fixed clustered guess with the low boxes at 1e-3 took tens).
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 
 from ._continuation import correct
+from ._exported import exported_jit
 
 
 _GRID = 480          # points of the log-x grid
@@ -54,7 +54,7 @@ def _two_level_roots(model, k, B):
     return jnp.where(ok, jax.vmap(bisect)(idx), jnp.nan)
 
 
-@eqx.filter_jit
+@exported_jit
 def seed_equilibria(model, masks, Bs):
     """Newton at each B in `Bs` (nB,) from the guesses of every subset in `masks` (M, N;
     1 on the high boxes). Returns (n [nB, M·R, N], ok [nB, M·R])."""

@@ -2,6 +2,7 @@
 
 import json
 
+import jax
 import mpmath as mp
 import numpy as np
 import pytest
@@ -79,3 +80,52 @@ def test_sensitivity_json(capsys, tmp_path):
     assert abs(g["ratio"]["alpha"]) < 1e-12
     assert abs(g["ratio"]["beta"] - (g["B_sn"]["beta"] - B_ref * g["B_bif"]["beta"])) < 1e-12
     assert png.read_bytes()[:4] == b"\x89PNG"
+
+
+def test_exported_programs_round_trip(tmp_path, monkeypatch):
+    # The command line's start-up cache: a program exported to disk and loaded back in a
+    # "new process" (empty memory) returns the same Modules and values as plain jit.
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    import granjax as gj
+    from granjax import _exported
+
+    def f(model, n, B):
+        return gj.Fold(B=B * 2.0, n=model.vector_field(n, B), v=n, converged=B > 0, residual=jnp.sum(n)), n[0]
+
+    model = gj.GranularModel(gj.Topology.cyclic(3))
+    args = (model, jnp.array([0.5, 0.3, 0.2]), jnp.asarray(0.7))
+    reference = eqx.filter_jit(f)(*args)
+    monkeypatch.setattr(_exported, "_MEMORY", {})
+    _exported.enable(str(tmp_path))
+    try:
+        call = _exported.exported_jit(f)
+        first = call(*args)
+        assert len(list((tmp_path / "exported").glob("*.bin"))) == 1
+        monkeypatch.setattr(_exported, "_MEMORY", {})
+        again = call(*args)
+    finally:
+        monkeypatch.setattr(_exported, "_DIR", None)
+    for out in (first, again):
+        assert isinstance(out[0], gj.Fold)
+        for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(reference)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.slow
+def test_bifurcation_json_same_with_the_start_up_cache(capsys, tmp_path, monkeypatch):
+    from granjax import _exported
+
+    _, plain = run_json(capsys, ["bifurcation", "--boxes", "3", "--json"])
+    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(_exported, "_MEMORY", {})
+    try:
+        _, stored = run_json(capsys, ["bifurcation", "--boxes", "3", "--json"])
+        monkeypatch.setattr(_exported, "_MEMORY", {})
+        _, loaded = run_json(capsys, ["bifurcation", "--boxes", "3", "--json"])
+    finally:
+        monkeypatch.setattr(_exported, "_DIR", None)
+        jax.config.update("jax_compilation_cache_dir", None)
+    assert list((tmp_path / "exported").glob("*.bin"))
+    assert plain == stored == loaded

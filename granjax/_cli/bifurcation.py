@@ -37,9 +37,15 @@ def enable_compilation_cache() -> None:
         return
     try:
         jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        # Every program, however quick to compile: the command line runs few, and a load
+        # from disk beats even a 0.1 s compile.
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     except Exception:  # an old jax without the option: just compile
         pass
+    from granjax import _exported
+
+    _exported.enable(path)
 
 
 def diagram_payload(diagram, B_range) -> dict:
