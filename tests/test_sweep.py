@@ -102,8 +102,11 @@ def test_sharded_sweep_is_identical_to_single_device(tmp_path):
         m = gj.GranularModel(gj.Topology.cyclic(3))
         B = np.linspace(0.6, 1.4, 6)
         n0 = gj.initial_state(m, "uniform", key=jax.random.key(0))
-        r = gj.sweep(m, B, n0, chunk_size=4)
-        np.save(sys.argv[1], np.concatenate([r.final.ravel(), r.status.astype(float)]))
+        # On 1 device two lanes refill within each chunk; on 2 devices each device gets a
+        # block of 2, and in the second (padded) chunk device 2's group is empty.
+        r = gj.sweep(m, B, n0, chunk_size=4, lanes=2)
+        np.save(sys.argv[1], np.concatenate([r.final.ravel(), r.status.astype(float), r.steps.astype(float),
+                                             r.time]))
         print(jax.device_count())
         """
     )
