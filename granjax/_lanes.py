@@ -2,8 +2,9 @@ r"""Settling many elements with persistent lanes: a fixed set of integrator slot
 
 A vmapped `settle` is one `while_loop` over the whole batch, so it runs until its slowest
 element is done and every other element idles from the moment it finishes. In the seed
-sweep the step counts are very uneven (mean ~60, up to ~2700 within ~1e-4 of B = 1 and
-of the fold B_sn), so most of a chunk's work is idling. Here L lanes each step their own
+sweep the step counts are very uneven (mean ~62; up to ~2700 from the cluster within
+~1e-4 of the fold B_sn ~ 0.728, where the flow crawls past the fold's ghost), so most of a
+chunk's work is idling (utilisation 0.43 for vmapped chunks of 256). Here L lanes each step their own
 element; when an element's round ends (at rest, time limit, step limit, failure) the
 lane is *serviced*: the round is concluded exactly as `settle` concludes it (Newton
 polish, stability, kick along the most unstable eigenvector and resume, or write the
@@ -30,6 +31,11 @@ waiting, or nothing is left running; then up to `service` of them are gathered, 
 and refilled in one batched call (`lax.cond`, so the Newton solve only runs on those
 iterations). Waiting lanes are a small, bounded loss of utilisation.
 
+**Cost.** Each round's first iteration only tests rest at t = 0 (as diffeqsolve does
+before its first step), which costs one lane-iteration per round. What remains idle is the
+tail: once nothing is pending, lanes run empty while the last slow elements finish
+(seed sweep, 128 lanes: utilisation ~0.69, against 0.43 for the vmapped chunks).
+
 Pure; jit-able; vmap-able (a vmapped call turns the `lax.cond` into a select and loses the
 savings, but gives the same answer). Nothing assumes a CPU.
 """
@@ -39,7 +45,6 @@ from __future__ import annotations
 import diffrax
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ._checks import check_fractions, check_positive_B, require_x64
 from ._integrate import STATUS_SOLVER_FAILED, Settled, _conclude_round, _field

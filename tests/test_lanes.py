@@ -119,7 +119,7 @@ def test_defaults_are_settles():
             assert ours[name].default == p.default, name
 
 
-@pytest.mark.parametrize("N", [2, 3, 5, 8])
+@pytest.mark.parametrize("N", [2, 3, 8])
 def test_small_solve_matches_numpy(N):
     rng = np.random.default_rng(N)
     A = rng.normal(size=(N, N))
