@@ -55,7 +55,7 @@ def initial_state(model: GranularModel, start, *, key=None, perturbation: float 
 
 
 def default_chunk_size() -> int:
-    """Elements per compiled call: 32 x `default_lanes()` (8192 on CPU, 524288 on accelerators).
+    """Elements per compiled call: 32 x `default_lanes()` (4096 on CPU, 524288 on accelerators).
 
     With persistent lanes a bigger chunk costs nothing but progress granularity (the lanes
     refill within the call); each call ends with a tail where lanes run empty, so chunks
