@@ -123,9 +123,17 @@ def symmetry_line_zeros(model: GranularModel, B, *, peak: int = 0, points: int =
 @eqx.filter_jit
 def _line_zeros(model, B, peak, points, max_zeros, bisections):
     third = 1.0 / 3.0
+    rate = lambda x: symmetry_line_rate(model, x, B, peak=peak)
 
     def g(x):
-        return symmetry_line_rate(model, x, B, peak=peak) / (x - third)
+        # The secant slope from the uniform zero. Within 1e-6 of 1/3 the quotient is
+        # rounding noise (0/0 at 1/3 itself, which for points = 400 is exactly the first
+        # bisection midpoint of its grid interval), so there use the derivative at the
+        # secant's midpoint: the same slope up to O(δ²).
+        near = jnp.abs(x - third) < 1e-6
+        safe = jnp.where(near, x + 1.0, x)
+        slope = jax.vmap(jax.grad(rate))(jnp.ravel(0.5 * (x + third))).reshape(jnp.shape(x))
+        return jnp.where(near, slope, rate(safe) / (safe - third))
 
     # Grid with both ends (rate(0) = F(1) > 0, rate(1/2) = -F(1/2) < 0) and no point at 1/3.
     grid = jnp.concatenate([jnp.zeros(1), (jnp.arange(points - 1) + 0.5) * 0.5 / (points - 1),
@@ -152,7 +160,7 @@ def _line_zeros(model, B, peak, points, max_zeros, bisections):
     order = jnp.argsort(jnp.where(valid, n_all, jnp.inf))
     n_all, valid = n_all[order], valid[order]
     safe = jnp.where(valid, n_all, third)
-    slope = jax.vmap(jax.grad(lambda x: symmetry_line_rate(model, x, B, peak=peak)))(safe)
+    slope = jax.vmap(jax.grad(rate))(safe)
     state = line_state(safe, peak=peak)
     stab = jax.vmap(lambda y: stability(model, y, B))(state)
     return LineZeros(n=n_all, valid=valid, slope=jnp.where(valid, slope, jnp.nan), state=state,

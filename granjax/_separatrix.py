@@ -38,15 +38,17 @@ class SeparatrixBasin(eqx.Module):
     """Result of `uniform_basin_separatrices`.
 
     **Fields:** `fraction` — area of the uniform basin over the triangle's; `ok` — the
-    construction held (uniform state stable and either no saddle, or three saddles whose
-    six stable branches all reached an edge, one on each side of its saddle); `saddles`
+    construction held (uniform state unstable, or the only equilibrium, or three saddles
+    whose six stable branches all reached an edge, one on each side of its saddle; NaN
+    fraction where saddles are missing but other attractors exist); `saddles`
     (3, 3), sorted counter-clockwise around the centre; `exits` (3, 2, 3) — where each
     saddle's clockwise (0) and counter-clockwise (1) branch leaves the triangle;
     `swept` (3, 2) — $\\tfrac12\\int (x\\,dy - y\\,dx)$ from the saddle to the exit,
     about the centre; `gaps` (3,) — the width of each arm's tip on the edge, from saddle
     i's counter-clockwise exit to saddle i+1's clockwise one (in units of a side; slightly
-    negative only where the tip is narrower than the solver's error); `paths` (3, 2, S, 3) — the accepted ODE steps of each branch
-    (for drawing; padded with +inf); `steps` (3, 2) ODE steps used.
+    negative only where the tip is narrower than the solver's error); `paths` (3, 2, S, 3)
+    — the accepted ODE steps of each branch from the saddle to the exit (for drawing;
+    padded with +inf); `steps` (3, 2) ODE steps used.
     """
 
     fraction: jax.Array
@@ -105,6 +107,12 @@ def uniform_basin_separatrices(model: GranularModel, B, *, eps: float = 1e-6, rt
     `max_steps` — the reversed ODE solve (Tsit5, PID steps, root-found exit time).
 
     **Returns:** `SeparatrixBasin`; read `ok`. Pure; jit/vmap safe.
+
+    Measured (tests/test_basins.py, experiments/fig_basin_size.py): `eps` 100x smaller and
+    tolerances 100x tighter move the fraction by < 1e-5 relative from B_sn to B = 0.9999
+    (fraction 1e-7 there); starts a little inside/outside the traced branches settle
+    forward to the uniform state/a peak; adaptive rays (ring) agree to 3e-4 at
+    B = 0.95-0.99, the refined lattice to its own refinement error.
 
     **Raises:** `ValueError` for N != 3, unequal wall factors or B <= 0.
     """
@@ -179,6 +187,9 @@ def _separatrices(model, B, eq, eps, rtol, atol, max_steps):
     three = ((n_saddles == 3) & jnp.all(hit) & jnp.all(one_each) & jnp.all(gap > -1e-8) & (area > 0)
              & (area <= TRIANGLE_AREA))
     fraction = jnp.where(uniform_stable, jnp.where(n_saddles == 0, 1.0, area / TRIANGLE_AREA), 0.0)
-    ok = ~uniform_stable | (n_saddles == 0) | three
+    # No saddle is only consistent with the uniform state being the one equilibrium.
+    alone = (n_saddles == 0) & (jnp.sum(eq.valid) == 1)
+    fraction = jnp.where(uniform_stable & (n_saddles == 0) & ~alone, jnp.nan, fraction)
+    ok = ~uniform_stable | alone | three
     return SeparatrixBasin(fraction=fraction, ok=ok, saddles=saddles, exits=exits, swept=swept,
                            gaps=gap, paths=paths, steps=steps)

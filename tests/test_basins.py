@@ -59,7 +59,7 @@ def separatrix_probes(model, B, s, per_branch=10, delta=1e-5, min_width=4e-6):
 
 # ---- separatrices -------------------------------------------------------------------
 
-NEAR_ONE = (0.9, 0.95, 0.98, 0.99, 0.999)
+NEAR_ONE = (0.9, 0.95, 0.98, 0.99, 0.9989717144057021, 0.9999)  # 0.99897: once lost its saddles
 COARSE = dict(eps=1e-5, rtol=1e-10, atol=1e-12)
 FINE = dict(eps=1e-7, rtol=1e-12, atol=1e-14)
 EXTRA = (0.72, 1.2, 0.78)  # below B_sn, above 1, and one fat basin (fine tolerances)

@@ -75,8 +75,10 @@ def brute_force_zeros(B, points=200_001):
     return np.sort(np.concatenate([n[i], [1 / 3]])) if not np.any(np.abs(n[i] - 1 / 3) < 1e-5) else np.sort(n[i])
 
 
-@pytest.mark.parametrize("B", [0.72, 0.78, 0.9, 1.56, 3.0])
+@pytest.mark.parametrize("B", [0.72, 0.78, 0.9, 0.9989717144057021, 0.9999, 1.56, 3.0])
 def test_line_zeros_against_brute_force_and_eigenvalues(B):
+    # 0.99897...: the saddle's zero shares a grid interval with 1/3, whose midpoint is
+    # exactly 1/3 (it was lost there once); 0.9999: the saddle 3e-5 from 1/3.
     z = gj.symmetry_line_zeros(RING, B)
     got = np.asarray(z.n)[np.asarray(z.valid)]
     np.testing.assert_allclose(got, brute_force_zeros(B), atol=5e-6)
