@@ -102,7 +102,7 @@ def main():
         a3.plot(B_lattice, [p[1] for p in lat], "o" if name == "cyclic" else "s", mfc="none", color="C3",
                 ms=6, label=f"{name}: lattice")
         report["N3"][name] = entry
-        print(f"N=3 {name}: separatrix fraction at B = {[round(b, 4) for b in B3[-6:]]}: "
+        print(f"N=3 {name}: separatrix fraction at B = {[round(float(b), 5) for b in B3[-6:]]}: "
               f"{[f'{x:.4g}' for x in frac[-6:]]}")
         print(f"   max relative refinement change {entry['max_relative_refinement_change']:.1e}; "
               f"monotone {entry['monotone']}; ok {ok}; exponent near 1: {slope:.3f}")
