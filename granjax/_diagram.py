@@ -1,6 +1,6 @@
 r"""The whole bifurcation diagram of a model in a B range: every branch, fold and branch point.
 
-Strategy (host-side orchestration of three jit-compiled, vmapped calls):
+Strategy (host-side orchestration of a few jit-compiled, vmapped calls):
 
 1. continue the uniform state $n = 1/N$ (an equilibrium for every B on any wall graph
    with one flux law) and refine its branch points;
@@ -11,9 +11,15 @@ Strategy (host-side orchestration of three jit-compiled, vmapped calls):
    these are exactly the solutions of the algebraic bifurcation equations, since
    $a\,\delta n + b\,\delta n^2 \in \operatorname{span}(\mathbf 1)$ forces $\delta n$ to take
    two values. From each, continuation runs away from the point on both sides;
-3. **seeds** at $B_{\max}$ from every clustered two-level guess (one per orbit of box
-   subsets) catch branches not connected to a branch point (e.g. with unequal walls);
-   a seed already on a computed branch (up to symmetry) is dropped.
+2b. switching at the **branch points off the uniform state** (refined on the extended
+   system of `_bifurcations._branch_point_residual`): the two tangents there are the roots
+   of the algebraic bifurcation equation on the 2-d kernel of $H_z$; the one along the
+   known branch is dropped and the other is followed both ways; repeated on the branch
+   points of the new branches;
+3. **seeds** (`_diagram_seeds`): Newton at fixed B from two-level guesses, one per orbit of
+   box subsets, at $B_{\max}$ (equal walls) or at six B values (unequal walls, whose
+   pitchforks unfold into branches that no branch point connects to); a seed already on
+   a computed branch (up to symmetry) is dropped; then 2b on the new branches.
 
 Families related by a wall-graph symmetry are computed once; `multiplicity` counts copies.
 """
@@ -21,14 +27,13 @@ Families related by a wall-graph symmetry are computed once; `multiplicity` coun
 from __future__ import annotations
 
 import dataclasses
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ._bifurcations import detect_special_points
 from ._checks import require_x64
-from ._continuation import _H, Branch, ContinuationSettings, _continuation, correct
+from ._continuation import _H, ContinuationSettings, _continuation, correct
 from ._model import GranularModel, tangent_basis, tangent_jacobian
 from ._diagram_seeds import seed_equilibria
 from ._exported import exported_jit
