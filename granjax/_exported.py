@@ -8,8 +8,10 @@ once `enable(path)` has been called (the command line does it); otherwise
 `exported_jit(f)` is `eqx.filter_jit(f)`, so library calls and tests never touch disk.
 
 Artifacts are keyed on the function, the static parts and array shapes of its
-arguments, the jax version and a hash of granjax's source files, so an edit to granjax
-or a jax upgrade never reuses a stale program.
+arguments, the jax version and a hash of the source of the modules the programs run
+(`_SOURCES`), so an edit there or a jax upgrade never reuses a stale program. A flux law
+defined outside granjax is not hashed: only the command line (granjax's own laws) enables
+the cache.
 """
 
 from __future__ import annotations
@@ -36,12 +38,18 @@ def enable(path: str) -> None:
     _DIR.mkdir(parents=True, exist_ok=True)
 
 
+# The modules whose code the exported programs run (the CLI's flux laws included). Not the
+# whole package: an edit elsewhere (the fit, the sweep) must not invalidate the artifacts.
+_SOURCES = ("_bifurcations", "_checks", "_continuation", "_diagram", "_diagram_points", "_diagram_seeds",
+            "_exported", "_flux", "_linalg", "_model", "_symmetry", "_topology")
+
+
 @functools.lru_cache(maxsize=1)
 def _source_hash() -> str:
     h = hashlib.sha256(jax.__version__.encode())
     root = pathlib.Path(__file__).parent
-    for p in sorted(root.rglob("*.py")):
-        h.update(p.read_bytes())
+    for name in _SOURCES:
+        h.update((root / f"{name}.py").read_bytes())
     return h.hexdigest()[:16]
 
 
