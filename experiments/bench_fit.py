@@ -1,9 +1,10 @@
 """Benchmark: fit the shipped 60-row N = 3 dataset with uncertainties, from a cold start.
 
 Reports the compile time of the likelihood (value and forward-mode gradient, batched
-over starts) separately from the run time of the whole fit (Adam over all starts, Newton
-finish, difference Hessian, profile intervals). Baseline in the same process: one
-likelihood evaluation, so the fit's cost is also given in evaluations.
+over starts: the one compiled function the fit uses) separately from the run time of the
+whole fit (Adam over all starts, lockstep Newton finish, difference Hessian, profile
+intervals). Baseline in the same process: one batched likelihood evaluation, so the
+fit's cost is also given in evaluations.
 
     python experiments/bench_fit.py [--starts 6]
 """
@@ -21,7 +22,7 @@ import time  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax._fit import _batched_value_and_grad, _value_and_grad, build_problem  # noqa: E402
+from granjax._fit import _batched_value_and_grad, build_problem  # noqa: E402
 
 
 def main():
@@ -36,24 +37,25 @@ def main():
     load_s = time.perf_counter() - t0
     theta = jnp.asarray(problem.fixed)[jnp.array([0, 2, 4, 5])]
     t0 = time.perf_counter()
-    _value_and_grad.lower(theta, problem).compile()
-    _batched_value_and_grad.lower(jnp.stack([theta] * args.starts), problem).compile()
+    thetas = jnp.stack([theta] * args.starts)
+    jax.block_until_ready(_batched_value_and_grad(thetas, problem))  # compiles (and caches)
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(_value_and_grad(theta, problem))
     t0 = time.perf_counter()
-    for _ in range(20):
-        out = _value_and_grad(theta, problem)
+    for _ in range(10):
+        out = _batched_value_and_grad(thetas, problem)
     jax.block_until_ready(out)
-    evaluation_s = (time.perf_counter() - t0) / 20
+    evaluation_s = (time.perf_counter() - t0) / 10
     t0 = time.perf_counter()
     result = gj.fit(dataset, starts=args.starts, progress=False)
     fit_s = time.perf_counter() - t0
     report = {
         "device": str(jax.devices()[0]), "runs": len(dataset), "starts": args.starts,
         "load_s": load_s, "compile_s": compile_s, "fit_run_s": fit_s,
-        "total_cold_s": load_s + compile_s + fit_s, "one_evaluation_s": evaluation_s,
-        "fit_in_evaluations": fit_s / evaluation_s,
+        "total_cold_s": load_s + compile_s + fit_s,
+        "one_batched_evaluation_s": evaluation_s, "fit_in_batched_evaluations": fit_s / evaluation_s,
+        "start_losses": list(result.starts_losses),
         "kappa": result.parameters["kappa"], "beta": result.parameters["beta"],
+        "stderr": result.stderr, "profile_intervals_95": result.profile_intervals,
         "converged": result.converged, "non_identifiable": list(result.non_identifiable),
     }
     print(json.dumps(report, indent=1))

@@ -1,16 +1,20 @@
 """Calibration: maximum likelihood fit of the drive map and flux shape to end counts.
 
 Unconstrained coordinates (what the optimiser moves): log κ, γ, β, α, log A (the flux
-rate, 1/s), log t_off (spin-down time, s). B = κ / f^γ with f in Hz. Fits run with
-optax L-BFGS (zoom line search) from several starts; uncertainties come from the
-Hessian of the negative log-likelihood, by central differences of its exact (autodiff)
-gradient, and profile-likelihood intervals for κ and β.
+rate, 1/s), log t_off (spin-down time, s). B = κ / f^γ with f in Hz.
+
+One compiled function does all the work: the likelihood's value and forward-mode
+gradient, vmapped over a fixed batch of parameter vectors (`Evaluator`). Every stage
+feeds it batches of that size, so it compiles once: optax Adam over all starts side by
+side (the explorer), then a damped Newton finish on all starts in lockstep
+(Levenberg–Marquardt steps; the Hessian from central differences of the exact gradient
+at the first iterate, then BFGS updates), the covariance from the difference Hessian at
+the optimum, and profile-likelihood intervals for κ and β (quadratic pins re-optimised
+by the same Newton, started from the Hessian's conditional optimum).
 """
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 import sys
 import time
 
@@ -25,17 +29,36 @@ from ._likelihood import LineModel, run_log_likelihood
 
 
 PARAMETERS = ("kappa", "gamma", "beta", "alpha", "rate", "spin_down")
-LOG_SCALED = {"kappa", "rate", "spin_down"}
+LOG_SCALED = {"kappa", "rate"}
+# The spin-down time is fitted as its square root: its best value is often 0 (a fast
+# stop barely moves the counts), which a logarithm would chase to -infinity forever; in
+# sqrt(t_off) that boundary is an ordinary stationary point at 0.
+SQRT_SCALED = {"spin_down"}
 DEFAULTS = {"kappa": None, "gamma": 2.0, "beta": 2.0, "alpha": 2.0, "rate": 1.0, "spin_down": 0.5}
 UNITS = {"kappa": "Hz^gamma", "gamma": "", "beta": "", "alpha": "", "rate": "1/s", "spin_down": "s"}
 
 
 def _to_internal(name, value):
-    return float(np.log(value)) if name in LOG_SCALED else float(value)
+    if name in LOG_SCALED:
+        return float(np.log(value))
+    return float(np.sqrt(value)) if name in SQRT_SCALED else float(value)
 
 
 def _to_physical(name, value):
-    return jnp.exp(value) if name in LOG_SCALED else value
+    if name in LOG_SCALED:
+        return jnp.exp(value)
+    return value**2 if name in SQRT_SCALED else value
+
+
+def _physical_stderr(name, internal, se):
+    """Standard error in physical units from the internal one: the delta method for
+    logarithms (value × se); for u = sqrt(t_off) the exact standard deviation of u² for
+    Gaussian u, sqrt(4 u² se² + 2 se⁴), which stays honest at the boundary u = 0."""
+    if name in LOG_SCALED:
+        return float(np.exp(internal)) * se
+    if name in SQRT_SCALED:
+        return float(np.sqrt(4 * internal**2 * se**2 + 2 * se**4))
+    return se
 
 
 class Problem(eqx.Module):
@@ -46,10 +69,6 @@ class Problem(eqx.Module):
     clustered: jax.Array
     shake_time_s: jax.Array
     fixed: jax.Array  # internal values of all parameters; free ones are overwritten
-    # Quadratic pins (weight, target) on the free coordinates: profiles reuse the same
-    # compiled optimiser by pinning one coordinate instead of removing it.
-    pin_weight: jax.Array
-    pin_target: jax.Array
     free: tuple[str, ...] = eqx.field(static=True)
     n_boxes: int = eqx.field(static=True)
     use_spin_down: bool = eqx.field(static=True)
@@ -71,8 +90,7 @@ def _negative_log_likelihood(theta, problem: Problem):
         lambda m, b, c, at: run_log_likelihood(line, m, b, c, at, A_t_off, p["gamma"],
                                                use_spin_down=problem.use_spin_down)
     )(problem.counts, B, problem.clustered, A_T)
-    pins = 0.5 * jnp.sum(problem.pin_weight * (theta - problem.pin_target) ** 2)
-    return -jnp.sum(per_run) + pins
+    return -jnp.sum(per_run)
 
 
 # Few parameters, many loops inside (bisections, RK4 with a data-dependent step count):
@@ -119,6 +137,7 @@ class FitResult(eqx.Module):
     profile_intervals: dict
     iterations: int
     gradient_norm: float
+    starts_parameters: tuple  # each start's end point (internal coordinates of `free`)
 
 
 def build_problem(dataset, *, free=("kappa", "beta", "rate", "spin_down"), fixed=None,
@@ -145,8 +164,6 @@ def build_problem(dataset, *, free=("kappa", "beta", "rate", "spin_down"), fixed
         clustered=jnp.asarray(dataset.start_clustered, dtype=bool),
         shake_time_s=jnp.asarray(shake),
         fixed=jnp.asarray([_to_internal(k, values[k]) for k in PARAMETERS]),
-        pin_weight=jnp.zeros(len(free)),
-        pin_target=jnp.zeros(len(free)),
         free=tuple(free),
         n_boxes=dataset.n_boxes,
         use_spin_down=use_spin_down,
@@ -168,104 +185,221 @@ def guess_kappa(dataset, gamma):
     return float(f_switch**gamma)
 
 
-_value_and_grad = jax.jit(jax.value_and_grad(negative_log_likelihood))
-# One compiled evaluation serves every start: vmapped over a batch of parameter vectors.
 _batched_value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(negative_log_likelihood), in_axes=(0, None)))
 
 
-def _adam(thetas, problem, *, steps, learning_rate, progress=None):
-    """optax Adam on all starts side by side (the explorer: robust far from the optimum)."""
+class Evaluator:
+    """Value and gradient of the negative log-likelihood for many parameter vectors,
+    through one compiled function of a fixed batch size (padded), so that every stage of
+    the fit reuses a single compilation. Counts the batched calls it makes."""
+
+    def __init__(self, problem: Problem, batch: int):
+        self.problem = problem
+        self.batch = int(batch)
+        self.calls = 0
+
+    def __call__(self, thetas):
+        thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
+        k = thetas.shape[0]
+        rows = -(-k // self.batch) * self.batch
+        padded = np.concatenate([thetas, np.repeat(thetas[-1:], rows - k, axis=0)])
+        values, grads = [], []
+        for i in range(0, rows, self.batch):
+            v, g = _batched_value_and_grad(jnp.asarray(padded[i:i + self.batch]), self.problem)
+            values.append(np.asarray(v))
+            grads.append(np.asarray(g))
+            self.calls += 1
+        return np.concatenate(values)[:k], np.concatenate(grads)[:k]
+
+
+def _with_pins(evaluate, pins):
+    """Add quadratic pins 0.5 Σ w (θ − t)² (rows of (w, t), one per parameter vector)."""
+    if pins is None:
+        return evaluate
+    weight, target = pins
+
+    def pinned(thetas):
+        values, grads = evaluate(thetas)
+        d = np.asarray(thetas) - target
+        return values + 0.5 * np.sum(weight * d**2, axis=1), grads + weight * d
+
+    return pinned
+
+
+def _adam(evaluate, thetas, *, steps, learning_rate, progress=None):
+    """optax Adam on all starts side by side (the explorer: robust far from the optimum).
+    Returns the best point each start visited and its loss."""
     optimiser = optax.adam(learning_rate)
-    update = jax.jit(jax.vmap(optimiser.update))
     thetas = jnp.asarray(thetas)
     state = jax.vmap(optimiser.init)(thetas)
+    update = jax.jit(jax.vmap(optimiser.update))
     best = np.full(thetas.shape[0], np.inf)
     best_thetas = np.asarray(thetas).copy()
     for k in range(steps):
-        values, grads = _batched_value_and_grad(thetas, problem)
-        values = np.asarray(values)
+        values, grads = evaluate(np.asarray(thetas))
         improved = values < best
         best = np.where(improved, values, best)
         best_thetas[improved] = np.asarray(thetas)[improved]
         # A start that wandered into a non-finite region stops moving.
-        grads = jnp.where(jnp.isfinite(values)[:, None], jnp.nan_to_num(grads), 0.0)
-        updates, state = update(grads, state)
+        grads = np.where(np.isfinite(values)[:, None], np.nan_to_num(grads), 0.0)
+        updates, state = update(jnp.asarray(grads), state)
         thetas = optax.apply_updates(thetas, updates)
-        if progress and (k + 1) % 25 == 0:
+        if progress and (k + 1) % 10 == 0:
             progress(k + 1, best)
     return best_thetas, best
 
 
-def _newton(theta, problem, *, iterations=30, tol=1e-9):
-    """Damped (Levenberg-Marquardt) Newton finish with the exact gradient and the
-    difference Hessian; returns (theta, value, max |gradient|, iterations used)."""
-    theta = np.asarray(theta, dtype=float)
-    value, grad = (np.asarray(x) for x in _value_and_grad(jnp.asarray(theta), problem))
-    damping = 1e-3
-    for it in range(iterations):
-        if np.max(np.abs(grad)) < tol * max(1.0, abs(float(value))):
-            return theta, float(value), float(np.max(np.abs(grad))), it
-        H = hessian_by_differences(theta, problem)
-        for _ in range(20):
-            scale = np.abs(np.diag(H)) + 1e-12
-            step = -np.linalg.solve(H + damping * np.diag(scale), grad)
-            trial = theta + step
-            t_value, t_grad = (np.asarray(x) for x in _value_and_grad(jnp.asarray(trial), problem))
-            if np.isfinite(t_value) and t_value <= value:
-                theta, value, grad = trial, t_value, t_grad
-                damping = max(damping / 10, 1e-12)
-                break
-            damping *= 10
-        else:
-            break
-    return theta, float(value), float(np.max(np.abs(grad))), iterations
+KAPPA_SCAN = np.linspace(-0.6, 0.6, 31)  # log-kappa offsets: 4% steps, B within x1.8
 
 
-def hessian_by_differences(theta, problem, *, rel_step=1e-4):
-    """Hessian as central differences of the exact gradient (the root polish inside the
-    likelihood is exact to first order only, so second-order autodiff would be biased)."""
-    theta = np.asarray(theta, dtype=float)
-    p = len(theta)
-    H = np.zeros((p, p))
+def _scan_coordinate(evaluate, thetas, index, offsets=KAPPA_SCAN):
+    """Move each start's coordinate `index` to the best of a grid of offsets around it,
+    the others held. κ places every transition on the frequency axis, and between the
+    discrete frequencies of the data the likelihood in κ has local optima: a grid finds
+    the right basin where a gradient method would stop at the nearest one."""
+    thetas = np.asarray(thetas, dtype=float)
+    values = []
+    for d in offsets:
+        t = thetas.copy()
+        t[:, index] += d
+        values.append(evaluate(t)[0])
+    values = np.where(np.isfinite(values), values, np.inf)
+    out = thetas.copy()
+    out[:, index] += np.asarray(offsets)[np.argmin(values, axis=0)]
+    return out
+
+
+def hessian_by_differences(evaluate, thetas, *, rel_step=1e-4):
+    """Hessians (one per row of `thetas`) as central differences of the exact gradient, all
+    2p shifted points in one batch. (The root polish inside the likelihood is exact to
+    first order only, so second-order autodiff would be biased.)"""
+    thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
+    k, p = thetas.shape
+    steps = rel_step * np.maximum(1.0, np.abs(thetas))  # (k, p)
+    shifted = []
     for j in range(p):
-        h = rel_step * max(1.0, abs(theta[j]))
-        e = np.zeros(p)
-        e[j] = h
-        g_plus = np.asarray(_value_and_grad(jnp.asarray(theta + e), problem)[1])
-        g_minus = np.asarray(_value_and_grad(jnp.asarray(theta - e), problem)[1])
-        H[:, j] = (g_plus - g_minus) / (2 * h)
-    return 0.5 * (H + H.T)
+        for sign in (1.0, -1.0):
+            t = thetas.copy()
+            t[:, j] += sign * steps[:, j]
+            shifted.append(t)
+    _, grads = evaluate(np.concatenate(shifted))
+    grads = grads.reshape(p, 2, k, p)
+    H = np.transpose((grads[:, 0] - grads[:, 1]) / (2 * steps.T[:, :, None]), (1, 2, 0))  # (k, p, p)
+    return 0.5 * (H + np.transpose(H, (0, 2, 1)))
+
+
+def _converged(values, grads, tol):
+    return np.max(np.abs(grads), axis=1) < tol * np.maximum(1.0, np.abs(values))
+
+
+REFRESH_HESSIAN = 4  # iterations between difference Hessians (BFGS updates in between)
+
+
+def _newton(evaluate, thetas, *, hessians=None, iterations=40, tol=1e-9, progress=None):
+    """Damped Newton (Levenberg–Marquardt) on all rows of `thetas` in lockstep. The
+    Hessian is the difference Hessian (every REFRESH_HESSIAN iterations; or `hessians`,
+    then never refreshed), updated by BFGS from the exact gradients in between (skipped
+    where the curvature condition fails), and made positive definite by its eigenvalues'
+    magnitudes before each damped step.
+    Returns (thetas, values, max |gradient| per row, iterations used)."""
+    theta = np.atleast_2d(np.asarray(thetas, dtype=float)).copy()
+    k, p = theta.shape
+    value, grad = evaluate(theta)
+    H = hessian_by_differences(evaluate, theta) if hessians is None else np.array(hessians, dtype=float)
+    damping = np.full(k, 1e-3)
+    rejected = np.zeros(k, dtype=int)
+    done = _converged(value, grad, tol) | ~np.isfinite(value)
+    used = 0
+    for used in range(1, iterations + 1):
+        if done.all():
+            used -= 1
+            break
+        if hessians is None and used % REFRESH_HESSIAN == 0:
+            H = np.where(done[:, None, None], H, hessian_by_differences(evaluate, theta))
+        # Saddle-free: the Hessian with its eigenvalues' magnitudes (floored), so that a
+        # step never heads uphill along a direction of negative curvature.
+        lam, V = np.linalg.eigh(H)
+        mag = np.maximum(np.abs(lam), 1e-10 * np.maximum(np.abs(lam).max(axis=1, keepdims=True), 1e-300))
+        H_pd = np.einsum("kij,kj,klj->kil", V, mag, V)
+        scale = np.abs(np.diagonal(H_pd, axis1=1, axis2=2)) + 1e-12
+        A = H_pd + damping[:, None, None] * scale[:, :, None] * np.eye(p)
+        with np.errstate(all="ignore"):
+            try:
+                step = -np.linalg.solve(A, grad[:, :, None])[:, :, 0]
+            except np.linalg.LinAlgError:
+                step = -grad / scale
+        step = np.where(done[:, None] | ~np.isfinite(step), 0.0, step)
+        trial = theta + step
+        t_value, t_grad = evaluate(trial)
+        accept = ~done & np.isfinite(t_value) & (t_value <= value)
+        # BFGS: H+ = H - H s s^T H / (s^T H s) + y y^T / (y^T s), where y^T s > 0.
+        s_vec, y_vec = step, t_grad - grad
+        ys = np.sum(y_vec * s_vec, axis=1)
+        Hs = np.einsum("kij,kj->ki", H, s_vec)
+        sHs = np.sum(s_vec * Hs, axis=1)
+        good = accept & (ys > 1e-12 * np.linalg.norm(s_vec, axis=1) * np.linalg.norm(y_vec, axis=1)) & (sHs > 0)
+        with np.errstate(all="ignore"):
+            update = (-np.einsum("ki,kj->kij", Hs, Hs) / sHs[:, None, None]
+                      + np.einsum("ki,kj->kij", y_vec, y_vec) / ys[:, None, None])
+        H = np.where(good[:, None, None], H + np.nan_to_num(update), H)
+        theta = np.where(accept[:, None], trial, theta)
+        value = np.where(accept, t_value, value)
+        grad = np.where(accept[:, None], t_grad, grad)
+        damping = np.where(accept, np.maximum(damping / 10, 1e-12), np.where(done, damping, damping * 10))
+        rejected = np.where(accept, 0, rejected + ~done)
+        # Converged; or at a minimum to rounding (small gradient, steps keep failing); or
+        # no decrease even with the tiny steps of a huge damping (stuck): stop that row.
+        done = (done | _converged(value, grad, tol) | (damping > 1e10)
+                | ((rejected >= 4) & _converged(value, grad, 1e3 * tol)))
+        if progress:
+            progress(used, value)
+    return theta, value, np.max(np.abs(grad), axis=1), used
 
 
 def fit(dataset, *, free=("kappa", "beta", "rate", "spin_down"), fixed=None, use_spin_down=True,
-        starts=6, adam_steps=150, learning_rate=0.05, seed=0, profile=("kappa", "beta"),
-        progress=True, default_shake_time_s=60.0) -> FitResult:
-    """Maximum-likelihood calibration of a `CountsDataset`; see the module docstring."""
+        starts=6, adam_steps=40, learning_rate=0.05, seed=0, profile=("kappa", "beta"),
+        progress=True, default_shake_time_s=60.0, initial=None) -> FitResult:
+    """Maximum-likelihood calibration of a `CountsDataset`; see the module docstring.
+
+    Starts: the defaults (κ guessed from where uniform starts begin to cluster) and
+    `starts - 1` random points around them, or the rows of `initial` (internal
+    coordinates of the free parameters: logarithms for `LOG_SCALED`, square roots for
+    `SQRT_SCALED`)."""
     problem = build_problem(dataset, free=free, fixed=fixed, use_spin_down=use_spin_down,
                             default_shake_time_s=default_shake_time_s)
     free = problem.free
     rng = np.random.default_rng(seed)
     center = np.asarray(problem.fixed)[[PARAMETERS.index(f) for f in free]]
-    spread = {"kappa": 0.3, "gamma": 0.2, "beta": 0.3, "alpha": 0.3, "rate": 1.5, "spin_down": 1.0}
+    # Random starts: kappa is scanned on a grid anyway; the flux rate within a factor ~2.
+    spread = {"kappa": 0.3, "gamma": 0.2, "beta": 0.3, "alpha": 0.3, "rate": 0.7, "spin_down": 0.4}
+    if initial is not None:
+        thetas0 = np.atleast_2d(np.asarray(initial, dtype=float))
+        if thetas0.shape[1] != len(free):
+            raise ValueError(f"initial has {thetas0.shape[1]} columns; the free parameters are {free}")
+        starts = thetas0.shape[0]
+    else:
+        thetas0 = np.stack([center + (0 if s == 0 else rng.normal(size=len(free)) * [spread[f] for f in free])
+                            for s in range(starts)])
     t_start = time.perf_counter()
     say = (lambda msg: print(msg, file=sys.stderr, flush=True)) if progress else (lambda msg: None)
-    thetas0 = np.stack([center + (0 if s == 0 else rng.normal(size=len(free)) * [spread[f] for f in free])
-                        for s in range(starts)])
-    explored, _ = _adam(thetas0, problem, steps=adam_steps, learning_rate=learning_rate,
+    evaluate = Evaluator(problem, batch=starts)
+    if "kappa" in free:
+        thetas0 = _scan_coordinate(evaluate, thetas0, free.index("kappa"))
+        say(f"granjax fit: kappa scanned for {starts} starts ({time.perf_counter() - t_start:.1f} s)")
+    explored, _ = _adam(evaluate, thetas0, steps=adam_steps, learning_rate=learning_rate,
                         progress=lambda k, v: say(f"granjax fit: Adam step {k}/{adam_steps}, best loss "
                                                   f"{np.nanmin(v):.6g} over {starts} starts "
                                                   f"({time.perf_counter() - t_start:.1f} s)"))
-    results = []
-    for s_index, theta0 in enumerate(explored):
-        theta, value, gnorm, used = _newton(theta0, problem)
-        say(f"granjax fit: start {s_index + 1}/{starts} Newton finish: loss {value:.6g}, "
-            f"max|grad| {gnorm:.2g} after {used} iterations ({time.perf_counter() - t_start:.1f} s)")
-        results.append((value, theta, gnorm))
-    finite = [r for r in results if np.isfinite(r[0])]
-    if not finite:
+    thetas, values, gnorms, used = _newton(
+        evaluate, explored,
+        progress=lambda it, v: say(f"granjax fit: Newton iteration {it}, losses "
+                                   f"{', '.join(f'{x:.6g}' for x in v)} ({time.perf_counter() - t_start:.1f} s)"))
+    finite = np.isfinite(values)
+    if not finite.any():
         raise RuntimeError("every fit start gave a non-finite loss; check the data and the fixed parameters")
-    value, theta, gnorm = min(finite, key=lambda r: r[0])
-    H = hessian_by_differences(theta, problem)
+    best = int(np.nanargmin(np.where(finite, values, np.inf)))
+    theta, value, gnorm = thetas[best], float(values[best]), float(gnorms[best])
+    H = hessian_by_differences(evaluate, theta)[0]
     eigenvalues, eigenvectors = np.linalg.eigh(H)
     scale = max(abs(eigenvalues).max(), 1e-300)
     weak = eigenvalues < 1e-9 * scale
@@ -281,61 +415,78 @@ def fit(dataset, *, free=("kappa", "beta", "rate", "spin_down"), fixed=None, use
     stderr = {}
     for i, name in enumerate(free):
         se = float(np.sqrt(covariance[i, i])) if np.isfinite(covariance[i, i]) and covariance[i, i] > 0 else float("nan")
-        stderr[name] = parameters[name] * se if name in LOG_SCALED else se
+        stderr[name] = _physical_stderr(name, float(theta[i]), se)
     wanted = [free.index(n) for n in profile
               if n in free and n not in non_identifiable and np.isfinite(stderr[n])]
-    intervals = profile_intervals(problem, theta, value, wanted, covariance) if wanted else {}
-    say(f"granjax fit: done ({time.perf_counter() - t_start:.1f} s)")
+    intervals = profile_intervals(evaluate, free, theta, value, wanted, H, covariance) if wanted else {}
+    say(f"granjax fit: done ({time.perf_counter() - t_start:.1f} s, {evaluate.calls} batched evaluations "
+        f"of {starts})")
     converged = bool(gnorm < 1e-3 * max(1.0, abs(value)))
     return FitResult(parameters=parameters, stderr=stderr, covariance=covariance, free=free,
                      loss=value, converged=converged, non_identifiable=tuple(non_identifiable),
-                     starts_losses=tuple(r[0] for r in results), profile_intervals=intervals,
-                     iterations=adam_steps, gradient_norm=gnorm)
+                     starts_losses=tuple(float(v) for v in values), profile_intervals=intervals,
+                     iterations=adam_steps + used, gradient_norm=gnorm,
+                     starts_parameters=tuple(tuple(float(x) for x in t) for t in thetas))
 
 
-def profile_intervals(problem, theta_hat, loss_hat, indices, covariance, *,
-                      level=3.841458820694124, points=5):
+PROFILE_OFFSETS = (1.0, 2.0, 3.0)  # standard errors either side of the optimum
+
+
+def profile_intervals(evaluate, free, theta_hat, loss_hat, indices, hessian, covariance, *,
+                      level=3.841458820694124):
     """95% profile-likelihood intervals of the free coordinates `indices` (physical units):
-    where 2 [min over the others of NLL − NLL_min] = 3.84. Each trial value pins its
-    coordinate with a stiff quadratic (so the compiled likelihood is reused) and the
-    others are re-optimised by the Newton finish; the crossing is interpolated linearly. An interval
+    where 2 [min over the others of NLL − NLL_min] = 3.84. At each trial value (1, 2 and 3
+    standard errors either side) the coordinate is held by a stiff quadratic pin and the
+    others are re-optimised by the lockstep Newton, all trial values together, starting from
+    the Hessian's conditional optimum. The crossing is interpolated in the signed root
+    ±sqrt(2 ΔNLL), which is linear in the coordinate for a quadratic profile. An interval
     reaching past 3 standard errors is reported open (NaN) on that side."""
     theta_hat = np.asarray(theta_hat, dtype=float)
+    p = len(theta_hat)
     rows, weights, targets = [], [], []
-    grid = np.concatenate([-np.linspace(0.5, 3.0, points)[::-1], np.linspace(0.5, 3.0, points)])
     for index in indices:
         se = float(np.sqrt(covariance[index, index]))
-        for g in grid:
-            w = np.zeros(len(theta_hat))
-            w[index] = 1e8 / se**2
-            t = theta_hat.copy()
-            t[index] += g * se
-            rows.append((index, g * se))
-            weights.append(w)
-            targets.append(t)
-    values = []
-    for w, t in zip(weights, targets):
-        pinned = dataclasses.replace(problem, pin_weight=jnp.asarray(w), pin_target=jnp.asarray(t))
-        theta_p, _, _, _ = _newton(t, pinned, iterations=15)
-        values.append(float(_value_and_grad(jnp.asarray(theta_p), problem)[0]))
-    values = 2 * (np.asarray(values) - loss_hat)
+        others = [j for j in range(p) if j != index]
+        for sign in (-1.0, 1.0):
+            for g in PROFILE_OFFSETS:
+                delta = sign * g * se
+                t = theta_hat.copy()
+                t[index] += delta
+                if others:  # conditional optimum of the quadratic model
+                    H_oo = hessian[np.ix_(others, others)]
+                    t[others] -= np.linalg.solve(H_oo, hessian[others, index] * delta)
+                w = np.zeros(p)
+                w[index] = 1e8 / se**2
+                rows.append((index, delta))
+                weights.append(w)
+                targets.append(t)
+    weights, targets = np.array(weights), np.array(targets)
+    pinned = _with_pins(evaluate, (weights, targets))
+    H0 = np.array([hessian + np.diag(w) for w in weights])
+    theta_p, _, _, _ = _newton(pinned, targets, hessians=H0, iterations=12)
+    values, _ = evaluate(theta_p)
+    root = np.sqrt(np.maximum(2 * (values - loss_hat), 0.0))
+    target_root = np.sqrt(level)
 
-    def crossing(offs, vals):
-        prev_o, prev_v = 0.0, 0.0
-        for o, v in zip(offs, vals):
-            if v >= level:
-                return prev_o + (level - prev_v) * (o - prev_o) / (v - prev_v)
-            prev_o, prev_v = o, v
+    def crossing(offs, roots):
+        prev_o, prev_r = 0.0, 0.0
+        for o, r in zip(offs, roots):
+            if r >= target_root:
+                return prev_o + (target_root - prev_r) * (o - prev_o) / (r - prev_r)
+            prev_o, prev_r = o, r
         return np.nan
 
     out = {}
     for index in indices:
         sel = [k for k, (i, _) in enumerate(rows) if i == index]
         offs = np.array([rows[k][1] for k in sel])
-        vals = values[sel]
-        lo = crossing(offs[offs < 0][::-1], vals[offs < 0][::-1])
-        hi = crossing(offs[offs > 0], vals[offs > 0])
-        name = problem.free[index]
+        r = root[sel]
+        neg, pos = offs < 0, offs > 0
+        order_neg = np.argsort(-offs[neg])  # nearest first
+        order_pos = np.argsort(offs[pos])
+        lo = crossing(offs[neg][order_neg], r[neg][order_neg])
+        hi = crossing(offs[pos][order_pos], r[pos][order_pos])
+        name = free[index]
         out[name] = (float(_to_physical(name, theta_hat[index] + lo)),
                      float(_to_physical(name, theta_hat[index] + hi)))
     return out

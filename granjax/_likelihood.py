@@ -13,20 +13,28 @@ $$\Phi(n) = \sum_k G(n_k),\qquad G(n) = \int_0^n \ln F(x)\,dx
  = \alpha (n \ln n - n) - \frac{N^2 B\, n^{\beta+1}}{\beta+1} + \text{const}\cdot n ,$$
 
 whose stationary points on the simplex are exactly the equilibria (F equal in every box).
-A metastable state $a$ is left over the saddle $s$ at the Kramers rate
-$r = \nu\, e^{-P[\Phi(s)-\Phi(a)]}$ with $\nu = m\sqrt{|h'(x_a) h'(x_s)|}/2\pi$ (the
-mean-field rates on the line at the well and the saddle; m = N saddles around the uniform
-state, 1 from a cluster); in shaking time T the probability of having switched is
-$1 - e^{-r A T}$, with A the flux rate per second (parameter `rate`). Outside
-the bistable range the switch is deterministic: a uniform start clusters for
-$B \ge B_\mathrm{bif}$; a clustered start below $B_\mathrm{sn}$ follows the flow.
+The switching times come from the line's reduced diffusion
+$dx = h\,dt + \sqrt{2D/P}\,dW$, whose drift is the mean-field rate h and whose
+stationary law is $e^{-P\Phi}$ (`diffusivity`): the first two moments of the
+first-passage time (`passage_time_moments`, exact for a 1-D diffusion) fix a Weibull law
+(a Weibull law, `passage_time_law`). That one formula covers Kramers' exponential escape over a
+high barrier (it reproduces Kramers' rate, N saddles around the uniform state), the
+marginal cases where Kramers' prefactor vanishes (near $B_\mathrm{sn}$ and
+$B_\mathrm{bif}$), and passages with no barrier left (a uniform start above
+$B_\mathrm{bif}$, a clustered start through the fold's ghost below $B_\mathrm{sn}$,
+including the slow first drain of the full box), which are nearly deterministic. The
+probability of having passed in shaking time T is the law's distribution function at
+$A T$, with A the flux rate per second (parameter `rate`).
 
-**Finite shaking time.** A clustered start that has not switched is at the state the
+**Finite shaking time.** A clustered start that has not left is at the state the
 mean-field flow reaches from $(1, 0, \dots)$ in time $A T$ (with weak shaking the full
-box leaks so slowly that it stays near $(1, 0, \dots)$ — not at the equilibrium); a
-uniform start that clustered is where the flow from just past the saddle (a distance
-$1/(2\sqrt P)$) has drained the low boxes in $A T$ (slowly: the flux out of a nearly
-empty box is ~ n²).
+box leaks so slowly that it stays near $(1, 0, \dots)$ — not at the equilibrium). A
+uniform start that clustered left the uniform state at a random time $s$ (that law,
+conditioned on $s < A T$) and has since drained its low boxes along the mean-field flow
+from just past the saddle (a distance $1/(2\sqrt P)$) for the remaining time
+$d = A T - s$ (slowly: the flux out of a nearly empty box is ~ n²). A run that escaped
+late is caught half drained, so the end state is a mixture over d
+(`switch_time_nodes`).
 
 **Spin-down.** Counting happens at rest after the shaker stops over $t_\mathrm{off}$
 (f falls linearly, so $B(t) = B_0 (1 - t/t_\mathrm{off})^{-\gamma}$): the mean-field flow
@@ -82,7 +90,7 @@ class LineModel(eqx.Module):
         return self.alpha * self.N ** (self.beta - 2) / self.beta
 
 
-def _bisect(f, lo, hi, iterations=80):
+def _bisect(f, lo, hi, iterations=56):
     """Root of f on [lo, hi] with f(lo) > 0 > f(hi) (or the reverse), fixed iterations."""
     f_lo = f(lo)
 
@@ -101,6 +109,9 @@ def _polish(h, x0):
     # root by the implicit function theorem (dx/dθ = -h_θ / h_x), value unchanged.
     x0 = jax.lax.stop_gradient(x0)
     slope = jax.lax.stop_gradient(jax.grad(h)(x0))
+    # (A double root — the saddle passing through the uniform state at B_bif — has zero
+    # slope; keep the value there rather than divide by zero.)
+    slope = jnp.where(jnp.abs(slope) > 1e-300, slope, 1.0)
     return x0 - h(x0) / slope
 
 
@@ -117,28 +128,67 @@ def line_equilibria(line: LineModel, B):
         left = h(c) < h(d)
         return jnp.where(left, a, c), jnp.where(left, d, b)
 
-    a, b = jax.lax.fori_loop(0, 90, golden, (jnp.asarray(1e-14), jnp.asarray(top)))
+    # 60 steps shrink the bracket 0.618^60 ~ 3e-13 times: x_min only separates the roots.
+    a, b = jax.lax.fori_loop(0, 60, golden, (jnp.asarray(1e-14), jnp.asarray(top)))
     x_min = jax.lax.stop_gradient(0.5 * (a + b))
     exists = h(x_min) < 0
     x_c = _polish(h, _bisect(h, jnp.asarray(1e-300), x_min))
     below_bif = B < line.B_bif()
     x_s = _polish(h, _bisect(h, x_min, top * (1 - 1e-12)))
-    x_c = jnp.where(exists, x_c, x_min)
+    # Below the fold x_min is the ghost's bottleneck, which the likelihood uses: polished
+    # as the root of h' so that its derivatives are exact too.
+    x_c = jnp.where(exists, x_c, _polish(jax.grad(h), x_min))
     x_s = jnp.where(exists & below_bif, x_s, top)
     return x_c, x_s, exists
 
 
-MAX_TIME_STEP = 0.25  # model time units; RK4 is stable for |h'| dt < 2.8 and |h'| <~ 3 here
+def uniform_exit(line: LineModel, B, x_s, delta):
+    r"""Where a run from the uniform state counts as having left it: `delta` past the
+    saddle, $x_\mathrm{exit} = 1/N - \delta - w\,\mathrm{softplus}(y/w)$ with
+    $y = 1/N - x_s$ and $w = \delta/2$.
+
+    For N >= 3 the saddle passes through the uniform state at $B_\mathrm{bif}$
+    (transcritically, onto the two-high side $x_s > 1/N$), so y changes sign smoothly
+    and so does the exit: $x_s - \delta$ below $B_\mathrm{bif}$, $1/N - \delta$ above.
+    A plain min(x_s, 1/N) would put a kink in the likelihood at $B_\mathrm{bif}$.
+    """
+    N = line.N
+    top = 1.0 / N
+    saddle = x_s
+    if N >= 3:
+        h = lambda x: line.h(x, B)  # noqa: E731
+        two_high = _polish(h, _bisect(h, top * (1 + 1e-12), (1.0 / (N - 1)) * (1 - 1e-12)))
+        saddle = jnp.where(B <= line.B_bif(), x_s, two_high)  # x_s = 1/N at B_bif itself
+        # Within ~1e-3 of the uniform state h is too flat there to bracket the saddle in
+        # double precision (h ~ y (B - B_bif) sits below rounding): take the
+        # transcritical normal form y = -2 h'/h'' at 1/N and Newton on h(1/N + y)/y,
+        # which has the saddle, not the uniform state, as its root.
+        hy = lambda y: line.h(top + y, B)  # noqa: E731
+        y = -2 * jax.grad(hy)(0.0) / jax.grad(jax.grad(hy))(0.0)
+        near = jnp.abs(y) < 1e-3
+        q = lambda y: hy(y) / y  # noqa: E731
+        for _ in range(3):
+            moving = jnp.abs(y) > 1e-9
+            y_safe = jnp.where(moving, y, 1e-9)
+            y = jnp.where(moving, y_safe - q(y_safe) / jax.grad(q)(y_safe), y)
+        saddle = jnp.where(near, top + y, saddle)
+    w = delta / 2
+    return top - delta - w * jax.nn.softplus((top - saddle) / w)
+
+
+MAX_TIME_STEP = 0.5  # model time units; RK4 is stable for |h'| dt < 2.8 and |h'| <~ 3 here;
+# halving it changes the shipped data's log-likelihood by 1e-6
 RK4_HORIZON = 1000.0  # beyond this, implicit Euler on geometric steps (L-stable, cheap)
 LONG_STEPS = 48
 
 
-def _flow_on_line(line: LineModel, x0, B_of_t, t1):
+def _flow_on_line(line: LineModel, x0, B_of_t, t1, *, long_tail: bool = True):
     """x(t1) under dx/dt = h(x, B(t)).
 
     Classical RK4 with steps of at most MAX_TIME_STEP up to RK4_HORIZON, then implicit
     Euler on LONG_STEPS geometrically growing steps (the flow there is near its fixed
-    point or frozen, so first order suffices and stability is what matters). A
+    point or frozen, so first order suffices and stability is what matters);
+    `long_tail=False` stops at RK4_HORIZON and saves those steps. A
     hand-written 1-D integrator rather than diffrax: the likelihood is differentiated in
     forward mode (see `granjax._fit`), and this loop compiles in a fraction of the time.
     """
@@ -158,29 +208,195 @@ def _flow_on_line(line: LineModel, x0, B_of_t, t1):
         return k + 1.0, jnp.clip(x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4), 0.0, top)
 
     _, x = jax.lax.while_loop(lambda c: c[0] < n_steps, step, (jnp.asarray(0.0), x0))
+    if not long_tail:
+        return x
     # Remaining time, if any, on geometric implicit Euler steps.
     rest = jnp.maximum(t1 - t_rk, 0.0)
     ratio = 1.25
     first = rest * (ratio - 1) / (ratio**LONG_STEPS - 1)
 
-    def long_step(k, carry):
-        t, x = carry
+    def long_step(carry):
+        k, t, x = carry
         h_k = first * ratio**k
         y = x
         for _ in range(8):  # Newton on y - x - h_k f(t + h_k, y) = 0
             r = y - x - h_k * f(t + h_k, y)
             dr = 1 - h_k * jax.grad(lambda z: f(t + h_k, z))(y)
             y = jnp.clip(y - r / jnp.where(jnp.abs(dr) > 1e-300, dr, 1.0), 0.0, top)
-        return t + h_k, y
+        return k + 1.0, t + h_k, y
 
-    _, x = jax.lax.fori_loop(0, LONG_STEPS, long_step, (t_rk, x))
+    # A while loop with no trips when no time is left (the usual case: A T < 1000), so
+    # the tail costs nothing then, also under vmap.
+    n_long = jnp.where(rest > 0, float(LONG_STEPS), 0.0)
+    _, _, x = jax.lax.while_loop(lambda c: c[0] < n_long, long_step, (jnp.asarray(0.0), t_rk, x))
     return jnp.clip(x, 0.0, top)
 
 
+SPIN_DOWN_LOG_RANGE = 12.0  # u = log(B/B0) in [0, 12]: B has grown 1.6e5-fold, all frozen
+SPIN_DOWN_STEPS = 32  # 1e-6 typical, 4e-5 at the slowest (A t_off = 8) against Radau
+MAX_SPIN_DOWN = 8.0  # A t_off; RK4 in u is stable up to |h'| A t_off du / gamma ~ 2.8
+
+
 def spin_down(line: LineModel, x, B0, A_t_off, gamma):
-    """Low-box fraction after the shaker stops over A·t_off (model time units)."""
-    end = A_t_off * (1 - 1e-4)
-    return _flow_on_line(line, x, lambda t: B0 * (1 - t / A_t_off) ** (-gamma), end)
+    r"""Low-box fraction after the shaker stops over A·t_off (model time units).
+
+    f falls linearly to 0, so $B(t) = B_0 (1 - t/t_\mathrm{off})^{-\gamma}$ diverges at
+    the end. In $u = \ln(B/B_0)$ the drive is smooth and the flow is
+    $dx/du = (A t_\mathrm{off}/\gamma)\, e^{-u/\gamma}\, h(x, B_0 e^u)$, whose rate dies
+    off double-exponentially as the fluxes freeze: SPIN_DOWN_STEPS fixed RK4 steps over
+    $u \in [0, 12]$, so the result is smooth in every parameter (no data-dependent step
+    count). A·t_off is capped at MAX_SPIN_DOWN (8 flux times, far slower than a shaker
+    stops), where the fixed steps stop being stable.
+    """
+    top = 1.0 / line.N
+    scale = jnp.minimum(A_t_off, MAX_SPIN_DOWN) / gamma
+    du = SPIN_DOWN_LOG_RANGE / SPIN_DOWN_STEPS
+    f = lambda u, y: scale * jnp.exp(-u / gamma) * line.h(jnp.clip(y, 0.0, top), B0 * jnp.exp(u))  # noqa: E731
+
+    def step(k, y):
+        u = k * du
+        k1 = f(u, y)
+        k2 = f(u + du / 2, y + du / 2 * k1)
+        k3 = f(u + du / 2, y + du / 2 * k2)
+        k4 = f(u + du, y + du * k3)
+        return jnp.clip(y + du / 6 * (k1 + 2 * k2 + 2 * k3 + k4), 0.0, top)
+
+    return jax.lax.fori_loop(0, SPIN_DOWN_STEPS, step, x)
+
+
+def diffusivity(line: LineModel, x, B):
+    r"""D(x) of the line's reduced diffusion $dx = h\,dt + \sqrt{2D/P}\,dW$, fixed by
+    $h = -D\,\Phi'$ so that its stationary law is the product form $e^{-P\Phi}$:
+    $D = L(F_\mathrm{high}, F_\mathrm{low})/(N-1)$ with L the logarithmic mean."""
+    N = line.N
+    low = line.F(jnp.maximum(x, MIN_FRACTION), B)
+    d = jnp.log(line.F(1 - (N - 1) * x, B)) - jnp.log(low)
+    small = jnp.abs(d) < 1e-8
+    ratio = jnp.where(small, 1 + d / 2, jnp.expm1(d) / jnp.where(small, 1.0, d))
+    return low * ratio / (N - 1)
+
+
+# Quadrature nodes of the first-passage integrals, evenly spaced in sqrt(x): the well and
+# barrier widths (~1/sqrt(P Phi''), about 0.014 in sqrt(x) at P = 600 in a low box) span
+# several node spacings. More beads need more nodes.
+PASSAGE_NODES = 96
+LOG_ZERO = -1e4  # log of an empty integral: finite, so that gradients stay finite
+
+
+def _log_trapezoid_cells(log_f, widths):
+    """log of the trapezoid cells 0.5 (f_i + f_{i+1}) w_i, from log f."""
+    return jnp.logaddexp(log_f[1:], log_f[:-1]) + jnp.log(0.5 * widths)
+
+
+def _log_cumulative(log_cells):
+    """log of the running sums 0, c_0, c_0 + c_1, ... (one more entry than cells).
+
+    Shifted by the largest cell only (cheap to compile, unlike a log-space scan): sums
+    more than e^-700 below the largest cell come out as LOG_ZERO, and they are
+    negligible in every integral here, which the largest cells dominate."""
+    shift = jax.lax.stop_gradient(jnp.max(log_cells))
+    sums = jnp.cumsum(jnp.exp(log_cells - shift))
+    log_sums = jnp.where(sums > 0, jnp.log(jnp.where(sums > 0, sums, 1.0)) + shift, LOG_ZERO)
+    return jnp.concatenate([jnp.full((1,), LOG_ZERO), jnp.maximum(log_sums, LOG_ZERO)])
+
+
+def passage_time_moments(line: LineModel, B, P, x_from, x_to, nodes: int = PASSAGE_NODES):
+    r"""Mean and second moment of the first-passage time from `x_from` to `x_to` (model
+    time units) of the line's diffusion $dx = h\,dt + \sqrt{2D/P}\,dW$, reflected at
+    `x_from`: with $w = (P/D)\,e^{-P\Phi}$ and all integrals taken from `x_from` outward,
+
+    $$T_1(x) = \int_x^{x_\mathrm{to}} dy\, e^{P\Phi(y)} \int^{y} w\,dz, \qquad
+      T_2 = 2\int^{x_\mathrm{to}} dy\, e^{P\Phi(y)} \int^{y} w\,T_1\,dz,$$
+
+    exact for a 1-D diffusion (the backward equations $(D/P) T_n'' + h T_n' = -n T_{n-1}$).
+    They hold through every regime: Kramers escape over a barrier (then $T_2 \approx 2T_1^2$,
+    an exponential law), a passage with no barrier left (near and beyond a fold, or away
+    from an unstable state: $T_2 \approx T_1^2$, nearly deterministic) and the marginal cases
+    between, where Kramers' prefactor would vanish. Trapezoid rule in log space on nodes
+    evenly spaced in sqrt(x). Returns (log T_1, log T_2).
+    """
+    root = jnp.linspace(jnp.sqrt(x_from), jnp.sqrt(x_to), nodes)
+    x = root**2
+    widths = jnp.abs(jnp.diff(x))
+    phi = P * jax.vmap(lambda v: line.potential(v, B))(x)
+    log_w = -phi + jnp.log(P / jax.vmap(lambda v: diffusivity(line, v, B))(x))
+    log_inner = _log_cumulative(_log_trapezoid_cells(log_w, widths))
+    log_outer = phi + log_inner
+    # T_1(x_i) = integral of the outer integrand from x_i to x_to: a reversed running sum.
+    log_T1 = _log_cumulative(_log_trapezoid_cells(log_outer, widths)[::-1])[::-1]
+    log_inner2 = _log_cumulative(_log_trapezoid_cells(log_w + log_T1, widths))
+    log_T2 = jnp.log(2.0) + logsumexp(_log_trapezoid_cells(phi + log_inner2, widths))
+    return log_T1[0], log_T2
+
+
+def passage_time_law(log_T1, log_T2):
+    r"""(shape k, log scale) of the Weibull law $P(T \le t) = 1 - e^{-(t/\lambda)^k}$ with
+    the passage time's coefficient of variation, $\Gamma(1+2/k)/\Gamma(1+1/k)^2 =
+    1 + \mathrm{CV}^2$ (solved by Newton in log k from Justus' $k \approx
+    \mathrm{CV}^{-1.086}$), and its mean, $\lambda = T_1/\Gamma(1 + 1/k)$. k = 1 is Kramers'
+    exponential escape; a nearly deterministic passage has large k. Kept in [0.5, 100].
+    (Weibull rather than gamma: its distribution function is closed-form, cheap to
+    differentiate in its shape.)"""
+    gammaln = jax.scipy.special.gammaln
+    log_ratio = jnp.clip(log_T2 - 2 * log_T1, 2e-4, 2.5)  # log(1 + CV^2), k in ~[0.5, 100]
+    log_k = -0.543 * jnp.log(jnp.expm1(log_ratio))  # Justus' approximation, then Newton
+    excess = lambda lk: gammaln(1 + 2 * jnp.exp(-lk)) - 2 * gammaln(1 + jnp.exp(-lk)) - log_ratio  # noqa: E731
+    for _ in range(4):
+        log_k = log_k - excess(log_k) / jax.grad(excess)(log_k)
+    shape = jnp.clip(jnp.exp(log_k), 0.5, 100.0)
+    log_scale = log_T1 - gammaln(1 + 1 / shape)
+    return shape, log_scale
+
+
+def passage_probability(shape, log_scale, t):
+    """P(passage time <= t) under the Weibull law (shape, exp(log_scale)). The scale is
+    carried as a logarithm: over a high barrier it overflows (e^{P ΔΦ})."""
+    z = jnp.exp(shape * (jnp.log(jnp.maximum(t, 1e-300)) - log_scale))
+    return jnp.where(t > 0, -jnp.expm1(-z), 0.0)
+
+
+# Nodes of the switching-time mixture (uniform start, runs that clustered). They are
+# spaced evenly in sqrt(x), the variable in which the count noise of a low box (variance
+# ~ P x / alpha) has constant width, 1/(2 sqrt(alpha P)) ~ 0.014 at P = 600: the spacing
+# (sqrt(x_s) - sqrt(x_c)) / 63 <~ 0.006 resolves it.
+SWITCH_NODES = 64
+SPIN_DOWN_STRIDE = 7  # (SWITCH_NODES - 1) % SPIN_DOWN_STRIDE == 0: the last node is an anchor
+
+
+def switch_time_nodes(line: LineModel, B, x_start, x_end, x_attractor, shape, log_scale, S,
+                      nodes: int = SWITCH_NODES):
+    r"""Where a run that escaped at a random time is at the end, as weighted nodes.
+
+    The run leaves at a time s with the Weibull law (`shape`, exp(`log_scale`)) conditioned on
+    $s \le S$ ($S = A T$), then drains along $dx/dt = h(x)$ from `x_start` for
+    $d = S - s$; `x_end` is where a full drain ($d = S$) gets to. Nodes $x_i$ run from
+    `x_start` to `x_end` evenly in $\sqrt x$; the drain clock
+    $d(x) = \int_x^{x_\mathrm{start}} dx'/|h(x')|$ comes from the trapezoid rule in
+    $\ln|x - x^*|$, x* the attractor the drain heads for (cut at S); node i carries the
+    probability that d falls in its cell, $P(d \le D) = [G(S) - G(S - D)]/G(S)$ with G
+    the law's distribution function.
+
+    Returns (x_nodes, log_weights), the weights summing to 1.
+    """
+    u = jnp.linspace(0.0, 1.0, nodes)
+    # (The floor keeps d sqrt(x)/dx finite at a clustered start, x_start = 0.)
+    r0, r1 = jnp.sqrt(jnp.maximum(x_start, 1e-30)), jnp.sqrt(jnp.maximum(x_end, 1e-30))
+    root = r0 + (r1 - r0) * u
+    x = root**2
+    rate = jnp.abs(jax.vmap(lambda xi: line.h(xi, B))(x))
+    # dt = |dx|/|h| = |x - x*| dw/|h| with w = log|x - x*|: near the attractor x* the
+    # integrand |x - x*|/|h| tends to 1/|h'(x*)|, smooth, where 1/|h| itself diverges.
+    gap = jnp.maximum(jnp.abs(x - x_attractor), 1e-300)
+    w = jnp.log(gap)
+    g = gap / jnp.maximum(rate, 1e-300)
+    clock = jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (g[1:] + g[:-1]) * jnp.abs(jnp.diff(w)))])
+    clock = jnp.minimum(clock, S)
+    # Cell edges: midpoints of the clock, then [0, ., ..., S].
+    edges = jnp.concatenate([jnp.zeros(1), 0.5 * (clock[1:] + clock[:-1]), jnp.full((1,), S)])
+    G_S = passage_probability(shape, log_scale, S)
+    cdf = (G_S - passage_probability(shape, log_scale, S - edges)) / jnp.maximum(G_S, 1e-300)
+    weights = jnp.maximum(jnp.diff(jnp.clip(cdf, 0.0, 1.0)), 0.0)
+    return x, jnp.log(jnp.maximum(weights, 1e-300))
 
 
 def curvature(line: LineModel, n, B):
@@ -239,40 +455,48 @@ def run_log_likelihood(line: LineModel, counts, B, clustered_start, A_T, A_t_off
     counts = counts.astype(jnp.float64)
     x_c, x_s, exists = line_equilibria(line, B)
     uniform = 1.0 / N
-    Phi_u = line.potential(jnp.asarray(uniform), B)
-    barrier_from_uniform = jnp.maximum(line.potential(x_s, B) - Phi_u, 0.0)
-    barrier_from_cluster = jnp.maximum(line.potential(x_s, B) - line.potential(x_c, B), 0.0)
-    unstable_uniform = B >= line.B_bif()
-    # Kramers prefactor of the 1-D reduction: sqrt(|lambda_well lambda_saddle|) / (2 pi), with
-    # lambda = h'(x) the mean-field rates on the line; N equivalent saddles around the
-    # uniform state (one per box that can take the cluster), one back from a cluster.
-    slope = jax.grad(lambda x: line.h(x, B))
-    lam_s = jnp.abs(slope(x_s))
-    prefactor_u = line.N * jnp.sqrt(jnp.abs(slope(jnp.asarray(uniform))) * lam_s) / (2 * jnp.pi)
-    prefactor_c = jnp.sqrt(jnp.abs(slope(x_c)) * lam_s) / (2 * jnp.pi)
-    switch = lambda barrier, nu: -jnp.expm1(-A_T * nu * jnp.exp(-P * barrier))  # noqa: E731
-    p_cluster_from_uniform = jnp.where(unstable_uniform, 1.0,
-                                       jnp.where(exists, switch(barrier_from_uniform, prefactor_u), 0.0))
-    p_uniform_from_cluster = jnp.where(exists & ~unstable_uniform,
-                                       switch(barrier_from_cluster, prefactor_c), 0.0)
-    # Finite time. A clustered start that did not switch is where the flow from (1, 0, ..)
+    delta = 0.5 / jnp.sqrt(P)  # "past the saddle": half a count-noise width
+    # Leaving the uniform state: from 1/N to just past the saddle (or past the uniform
+    # state itself above B_bif). Below B_sn there is no cluster to go to.
+    x_exit = uniform_exit(line, B, x_s, delta)
+    # Leaving a clustered start: from the full box (x = 0, floored at half a bead) to just
+    # past the saddle, or past the bottleneck of the fold's ghost below B_sn (x_c is the
+    # bottleneck there). The passage includes the slow first drain of the full box.
+    x_return = jnp.where(exists, jnp.minimum(x_s + delta, uniform), jnp.minimum(x_c + delta, uniform))
+    x_from = jnp.where(clustered_start, 0.5 / P, uniform)
+    x_to = jnp.where(clustered_start, x_return, x_exit)
+    shape, log_scale = passage_time_law(*passage_time_moments(line, B, P, x_from, x_to))
+    p_passed = passage_probability(shape, log_scale, A_T)
+    p_cluster = jnp.where(clustered_start, 1 - p_passed, jnp.where(exists, p_passed, 0.0))
+    # Finite time. A clustered start that has not passed is where the flow from (1, 0, ..)
     # has got to; a uniform start that clustered has drained its low boxes from just past
-    # the saddle (or from the uniform state, above B_bif) for the shaking time. Both
-    # approaches are slow (the flux out of a nearly empty box is ~ n^2), so the
-    # equilibrium itself would misread the counts.
-    x_start = jnp.where(clustered_start, 0.0, jnp.minimum(x_s, uniform) - 0.5 / jnp.sqrt(P))
+    # the saddle for the time left after its escape. Both approaches are slow (the flux
+    # out of a nearly empty box is ~ n^2), so the equilibrium itself would misread the
+    # counts.
+    x_start = jnp.where(clustered_start, 0.0, x_exit)
     x_cluster_end = _flow_on_line(line, x_start, lambda t: B, A_T)
-    p_cluster = jnp.where(clustered_start, 1 - p_uniform_from_cluster, p_cluster_from_uniform)
-    g_low = curvature(line, x_cluster_end, B)
-    g_high = curvature(line, 1 - (N - 1) * x_cluster_end, B)
+    # A uniform start that clustered escaped at a random time and drained for the rest of
+    # the shaking time; a clustered start that stayed is at the end of the full flow: all
+    # weight on the last node.
+    x_nodes, log_w = switch_time_nodes(line, B, x_start, x_cluster_end, x_c, shape, log_scale, A_T)
+    log_w = jnp.where(clustered_start, jnp.where(jnp.arange(SWITCH_NODES) == SWITCH_NODES - 1, 0.0, -jnp.inf),
+                      log_w)
+    g_low = curvature(line, x_nodes, B)
+    g_high = curvature(line, 1 - (N - 1) * x_nodes, B)
     if use_spin_down:
-        x_counted = spin_down(line, x_cluster_end, B, A_t_off, gamma)
+        # Spin-down is a smooth, monotone map of the fraction: computed at every
+        # SPIN_DOWN_STRIDE-th node (the last one, where a full drain or a clustered start
+        # sits, included) and interpolated between, in sqrt(x) like the nodes.
+        anchors = jnp.arange(0, SWITCH_NODES, SPIN_DOWN_STRIDE)
+        shift = jax.vmap(lambda x: x - spin_down(line, x, B, A_t_off, gamma))(x_nodes[anchors])
+        x_counted = x_nodes - jnp.interp(jnp.arange(SWITCH_NODES), anchors, shift)
         # Beads leave the low boxes during spin-down: their spread thins with their mean.
-        g_low = g_low * x_cluster_end / jnp.maximum(x_counted, MIN_FRACTION)
-        x_cluster_end = x_counted
+        g_low = g_low * x_nodes / jnp.maximum(x_counted, MIN_FRACTION)
+        x_nodes = x_counted
     g_uniform = jnp.full((N,), curvature(line, jnp.asarray(uniform), B))
     log_uniform = log_counts_gaussian(counts, jnp.full((N,), uniform), g_uniform)
-    log_cluster = _log_counts_given_line(counts, x_cluster_end, g_low, g_high)
+    log_cluster = logsumexp(log_w + jax.vmap(lambda x, gl, gh: _log_counts_given_line(counts, x, gl, gh))(
+        x_nodes, g_low, g_high))
     tiny = 1e-300
     return logsumexp(jnp.stack([jnp.log(jnp.maximum(1 - p_cluster, tiny)) + log_uniform,
                                 jnp.log(jnp.maximum(p_cluster, tiny)) + log_cluster]))

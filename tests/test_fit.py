@@ -70,12 +70,16 @@ def _small_dataset():
 
 def test_likelihood_gradient_matches_finite_differences():
     problem = build_problem(_small_dataset())
-    theta = jnp.asarray([np.log(640.0), 2.05, np.log(0.8), np.log(0.6)])
+    # (kappa, beta, log A, sqrt(t_off)); at 30 Hz the clustered start is below B_sn, so the
+    # ghost's bottleneck enters too.
+    theta = jnp.asarray([np.log(640.0), 2.05, np.log(0.8), np.sqrt(0.6)])
     g = jax.jit(jax.grad(negative_log_likelihood))(theta, problem)
     nll = jax.jit(negative_log_likelihood)
     for j in range(4):
-        fd = central_difference(lambda t: nll(theta.at[j].set(t), problem), float(theta[j]), rel_step=1e-6)
-        np.testing.assert_allclose(g[j], fd, rtol=1e-5, atol=1e-6)
+        # Steps of 1e-5: the fixed-step flow changes its step count with A T, which puts
+        # jumps of ~1e-8 in the likelihood, too small to matter but not to a 1e-6 step.
+        fd = central_difference(lambda t: nll(theta.at[j].set(t), problem), float(theta[j]), rel_step=1e-5)
+        np.testing.assert_allclose(g[j], fd, rtol=2e-5, atol=1e-6)
 
 
 def test_fit_rejects_bad_requests():

@@ -1,0 +1,163 @@
+"""The finite-time switching likelihood's pieces, each against an independent method:
+first-passage moments against a finite-difference solve of the backward equations, the
+spin-down flow against scipy's Radau, the switching-time mixture against sampling, the
+exit point against direct root finding, and smoothness through B_bif."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.special import gamma as gamma_function
+
+from granjax import _likelihood as L
+
+
+LINE3 = L.LineModel(N=3, alpha=jnp.asarray(2.0), beta=jnp.asarray(2.0))
+
+
+def backward_equation_moments(line, B, P, x_from, x_to, points=4001):
+    """T1, T2 at x_from from (D/P) T'' + h T' = -n T_{n-1} by central differences on a
+    uniform grid, reflecting (T' = 0) at x_from and absorbing (T = 0) at x_to."""
+    x = np.linspace(x_from, x_to, points)
+    dx = x[1] - x[0]
+    h = np.asarray(jax.vmap(lambda v: line.h(v, B))(jnp.asarray(x)))
+    a = np.asarray(jax.vmap(lambda v: L.diffusivity(line, v, B))(jnp.asarray(x))) / P
+    n = points - 1  # unknowns T_0 .. T_{n-1}; T_n = 0
+    M = np.zeros((n, n))
+    for i in range(n):
+        M[i, i] = -2 * a[i] / dx**2
+        if i == 0:
+            M[0, 1] = 2 * a[0] / dx**2  # ghost point T_{-1} = T_1 (and the drift term vanishes)
+            continue
+        M[i, i - 1] = a[i] / dx**2 - h[i] / (2 * dx)
+        if i + 1 < n:
+            M[i, i + 1] = a[i] / dx**2 + h[i] / (2 * dx)
+    T1 = np.linalg.solve(M, -np.ones(n))
+    T2 = np.linalg.solve(M, -2 * T1)
+    return T1[0], T2[0]
+
+
+@pytest.mark.parametrize("B, start, P", [(0.88, "uniform", 300.0), (1.1, "uniform", 300.0),
+                                         (0.8, "clustered", 60.0), (0.72, "clustered", 300.0)])
+def test_passage_moments_match_backward_equation(B, start, P):
+    # Uniform starts below B_bif escape over a barrier; above it, they leave an unstable
+    # state. Clustered starts leave a cluster well (B = 0.8) or pass the fold's ghost
+    # (B = 0.72 < B_sn): four different regimes of the same formula. (The dense
+    # difference solve loses digits once T ~ e^{P barrier} passes ~1e10, hence P = 60 for
+    # the deep cluster well.)
+    x_c, x_s, exists = (float(v) for v in jax.jit(L.line_equilibria)(LINE3, B))
+    delta = 0.5 / np.sqrt(P)
+    if start == "uniform":
+        x_from, x_to = 1 / 3, min(x_s, 1 / 3) - delta
+    else:
+        x_from, x_to = 0.5 / P, min((x_s if exists else x_c) + delta, 1 / 3)
+    log_T1, log_T2 = jax.jit(L.passage_time_moments, static_argnames="nodes")(
+        LINE3, B, P, x_from, x_to, nodes=400)
+    T1, T2 = backward_equation_moments(LINE3, B, P, x_from, x_to)
+    assert float(np.exp(log_T1)) == pytest.approx(T1, rel=2e-3)
+    assert float(np.exp(log_T2)) == pytest.approx(T2, rel=4e-3)
+    # The default node count is what the likelihood uses: within 2% of the converged value.
+    log_T1_default, _ = jax.jit(L.passage_time_moments)(LINE3, B, P, x_from, x_to)
+    assert float(np.exp(log_T1_default)) == pytest.approx(T1, rel=2e-2)
+
+
+def test_passage_is_exponential_over_a_barrier_and_sharp_without_one():
+    P = 600.0
+    law = jax.jit(lambda B, a, b: L.passage_time_law(*L.passage_time_moments(LINE3, B, P, a, b)))
+    x_s = float(jax.jit(L.line_equilibria)(LINE3, 0.8)[1])
+    shape_barrier, _ = law(0.8, 1 / 3, x_s - 0.02)  # P * barrier ~ 6
+    # Below B_sn a clustered start drains through the fold's ghost: no barrier, a long
+    # deterministic passage.
+    x_ghost = float(jax.jit(L.line_equilibria)(LINE3, 0.7)[0])
+    shape_ghost, _ = law(0.7, 0.5 / P, x_ghost + 0.02)
+    assert float(shape_barrier) == pytest.approx(1.0, abs=0.1)
+    assert float(shape_ghost) > 5.0
+
+
+@pytest.mark.parametrize("k", [0.5, 1.0, 2.0, 5.0, 20.0, 80.0])
+def test_weibull_shape_reproduces_the_coefficient_of_variation(k):
+    # Exact Weibull moments from the gamma function; Justus' inversion to 2%.
+    m1 = gamma_function(1 + 1 / k)
+    m2 = gamma_function(1 + 2 / k)
+    shape, log_scale = L.passage_time_law(jnp.log(3.0 * m1), jnp.log(9.0 * m2))
+    assert float(shape) == pytest.approx(k, rel=0.02)
+    assert float(jnp.exp(log_scale)) == pytest.approx(3.0, rel=0.02)
+
+
+@pytest.mark.parametrize("B0, x0, A_t_off", [(0.74, 0.09, 0.5), (1.4, 0.012, 0.5), (0.9, 0.03, 2.0),
+                                             (0.8, 0.2, 5.0)])
+def test_spin_down_matches_radau(B0, x0, A_t_off):
+    # The flow under B(t) = B0 (1 - t/t_off)^-2 in real time, by an implicit solver.
+    hh = jax.jit(lambda x, B: LINE3.h(x, B))
+    ref = solve_ivp(lambda t, x: [float(hh(x[0], B0 * (1 - t / A_t_off) ** -2))],
+                    (0, A_t_off * (1 - 1e-6)), [x0], rtol=1e-12, atol=1e-15, method="Radau").y[0, -1]
+    ours = float(jax.jit(L.spin_down)(LINE3, x0, B0, A_t_off, 2.0))
+    assert ref < x0  # beads do leave the low boxes
+    assert abs(ours - ref) < 2e-5
+
+
+def test_switch_time_mixture_matches_sampling():
+    # Escape times from the Weibull law, truncated at S, then a drain for S - s along the
+    # flow (scipy, dense output): the end fractions' distribution against the node weights.
+    B, S, shape, scale = 0.9, 120.0, 1.0, 60.0
+    x_c, x_s, _ = (float(v) for v in jax.jit(L.line_equilibria)(LINE3, B))
+    x_start = x_s - 0.02
+    hh = jax.jit(lambda x: LINE3.h(x, B))
+    sol = solve_ivp(lambda t, x: [float(hh(x[0]))], (0, S), [x_start], rtol=1e-10, atol=1e-13,
+                    dense_output=True, method="DOP853")
+    x_end = float(sol.y[0, -1])
+    x_nodes, log_w = jax.jit(L.switch_time_nodes)(LINE3, B, x_start, x_end, x_c, shape, np.log(scale), S)
+    x_nodes, w = np.asarray(x_nodes), np.exp(np.asarray(log_w))
+    assert w.sum() == pytest.approx(1.0, abs=1e-9)
+    rng = np.random.default_rng(1)
+    s = scale * rng.weibull(shape, 400_000)
+    s = s[s <= S][:100_000]
+    ends = sol.sol(S - s)[0]
+    # What the likelihood takes from the mixture: expectations of smooth functions of the
+    # end fraction, here the fraction itself and bumps as wide as the count noise (~0.01).
+    tests = [lambda x: x] + [lambda x, c=c: np.exp(-0.5 * ((x - c) / 0.01) ** 2) for c in (0.04, 0.08, 0.15)]
+    for phi in tests:
+        sampled = phi(ends)
+        model = np.sum(w * phi(x_nodes))
+        assert abs(model - sampled.mean()) < 4 * sampled.std() / np.sqrt(len(sampled)) + 0.01 * sampled.std()
+
+
+def test_uniform_exit_is_smooth_through_B_bif_and_vmaps():
+    delta = 0.5 / np.sqrt(600.0)
+
+    def exit_point(B):
+        return L.uniform_exit(LINE3, B, L.line_equilibria(LINE3, B)[1], delta)
+
+    B = jnp.linspace(0.995, 1.005, 2001)
+    batched = np.asarray(jax.jit(jax.vmap(exit_point))(B))
+    single = np.array([float(jax.jit(exit_point)(b)) for b in B[::200]])
+    np.testing.assert_allclose(batched[::200], single, atol=1e-13)
+    # Smooth: no jumps between neighbouring B values (5e-6 apart) beyond the slope's.
+    steps = np.abs(np.diff(batched))
+    assert steps.max() < 3 * np.median(steps) + 1e-12
+    # Far from B_bif: delta past the saddle (a root of h, found here by bisection), and
+    # delta past the uniform state, up to the softplus tail.
+    below = 0.9
+    x_s = float(jax.jit(L.line_equilibria)(LINE3, below)[1])
+    assert abs(float(LINE3.h(x_s, below))) < 1e-14
+    # (the smoothing shifts it by w log(1 + e^{-y/w}), 1% of delta here)
+    assert float(jax.jit(exit_point)(below)) == pytest.approx(x_s - delta, abs=0.02 * delta)
+    assert float(jax.jit(exit_point)(1.2)) == pytest.approx(1 / 3 - delta, abs=0.02 * delta)
+
+
+def test_run_likelihood_gradient_through_B_bif():
+    # The shipped data has runs at exactly B = 1 for kappa = 625 (25 Hz): forward-mode
+    # derivatives there against central differences, for uniform and clustered starts.
+    counts = jnp.asarray([23.0, 564.0, 13.0])
+
+    def ll(B, clustered):
+        return L.run_log_likelihood(LINE3, counts, B, clustered, 120.0, 0.5, 2.0)
+
+    f = jax.jit(ll)
+    d = jax.jit(lambda B, c: jax.jvp(lambda b: ll(b, c), (B,), (1.0,))[1])
+    for B in (0.98, 1.0, 1.0 + 3e-7, 1.02):
+        for clustered in (False, True):
+            h = 1e-6
+            fd = (f(B + h, clustered) - f(B - h, clustered)) / (2 * h)
+            assert float(d(B, clustered)) == pytest.approx(float(fd), rel=1e-4, abs=1e-4)
