@@ -110,10 +110,38 @@ def test_cli_fit_recovers_shipped_truth(tmp_path):
         assert key in out
     kappa = out["parameters"]["kappa"]["value"]
     beta = out["parameters"]["beta"]["value"]
-    # Measured on this dataset (see the issue note): kappa within 5% (the issue's target),
-    # beta within 0.3 (the issue asks for 0.15: not met yet), and the transition
-    # frequencies within 1.5 Hz of the truth's (25 Hz and 29.3 Hz).
+    # The issue's targets: kappa within 5%, beta within 0.15 of the truth; the truth inside
+    # the 95% profile intervals; the transition frequencies within 1 Hz of the truth's
+    # (25 Hz and 29.3 Hz).
     assert abs(kappa / truth["kappa_hz2"] - 1) < 0.05
-    assert abs(beta - 2.0) < 0.3
-    assert abs(out["f_bif_hz"] - 25.0) < 1.5 and abs(out["f_sn_hz"] - (625 / 0.728078) ** 0.5) < 1.5
+    assert abs(beta - 2.0) < 0.15
+    lo, hi = out["profile_intervals_95"]["kappa"]
+    assert lo < truth["kappa_hz2"] < hi
+    lo, hi = out["profile_intervals_95"]["beta"]
+    assert lo < 2.0 < hi
+    assert abs(out["f_bif_hz"] - 25.0) < 1.0 and abs(out["f_sn_hz"] - (625 / 0.728078) ** 0.5) < 1.0
     assert out["converged"]
+    # Every start ends at the same optimum.
+    assert max(out["start_losses"]) - min(out["start_losses"]) < 1e-6
+
+
+@pytest.mark.slow
+def test_ten_starts_reach_the_same_optimum():
+    # Ten initial points spread over kappa 450..800 Hz^2 (B_bif between 21 and 28 Hz),
+    # beta 1.6..2.5, A 0.4..2.5 /s and t_off 0.05..2 s, each optimised on its own.
+    ds = gj.load_counts("data/seed_N3_simulated.csv")
+    rng = np.random.default_rng(3)
+    initial = np.column_stack([np.log(rng.uniform(450, 800, 10)), rng.uniform(1.6, 2.5, 10),
+                               np.log(rng.uniform(0.4, 2.5, 10)), np.sqrt(rng.uniform(0.05, 2.0, 10))])
+    result = gj.fit(ds, initial=initial, progress=False, profile=())
+    losses = np.array(result.starts_losses)
+    assert np.ptp(losses) < 1e-6, losses
+    ends = np.array(result.starts_parameters)
+    np.testing.assert_allclose(ends[:, :3], ends[0, :3], atol=1e-4)  # log kappa, beta, log A
+    # sqrt(t_off) enters squared: +u and -u are the same spin-down.
+    np.testing.assert_allclose(np.abs(ends[:, 3]), abs(ends[0, 3]), atol=1e-3)
+
+
+def test_fit_rejects_wrong_initial_points():
+    with pytest.raises(ValueError, match="initial has 3 columns"):
+        gj.fit(_small_dataset(), initial=np.zeros((2, 3)), progress=False)
