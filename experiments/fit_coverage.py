@@ -64,7 +64,12 @@ def main():
     for k in range(args.seeds):
         seed = args.first_seed + k
         dataset = simulate(seed)
-        r = gj.fit(dataset, starts=args.starts, seed=seed, progress=False)
+        try:
+            r = gj.fit(dataset, starts=args.starts, seed=seed, progress=False)
+        except Exception as err:  # a failed fit is reported, not dropped
+            rows.append({"seed": seed, "failed": f"{type(err).__name__}: {err}"})
+            print(f"seed {seed}: fit FAILED: {err}", file=sys.stderr, flush=True)
+            continue
         row = {"seed": seed, "loss": r.loss, "converged": r.converged, "non_identifiable": list(r.non_identifiable),
                "start_losses": list(r.starts_losses)}
         for name in ("kappa", "beta", "rate", "spin_down"):
@@ -80,18 +85,22 @@ def main():
               f"{row['beta_stderr']:.3f}, profile covers kappa {row.get('kappa_profile_covers')}, beta "
               f"{row.get('beta_profile_covers')} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
 
+    failed = [r for r in rows if "failed" in r]
+    rows_ok = [r for r in rows if "failed" not in r]
+
     def rate(key):
-        vals = [r[key] for r in rows if r.get(key) is not None]
+        vals = [r[key] for r in rows_ok if r.get(key) is not None]
         return {"covered": int(sum(vals)), "of": len(vals)}
 
     summary = {
         "truth": TRUTH, "seeds": args.seeds, "starts": args.starts, "wall_s": time.perf_counter() - t0,
-        "kappa_relative_error": {"mean": float(np.mean([r["kappa"] / TRUTH["kappa"] - 1 for r in rows])),
-                                 "max_abs": float(np.max([abs(r["kappa"] / TRUTH["kappa"] - 1) for r in rows]))},
-        "beta_error": {"mean": float(np.mean([r["beta"] - TRUTH["beta"] for r in rows])),
-                       "max_abs": float(np.max([abs(r["beta"] - TRUTH["beta"]) for r in rows]))},
+        "failed_fits": len(failed),
+        "kappa_relative_error": {"mean": float(np.mean([r["kappa"] / TRUTH["kappa"] - 1 for r in rows_ok])),
+                                 "max_abs": float(np.max([abs(r["kappa"] / TRUTH["kappa"] - 1) for r in rows_ok]))},
+        "beta_error": {"mean": float(np.mean([r["beta"] - TRUTH["beta"] for r in rows_ok])),
+                       "max_abs": float(np.max([abs(r["beta"] - TRUTH["beta"]) for r in rows_ok]))},
         "within_targets": int(sum(abs(r["kappa"] / TRUTH["kappa"] - 1) < 0.05 and abs(r["beta"] - 2) < 0.15
-                                  for r in rows)),
+                                  for r in rows_ok)),
         "coverage": {k: rate(k) for k in ("kappa_profile_covers", "beta_profile_covers", "kappa_wald_covers",
                                           "beta_wald_covers", "rate_wald_covers", "spin_down_wald_covers")},
         "runs": rows,

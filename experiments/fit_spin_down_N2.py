@@ -50,21 +50,29 @@ def main():
     args = parser.parse_args()
     datasets = {"shipped, t_off = 0.5 s": gj.load_counts(ROOT / "data" / "seed_N2_simulated.csv"),
                 "simulated, t_off = 3 s": simulate(3.0)}
-    report = {"truth": {"kappa": KAPPA, "rate": 1.0}, "fits": []}
-    for label, dataset in datasets.items():
-        for use in (True, False):
-            t0 = time.perf_counter()
-            r = gj.fit(dataset, use_spin_down=use, starts=args.starts, progress=False)
-            entry = {"data": label, "spin_down_model": use, "kappa": r.parameters["kappa"],
-                     "kappa_stderr": r.stderr["kappa"], "kappa_relative_error": r.parameters["kappa"] / KAPPA - 1,
-                     "beta": r.parameters["beta"], "rate": r.parameters["rate"],
-                     "spin_down": r.parameters["spin_down"] if use else None, "loss": r.loss,
-                     "converged": r.converged, "non_identifiable": list(r.non_identifiable),
-                     "profile_intervals_95": r.profile_intervals, "wall_s": time.perf_counter() - t0}
-            report["fits"].append(entry)
-            print(f"{label}, spin-down model {'on ' if use else 'off'}: kappa {entry['kappa']:.1f} ± "
-                  f"{entry['kappa_stderr']:.1f} ({100 * entry['kappa_relative_error']:+.1f}%), loss {r.loss:.2f}",
-                  file=sys.stderr, flush=True)
+    report = {"truth": {"kappa": KAPPA, "beta": 2.0, "rate": 1.0, "f_bif_hz": 25.0}, "fits": []}
+    # With uniform starts only, N = 2 data pin the pitchfork frequency, sqrt(kappa / B_bif)
+    # with B_bif = 2^(beta-1)/beta, much better than kappa and beta apart: the comparison is
+    # made with beta free and with beta fixed at the beads' value 2.
+    variants = [(label, free, use) for label in datasets
+                for free in (("kappa", "beta", "rate", "spin_down"), ("kappa", "rate", "spin_down"))
+                for use in (True, False)]
+    for label, free, use in variants:
+        dataset = datasets[label]
+        t0 = time.perf_counter()
+        r = gj.fit(dataset, free=free, use_spin_down=use, starts=args.starts, progress=False)
+        B_bif = 2 ** (r.parameters["beta"] - 1) / r.parameters["beta"]
+        entry = {"data": label, "free": list(r.free), "spin_down_model": use, "kappa": r.parameters["kappa"],
+                 "f_bif_hz": (r.parameters["kappa"] / B_bif) ** 0.5,
+                 "kappa_stderr": r.stderr["kappa"], "kappa_relative_error": r.parameters["kappa"] / KAPPA - 1,
+                 "beta": r.parameters["beta"], "rate": r.parameters["rate"],
+                 "spin_down": r.parameters["spin_down"] if use else None, "loss": r.loss,
+                 "converged": r.converged, "non_identifiable": list(r.non_identifiable),
+                 "profile_intervals_95": r.profile_intervals, "wall_s": time.perf_counter() - t0}
+        report["fits"].append(entry)
+        print(f"{label}, free {','.join(r.free)}, spin-down model {'on ' if use else 'off'}: kappa "
+              f"{entry['kappa']:.1f} ± {entry['kappa_stderr']:.1f} ({100 * entry['kappa_relative_error']:+.1f}%), "
+              f"f_bif {entry['f_bif_hz']:.2f} Hz (truth 25), loss {r.loss:.2f}", file=sys.stderr, flush=True)
     pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     pathlib.Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
     print(json.dumps(report, indent=1))

@@ -452,9 +452,10 @@ def profile_intervals(evaluate, free, theta_hat, loss_hat, indices, hessian, cov
                 delta = sign * g * se
                 t = theta_hat.copy()
                 t[index] += delta
-                if others:  # conditional optimum of the quadratic model
+                if others:  # conditional optimum of the quadratic model (a starting guess;
+                    # least squares where a flat direction makes H_oo singular)
                     H_oo = hessian[np.ix_(others, others)]
-                    t[others] -= np.linalg.solve(H_oo, hessian[others, index] * delta)
+                    t[others] -= np.linalg.lstsq(H_oo, hessian[others, index] * delta, rcond=1e-10)[0]
                 w = np.zeros(p)
                 w[index] = 1e8 / se**2
                 rows.append((index, delta))
