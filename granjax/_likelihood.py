@@ -17,7 +17,7 @@ The switching times come from the line's reduced diffusion
 $dx = h\,dt + \sqrt{2D/P}\,dW$, whose drift is the mean-field rate h and whose
 stationary law is $e^{-P\Phi}$ (`diffusivity`): the first two moments of the
 first-passage time (`passage_time_moments`, exact for a 1-D diffusion) fix a Weibull law
-(a Weibull law, `passage_time_law`). That one formula covers Kramers' exponential escape over a
+for it (`passage_time_law`). That one formula covers Kramers' exponential escape over a
 high barrier (it reproduces Kramers' rate, N saddles around the uniform state), the
 marginal cases where Kramers' prefactor vanishes (near $B_\mathrm{sn}$ and
 $B_\mathrm{bif}$), and passages with no barrier left (a uniform start above
