@@ -1,4 +1,4 @@
-from granjax._cli import main
+from granjax._cli import entry
 
 
-raise SystemExit(main())
+entry()

@@ -23,7 +23,6 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import optimistix as optx
 
 from ._checks import as_float64, check_positive_B, require_x64
 from ._continuation import Branch, _H, _sigma_min, _solve_equilibrated, correct
@@ -88,6 +87,10 @@ def locate_fold(model: GranularModel, n_guess, B_guess, v_guess, *, max_steps: i
 
 def _locate_fold(model, n_guess, B_guess, v_guess, *, max_steps=50, rtol=1e-14, atol=1e-15) -> Fold:
     # Unchecked core of `locate_fold` (no traced checks: see `_continuation._continuation`).
+    # Imported here, not at module level: the command line's diagram never calls this,
+    # and importing optimistix (with lineax) costs ~0.2 s of its 3 s start-up budget.
+    import optimistix as optx
+
     N = model.n_boxes
     v0 = v_guess - jnp.mean(v_guess)
     # The normalisation row is fixed data, not a function of the parameters.

@@ -41,7 +41,7 @@ def enable(path: str) -> None:
 # The modules whose code the exported programs run (the CLI's flux laws included). Not the
 # whole package: an edit elsewhere (the fit, the sweep) must not invalidate the artifacts.
 _SOURCES = ("_bifurcations", "_checks", "_continuation", "_diagram", "_diagram_points", "_diagram_seeds",
-            "_exported", "_flux", "_linalg", "_model", "_symmetry", "_topology")
+            "_exported", "_flux", "_linalg", "_model", "_sensitivity", "_symmetry", "_topology")
 
 
 @functools.lru_cache(maxsize=1)
@@ -63,6 +63,10 @@ def exported_jit(fn):
             return jitted(*args)
         dynamic, static = eqx.partition(args, eqx.is_array)
         leaves, treedef = jax.tree_util.tree_flatten(dynamic)
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+            # Called inside another traced program (e.g. one being exported, or under
+            # jacfwd): an exported call has only a reverse-mode rule, so trace it inline.
+            return jitted(*args)
         leaves = [jax.numpy.asarray(x) for x in leaves]
         signature = repr((fn.__module__, fn.__qualname__, treedef, static,
                           [(x.shape, str(x.dtype)) for x in leaves]))

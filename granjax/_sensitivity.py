@@ -22,8 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._bifurcations import Fold, _locate_fold, detect_special_points, locate_fold
+from ._bifurcations import Fold, _fold_residual, _locate_fold, detect_special_points, locate_fold
 from ._checks import require_x64
+from ._exported import exported_jit
 from ._continuation import ContinuationSettings, _continuation, correct
 from ._model import GranularModel
 from ._symmetry import _equal_walls
@@ -49,12 +50,19 @@ def bifurcation_B(model: GranularModel, *, B_guess=1.0):
         raise ValueError(
             f"`bifurcation_B` needs equal wall factors, got {np.asarray(f).tolist()}."
         )
-    sol = optx.root_find(_elasticity, optx.Newton(rtol=1e-14, atol=1e-15), jnp.asarray(B_guess, float),
+    return _bifurcation_B(model, jnp.asarray(B_guess, float))
+
+
+@exported_jit
+def _bifurcation_B(model, B_guess):
+    # Compiled (and, on the command line, exported): run eagerly, the optimistix Newton
+    # loop dispatches op by op and takes about a second.
+    sol = optx.root_find(_elasticity, optx.Newton(rtol=1e-14, atol=1e-15), B_guess,
                          args=model, max_steps=50, adjoint=optx.ImplicitAdjoint(), throw=False)
     B = sol.value * 1.0
     converged = (sol.result == optx.RESULTS.successful) & (jnp.abs(_elasticity(B, model)) < 1e-12)
     # Per-wall factors multiply B, so with equal factors c the root is B/c.
-    return B / f[0], converged
+    return B / model.topology.wall_factors[0], converged
 
 
 def single_peak_fold(model: GranularModel, *, settings: ContinuationSettings | None = None,
@@ -85,7 +93,7 @@ def single_peak_fold(model: GranularModel, *, settings: ContinuationSettings | N
     return fold
 
 
-@eqx.filter_jit
+@exported_jit
 def _first_fold(model, B_bif, settings, eps):
     N = model.n_boxes
     v = jnp.full(N, -1.0 / (N - 1)).at[0].set(1.0)
@@ -135,3 +143,43 @@ def fold_curve(build, values, start: Fold, value_start, *, n_anchors: int = 32) 
     nearest = jnp.argmin(jnp.abs(values[:, None] - jax.lax.stop_gradient(anchors)[None, :]), axis=1)
     guess = jax.lax.stop_gradient((n_a[nearest], B_a[nearest], v_a[nearest]))
     return jax.vmap(lambda val, n, B, v: locate_fold(build(val), n, B, v))(values, *guess)
+
+
+@exported_jit
+def power_fold_sensitivity(model: GranularModel, fold: Fold):
+    r"""$(B_{sn}, B_{bif}, B_{sn}/B_{bif})$ and their Jacobian in the power-flux exponents.
+
+    For a `PowerFlux` model ($F = A n^\alpha e^{-N^2 B n^\beta}$) and a fold of it
+    (e.g. from `single_peak_fold`, used as the Newton guess): returns
+    `(values[3], jacobian[3, 2], fold, B_bif_converged)`, the Jacobian columns being
+    d/d alpha and d/d beta.
+
+    The Jacobian is the implicit-function theorem written out, $dy/d\theta =
+    -(\partial_y G)^{-1}\partial_\theta G$, for the Moore–Spence system G at the fold
+    and for $F'(1/N; B) = 0$ at B_bif: the same numbers as differentiating
+    `locate_fold` and `bifurcation_B` (optimistix's implicit adjoint), but with no host
+    callback in the program (lineax's error checks), so that the command line can store
+    it as an exported program that a repeat call neither traces nor compiles.
+    """
+    N = model.n_boxes
+    f = _locate_fold(model, fold.n, fold.B, fold.v)
+    B_bif, ok = _bifurcation_B(model, jnp.asarray(1.0))
+    p = jnp.stack([model.flux.alpha, model.flux.beta])
+    with_p = lambda q: eqx.tree_at(lambda m: (m.flux.alpha, m.flux.beta), model, (q[0], q[1]))
+
+    # Fold: any normalisation row with ell . v = 1 gives the same dB/dtheta and dn/dtheta.
+    ell = f.v / jnp.dot(f.v, f.v)
+    y = jnp.concatenate([f.n, f.B[None], f.v])
+    G = lambda y, q: _fold_residual(y, (with_p(q), ell))
+    dy = -jnp.linalg.solve(jax.jacfwd(G, 0)(y, p), jax.jacfwd(G, 1)(y, p))
+    dB_sn = dy[N]
+
+    # B_bif: the root B* of the elasticity, divided by the (equal) wall factor c.
+    c = model.topology.wall_factors[0]
+    E = lambda B, q: _elasticity(B, with_p(q))
+    B_root = B_bif * c
+    dB_bif = -jax.grad(E, 1)(B_root, p) / jax.grad(E, 0)(B_root, p) / c
+
+    values = jnp.stack([f.B, B_bif, f.B / B_bif])
+    d_ratio = (dB_sn * B_bif - f.B * dB_bif) / B_bif**2
+    return values, jnp.stack([dB_sn, dB_bif, d_ratio]), f, ok

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 
@@ -37,3 +38,20 @@ def main(argv=None) -> int:
     except (ValueError, TypeError) as err:
         print(f"granjax {args.action}: error: {err}", file=sys.stderr)
         return 2
+
+
+def entry() -> None:
+    """The `granjax` console script: `main()`, then a fast exit.
+
+    After an action has returned, its JSON and plot are written; what is left is the
+    interpreter tearing down jax, XLA and scipy, which takes 0.4-0.8 s on a 2-core machine
+    (measured: `import jax` alone then exit spends 0.4 s after the last line of the
+    script). The command line skips it with `os._exit` once stdout and stderr are flushed.
+    Every file the actions write (JSON, plots, the XLA and exported-program caches) is
+    written and closed synchronously before `main` returns. Errors and argparse exits
+    propagate normally; `main(argv)` itself (used by tests and scripts) never exits.
+    """
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -23,11 +23,8 @@ def register(subparsers) -> None:
 
 def sensitivity_values(model):
     """(payload dict, fold) for a model with a PowerFlux or EggersFlux law."""
-    import jax
-    import jax.numpy as jnp
-
     import granjax as gj
-    from granjax._bifurcations import _locate_fold
+    from granjax._sensitivity import power_fold_sensitivity
 
     flux = model.flux
     if isinstance(flux, gj.EggersFlux):
@@ -39,17 +36,7 @@ def sensitivity_values(model):
     topology = model.topology
     power = gj.GranularModel(topology, gj.PowerFlux(A=A, alpha=alpha, beta=beta))
     fold = gj.single_peak_fold(power)
-
-    @jax.jit
-    def values(p):
-        m = gj.GranularModel(topology, gj.PowerFlux(A=A, alpha=p[0], beta=p[1]))
-        f = _locate_fold(m, fold.n, fold.B, fold.v)
-        B_bif, ok = gj.bifurcation_B(m)
-        return jnp.stack([f.B, B_bif, f.B / B_bif]), (f, ok)
-
-    p = jnp.array([alpha, beta], dtype=jnp.float64)
-    (vals, (f, ok)) = values(p)
-    jac = jax.jit(jax.jacfwd(lambda q: values(q)[0]))(p)
+    vals, jac, f, ok = power_fold_sensitivity(power, fold)
     names = ("B_sn", "B_bif", "ratio")
     payload = {
         "boxes": model.n_boxes,

@@ -1,0 +1,78 @@
+"""`power_fold_sensitivity` (the command line's fold Jacobian) against independent routes."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import granjax as gj
+from granjax import _exported
+from granjax._sensitivity import power_fold_sensitivity
+
+
+def _power_model(topology, alpha, beta):
+    return gj.GranularModel(topology, gj.PowerFlux(alpha=alpha, beta=beta))
+
+
+@pytest.mark.parametrize("topology, alpha, beta", [
+    (gj.Topology.cyclic(3), 2.0, 2.0),
+    # Another N compiles everything again (20 s): with the slow tests.
+    pytest.param(gj.Topology.cyclic(4), 1.7, 2.6, marks=pytest.mark.slow),
+])
+def test_written_out_implicit_jacobian_matches_optimistix_adjoint(topology, alpha, beta):
+    # Two routes to the same derivative: the Jacobian written out by the implicit-function
+    # theorem, and jacfwd through locate_fold / bifurcation_B (optimistix's ImplicitAdjoint).
+    model = _power_model(topology, alpha, beta)
+    fold = gj.single_peak_fold(model)
+    values, jac, f, ok = power_fold_sensitivity(model, fold)
+    assert bool(f.converged) and bool(ok)
+
+    @jax.jit
+    def through_optimistix(p):
+        m = _power_model(topology, p[0], p[1])
+        B_sn = gj.locate_fold(m, fold.n, fold.B, fold.v).B
+        B_bif = gj.bifurcation_B(m)[0]
+        return jnp.stack([B_sn, B_bif, B_sn / B_bif])
+
+    p = jnp.array([alpha, beta])
+    np.testing.assert_allclose(values, through_optimistix(p), rtol=1e-13)
+    np.testing.assert_allclose(jac, jax.jit(jax.jacfwd(through_optimistix))(p), rtol=1e-9, atol=1e-13)
+    # And a central difference of the refined fold (steps where the error is ~1e-9).
+    h = 1e-5
+    for j in range(2):
+        e = jnp.zeros(2).at[j].set(h)
+        fd = (through_optimistix(p + e) - through_optimistix(p - e)) / (2 * h)
+        np.testing.assert_allclose(jac[:, j], fd, rtol=1e-7, atol=1e-9)
+
+
+def test_closed_forms_at_eggers():
+    # B_sn and B_bif are proportional to alpha; B_bif = alpha N^(beta-2) / beta, so at
+    # alpha = beta = 2, N = 3: dB_bif/dalpha = 1/2, dB_bif/dbeta = ln 3 - 1/2.
+    model = _power_model(gj.Topology.cyclic(3), 2.0, 2.0)
+    values, jac, _, _ = power_fold_sensitivity(model, gj.single_peak_fold(model))
+    np.testing.assert_allclose(jac[0, 0], values[0] / 2, rtol=1e-12)
+    np.testing.assert_allclose(jac[1], [0.5, np.log(3) - 0.5], rtol=1e-12)
+    assert abs(float(jac[2, 0])) < 1e-12
+
+
+def test_exported_call_inside_a_trace_runs_inline(tmp_path, monkeypatch):
+    # An exported program has only a reverse-mode rule; one exported_jit function called
+    # from inside another's trace (here under jacfwd) must be traced inline instead.
+    from granjax._sensitivity import _bifurcation_B
+
+    model = _power_model(gj.Topology.cyclic(3), 2.0, 2.5)
+    g = lambda b: _bifurcation_B(_power_model(gj.Topology.cyclic(3), 2.0, b), jnp.asarray(1.0))[0]
+    reference = jax.jacfwd(g)(jnp.asarray(2.5))
+    monkeypatch.setattr(_exported, "_MEMORY", {})
+    _exported.enable(str(tmp_path))
+    try:
+        exported = _bifurcation_B(model, jnp.asarray(1.0))[0]
+        inline = jax.jacfwd(g)(jnp.asarray(2.5))
+    finally:
+        monkeypatch.setattr(_exported, "_DIR", None)
+    # B_bif = alpha N^(beta-2) / beta and its beta-derivative B_bif (ln N - 1/beta).
+    B = 2.0 * 3**0.5 / 2.5
+    np.testing.assert_allclose(exported, B, rtol=1e-13)
+    np.testing.assert_allclose(inline, reference, rtol=1e-13)
+    np.testing.assert_allclose(inline, B * (np.log(3) - 1 / 2.5), rtol=1e-12)
+    assert list((tmp_path / "exported").glob("*.bin"))
