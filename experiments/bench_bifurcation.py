@@ -19,7 +19,12 @@ jax.config.update("jax_enable_x64", True)
 import argparse  # noqa: E402
 import json  # noqa: E402
 import pathlib  # noqa: E402
+import os  # noqa: E402
+import shutil  # noqa: E402
 import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 
 import jax.numpy as jnp  # noqa: E402
@@ -76,6 +81,7 @@ def bench_granjax(repeats, n_beta):
         gj.bifurcation_diagram(eggers, 0.05, 2.0)
         warm.append(time.perf_counter() - t0)
     out["diagram_warm_s"] = statistics.median(warm)
+    out["diagram_warm_min_s"] = min(warm)
     out["diagram_folds"] = [f["B"] for f in diagram.folds]
     out["diagram_branch_points"] = [b["B"] for b in diagram.branch_points]
     f0 = diagram.folds[0]
@@ -130,11 +136,44 @@ def bench_jaxcont(repeats):
     return out
 
 
+def _wall(cmd, env):
+    t = time.perf_counter()
+    done = subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed: {done.stderr[-500:]}")
+    return time.perf_counter() - t
+
+
+def bench_cli(repeats):
+    """Wall time of `granjax bifurcation --boxes 3 --json` as a new process, start-up included.
+
+    First call with an empty cache directory (traces, compiles, stores the exported
+    programs), then `repeats` calls that load them. Baselines in the same run: a bare
+    interpreter, and `import jax` with float64 switched on (what any jax command pays).
+    """
+    cache = tempfile.mkdtemp(prefix="granjax-bench-cache-")
+    env = dict(os.environ, GRANJAX_CACHE_DIR=cache)
+    exe = shutil.which("granjax") or str(pathlib.Path(sys.executable).with_name("granjax"))
+    cmd = [exe, "bifurcation", "--boxes", "3", "--json"]
+    try:
+        first = _wall(cmd, env)
+        warm = [_wall(cmd, env) for _ in range(repeats)]
+        bare = [_wall([sys.executable, "-c", "pass"], env) for _ in range(repeats)]
+        jax_only = [_wall([sys.executable, "-c", "import jax; jax.config.update('jax_enable_x64', True)"], env)
+                    for _ in range(repeats)]
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
+    return {"cli_first_s": first, "cli_cached_min_s": min(warm), "cli_cached_median_s": statistics.median(warm),
+            "cli_cached_max_s": max(warm), "python_bare_median_s": statistics.median(bare),
+            "import_jax_median_s": statistics.median(jax_only)}
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--repeats", type=int, default=200)
     parser.add_argument("--n-beta", type=int, default=10_000)
+    parser.add_argument("--cli-repeats", type=int, default=7, help="cached command-line calls to time")
     args = parser.parse_args(argv)
     repeats = 20 if args.quick else args.repeats
     n_beta = 1000 if args.quick else args.n_beta
@@ -142,17 +181,19 @@ def main(argv=None):
     B_ref, x_ref, g_ref = mp_reference()
     ours = bench_granjax(repeats, n_beta)
     theirs = bench_jaxcont(repeats)
+    cli = bench_cli(3 if args.quick else args.cli_repeats)
 
     def acc(r):
         return {"B_sn_abs_err": abs(r["B_sn"] - B_ref), "n_low_abs_err": abs(r["n_low"] - x_ref),
                 "grad_rel_err": float(np.max(np.abs(r["gradient"] - g_ref) / np.abs(g_ref)))}
 
     report = {"reference": {"B_sn": B_ref, "n_low": x_ref, "gradient": g_ref.tolist()},
-              "granjax": ours | acc(ours), "jaxcont": theirs}
+              "granjax": ours | acc(ours), "jaxcont": theirs, "command_line": cli}
     if theirs.get("available") and "B_sn" in theirs:
         report["jaxcont"] |= acc(theirs)
     print(f"granjax diagram (all branches, folds, branch points): cold {ours['diagram_cold_s']:.2f} s, "
-          f"warm {ours['diagram_warm_s'] * 1e3:.2f} ms (target < 10 ms)")
+          f"warm median {ours['diagram_warm_s'] * 1e3:.2f} ms, min {ours['diagram_warm_min_s'] * 1e3:.2f} ms "
+          f"(target < 10 ms)")
     print(f"  folds {ours['diagram_folds']}, branch points {ours['diagram_branch_points']}")
     for who, r in (("granjax", report["granjax"]), ("jaxcont", report["jaxcont"])):
         if "B_sn" not in r:
@@ -169,6 +210,11 @@ def main(argv=None):
     print(f"granjax grad warm {ours['grad_warm_s'] * 1e3:.4f} ms (target < 0.1 ms)")
     print(f"granjax {n_beta} folds over beta in one call: cold {ours['curve_cold_s']:.2f} s, warm "
           f"{ours['curve_warm_s']:.3f} s (target < 1 s for 10,000), {ours['curve_converged']}/{n_beta} converged")
+    print(f"granjax bifurcation --boxes 3 --json, new process: first call (empty cache) {cli['cli_first_s']:.2f} s; "
+          f"cached min {cli['cli_cached_min_s']:.2f} s, median {cli['cli_cached_median_s']:.2f} s, "
+          f"max {cli['cli_cached_max_s']:.2f} s (target < 3 s)")
+    print(f"  baselines: bare python {cli['python_bare_median_s']:.2f} s, import jax {cli['import_jax_median_s']:.2f} s; "
+          f"cached median / import jax = {cli['cli_cached_median_s'] / cli['import_jax_median_s']:.2f}x")
     OUT.mkdir(exist_ok=True)
     (OUT / "bench_bifurcation.json").write_text(json.dumps(report, default=lambda x: np.asarray(x).tolist()))
     return 0
