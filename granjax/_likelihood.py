@@ -39,7 +39,10 @@ late is caught half drained, so the end state is a mixture over d
 **Spin-down.** Counting happens at rest after the shaker stops over $t_\mathrm{off}$
 (f falls linearly, so $B(t) = B_0 (1 - t/t_\mathrm{off})^{-\gamma}$): the mean-field flow
 under that drive carries beads from the nearly empty boxes into the full one, the seed's
-bias towards {1, 0}. Parameter `log_spin_down` = log(A t_off); switch it off with
+bias towards {1, 0}. A run still at the uniform state spreads out instead: its fluctuations
+follow the widening stationary law and then grow while B(t) is past $B_\mathrm{bif}$,
+until the fluxes freeze (`uniform_spin_down_variance`, linear-noise approximation), the
+N = 2 pitchfork's bias. Parameter `log_spin_down` = log(A t_off); switch it off with
 `spin_down=False`.
 
 **Counts.** Gaussian around each state with the width of the product-form law
@@ -264,6 +267,44 @@ def spin_down(line: LineModel, x, B0, A_t_off, gamma):
     return jax.lax.fori_loop(0, SPIN_DOWN_STEPS, step, x)
 
 
+UNIFORM_SPIN_DOWN_STEPS = 128  # midpoint-frozen steps: 1e-3 relative at A t_off = 8 against Radau
+
+
+def uniform_spin_down_variance(line: LineModel, V0, B0, A_t_off, gamma):
+    r"""Spread of a run at the uniform state after the shaker stops, in units of 1/G''.
+
+    Linear-noise approximation around $n = 1/N$ (exact to second order in the count
+    fluctuations). The deviation along each tangent direction relaxes at
+    $\lambda = -N F'(1/N) = -\kappa\, g$, with $\kappa = N F(1/N)$ and $g = G''(1/N)$
+    (`curvature`), and is driven by the noise that keeps its stationary variance at the
+    product-form value $1/(P g)$. In units of $1/P$ (the units of $1/g$) its variance obeys
+    $dV/dt = 2\kappa(t)\,(1 - g(t)\,V)$. During the stop $B(t)$ grows through $B_{bif}$,
+    where g changes sign: the spread first follows the widening stationary law, then
+    grows as $e^{2\int|\lambda|dt}$ until the fluxes freeze. That broadening is the N = 2
+    pitchfork's spin-down bias (uniform runs counted as lopsided).
+
+    Integrated in $u = \ln(B/B_0)$ like `spin_down`, with the coefficients frozen at each
+    step's midpoint and the linear step solved exactly (stable for any stiffness):
+    $V \leftarrow V e^{-c} + a\,\Delta u\,(1 - e^{-c})/c$, $c = a g \Delta u$,
+    $a = 2\kappa\,(A t_\mathrm{off}/\gamma)\,e^{-u/\gamma}$.
+    """
+    N = line.N
+    x = jnp.asarray(1.0 / N)
+    scale = jnp.minimum(A_t_off, MAX_SPIN_DOWN) / gamma
+    du = SPIN_DOWN_LOG_RANGE / UNIFORM_SPIN_DOWN_STEPS
+
+    def step(k, V):
+        u = (k + 0.5) * du
+        B = B0 * jnp.exp(u)
+        a = 2 * N * line.F(x, B) * scale * jnp.exp(-u / gamma)
+        c = a * curvature(line, x, B) * du
+        small = jnp.abs(c) < 1e-8
+        phi = jnp.where(small, 1 - c / 2, -jnp.expm1(-c) / jnp.where(small, 1.0, c))
+        return V * jnp.exp(-c) + a * du * phi
+
+    return jax.lax.fori_loop(0, UNIFORM_SPIN_DOWN_STEPS, step, jnp.asarray(V0, jnp.float64))
+
+
 def diffusivity(line: LineModel, x, B):
     r"""D(x) of the line's reduced diffusion $dx = h\,dt + \sqrt{2D/P}\,dW$, fixed by
     $h = -D\,\Phi'$ so that its stationary law is the product form $e^{-P\Phi}$:
@@ -411,7 +452,13 @@ def curvature(line: LineModel, n, B):
 MIN_CURVATURE = 0.2
 
 
-def log_counts_gaussian(counts, n, g):
+def soft_floor_curvature(g):
+    """G'' floored smoothly at MIN_CURVATURE (a hard max would put kinks in the likelihood
+    as runs cross B_bif)."""
+    return 0.5 * (g + jnp.sqrt(g**2 + 4 * MIN_CURVATURE**2))
+
+
+def log_counts_gaussian(counts, n, g, *, floor: bool = True):
     r"""Log density of counts m around fractions n under the product-form stationary law
     to second order: $\log\pi \approx -\frac{1}{2P}\sum_k g_k (m_k - P n_k)^2$ on the
     simplex $\sum m = P$, normalised there: with $g_k = G''(n_k)$ the precision of
@@ -424,8 +471,8 @@ def log_counts_gaussian(counts, n, g):
     """
     P = jnp.sum(counts)
     N = counts.shape[0]
-    # Smooth floor (a hard max would put kinks in the likelihood as runs cross B_bif).
-    g = 0.5 * (g + jnp.sqrt(g**2 + 4 * MIN_CURVATURE**2))
+    if floor:  # off for a precision that is already a (positive) dynamic result
+        g = soft_floor_curvature(g)
     d = counts - P * n
     quad = jnp.sum(g * d**2) / P
     log_det = jnp.sum(jnp.log(g)) + jnp.log(jnp.sum(1.0 / g)) - (N - 1) * jnp.log(P)
@@ -493,8 +540,11 @@ def run_log_likelihood(line: LineModel, counts, B, clustered_start, A_T, A_t_off
         # Beads leave the low boxes during spin-down: their spread thins with their mean.
         g_low = g_low * x_nodes / jnp.maximum(x_counted, MIN_FRACTION)
         x_nodes = x_counted
-    g_uniform = jnp.full((N,), curvature(line, jnp.asarray(uniform), B))
-    log_uniform = log_counts_gaussian(counts, jnp.full((N,), uniform), g_uniform)
+    g_uniform = soft_floor_curvature(curvature(line, jnp.asarray(uniform), B))
+    if use_spin_down:
+        # The uniform state spreads while B(t) passes B_bif during the stop.
+        g_uniform = 1.0 / uniform_spin_down_variance(line, 1.0 / g_uniform, B, A_t_off, gamma)
+    log_uniform = log_counts_gaussian(counts, jnp.full((N,), uniform), jnp.full((N,), g_uniform), floor=False)
     log_cluster = logsumexp(log_w + jax.vmap(lambda x, gl, gh: _log_counts_given_line(counts, x, gl, gh))(
         x_nodes, g_low, g_high))
     tiny = 1e-300

@@ -97,6 +97,44 @@ def test_spin_down_matches_radau(B0, x0, A_t_off):
     assert abs(ours - ref) < 2e-5
 
 
+LINE2 = L.LineModel(N=2, alpha=jnp.asarray(2.0), beta=jnp.asarray(2.0))
+
+
+@pytest.mark.parametrize("line, B0, A_t_off", [(LINE2, 0.9, 0.5), (LINE2, 0.8, 4.0), (LINE2, 1.2, 1.0),
+                                               (LINE3, 0.95, 2.0), (LINE3, 0.5, 8.0)])
+def test_uniform_spin_down_variance_matches_radau(line, B0, A_t_off):
+    # dV/dt = 2 N F(1/N) (1 - G''(1/N) V) in real time under B(t) = B0 (1 - t/t_off)^-2,
+    # by an implicit solver, from the floored stationary spread 1/G''.
+    N = line.N
+    F = jax.jit(lambda B: line.F(jnp.asarray(1.0 / N), B))
+    g = jax.jit(lambda B: L.curvature(line, jnp.asarray(1.0 / N), B))
+    V0 = 1.0 / float(L.soft_floor_curvature(g(B0)))
+    rhs = lambda t, V: [2 * N * float(F(B0 * (1 - t / A_t_off) ** -2)) * (1 - float(g(B0 * (1 - t / A_t_off) ** -2)) * V[0])]
+    ref = solve_ivp(rhs, (0, A_t_off * (1 - 1e-6)), [V0], rtol=1e-11, atol=1e-14, method="Radau").y[0, -1]
+    ours = float(jax.jit(L.uniform_spin_down_variance)(line, V0, B0, A_t_off, 2.0))
+    assert ref > V0  # the spread grows during the stop
+    assert ours == pytest.approx(ref, rel=2e-3)
+
+
+def test_uniform_spin_down_variance_matches_the_jump_process():
+    # Exact P = 600 jump process, N = 2 from uniform at B0 = 0.8 (stationary after 30 flux
+    # times), then a 4-flux-time stop: the count variance grows by the predicted factor
+    # (the Gaussian's own variance is off by ~4% at this B, so compare ratios).
+    import granjax as gj
+
+    model = gj.GranularModel(gj.Topology.row(2), gj.EggersFlux())
+    B0, t_off, runs = 0.8, 4.0, 2000
+    kw = dict(start="uniform", time=30.0, runs=runs, B=B0)
+    before = np.asarray(gj.experiment(model, 600, key=jax.random.PRNGKey(2), **kw))[:, 0]
+    after = np.asarray(gj.experiment(model, 600, key=jax.random.PRNGKey(1), spin_down=t_off, **kw))[:, 0]
+    V0 = 1.0 / float(L.curvature(LINE2, jnp.asarray(0.5), B0))
+    predicted = float(L.uniform_spin_down_variance(LINE2, V0, B0, t_off, 2.0)) / V0
+    measured = after.var() / before.var()
+    se = measured * np.sqrt(4.0 / runs)  # two variances, each with relative s.e. sqrt(2/runs)
+    assert predicted > 2.0
+    assert abs(measured - predicted) < 3 * se
+
+
 def test_switch_time_mixture_matches_sampling():
     # Escape times from the Weibull law, truncated at S, then a drain for S - s along the
     # flow (scipy, dense output): the end fractions' distribution against the node weights.
