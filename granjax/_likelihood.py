@@ -284,25 +284,24 @@ def uniform_spin_down_variance(line: LineModel, V0, B0, A_t_off, gamma):
     pitchfork's spin-down bias (uniform runs counted as lopsided).
 
     Integrated in $u = \ln(B/B_0)$ like `spin_down`, with the coefficients frozen at each
-    step's midpoint and the linear step solved exactly (stable for any stiffness):
-    $V \leftarrow V e^{-c} + a\,\Delta u\,(1 - e^{-c})/c$, $c = a g \Delta u$,
-    $a = 2\kappa\,(A t_\mathrm{off}/\gamma)\,e^{-u/\gamma}$.
+    step's midpoint and each linear step solved exactly (stable for any stiffness):
+    $V \leftarrow V e^{-c_k} + a_k\,\Delta u\,(1 - e^{-c_k})/c_k$, $c_k = a_k g_k \Delta u$,
+    $a = 2\kappa\,(A t_\mathrm{off}/\gamma)\,e^{-u/\gamma}$. The recursion is linear,
+    so it is summed in closed form, $V_K = V_0 e^{-\sum c} + \sum_k a_k \Delta u\,
+    \varphi(c_k)\, e^{-\sum_{j>k} c_j}$: vector operations, no sequential loop.
     """
     N = line.N
     x = jnp.asarray(1.0 / N)
     scale = jnp.minimum(A_t_off, MAX_SPIN_DOWN) / gamma
     du = SPIN_DOWN_LOG_RANGE / UNIFORM_SPIN_DOWN_STEPS
-
-    def step(k, V):
-        u = (k + 0.5) * du
-        B = B0 * jnp.exp(u)
-        a = 2 * N * line.F(x, B) * scale * jnp.exp(-u / gamma)
-        c = a * curvature(line, x, B) * du
-        small = jnp.abs(c) < 1e-8
-        phi = jnp.where(small, 1 - c / 2, -jnp.expm1(-c) / jnp.where(small, 1.0, c))
-        return V * jnp.exp(-c) + a * du * phi
-
-    return jax.lax.fori_loop(0, UNIFORM_SPIN_DOWN_STEPS, step, jnp.asarray(V0, jnp.float64))
+    u = (jnp.arange(UNIFORM_SPIN_DOWN_STEPS) + 0.5) * du
+    B = B0 * jnp.exp(u)
+    a = 2 * N * line.F(x, B) * scale * jnp.exp(-u / gamma)
+    c = a * curvature(line, x, B) * du
+    small = jnp.abs(c) < 1e-8
+    phi = jnp.where(small, 1 - c / 2, -jnp.expm1(-c) / jnp.where(small, 1.0, c))
+    later = jnp.cumsum(c[::-1])[::-1] - c  # sum over j > k of c_j (no cancellation)
+    return jnp.asarray(V0, jnp.float64) * jnp.exp(-jnp.sum(c)) + jnp.sum(a * du * phi * jnp.exp(-later))
 
 
 def diffusivity(line: LineModel, x, B):
