@@ -137,9 +137,9 @@ def test_ten_starts_reach_the_same_optimum():
     losses = np.array(result.starts_losses)
     assert np.ptp(losses) < 1e-6, losses
     ends = np.array(result.starts_parameters)
-    np.testing.assert_allclose(ends[:, :3], ends[0, :3], atol=1e-4)  # log kappa, beta, log A
+    np.testing.assert_allclose(ends[:, :3], np.broadcast_to(ends[0, :3], (10, 3)), atol=1e-4)  # log kappa, beta, log A
     # sqrt(t_off) enters squared: +u and -u are the same spin-down.
-    np.testing.assert_allclose(np.abs(ends[:, 3]), abs(ends[0, 3]), atol=1e-3)
+    np.testing.assert_allclose(np.abs(ends[:, 3]), np.full(10, abs(ends[0, 3])), atol=1e-3)
 
 
 def test_fit_rejects_wrong_initial_points():
