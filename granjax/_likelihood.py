@@ -267,6 +267,34 @@ def spin_down(line: LineModel, x, B0, A_t_off, gamma):
     return jax.lax.fori_loop(0, SPIN_DOWN_STEPS, step, x)
 
 
+PAIR_SPREAD_NODES = 256
+
+
+def pair_uniform_spread(line: LineModel, B, P):
+    r"""N = 2: the spread of the uniform state from the exact product-form law, in units
+    of 1/G'' (the units of `log_counts_gaussian`'s precision).
+
+    For the pair the one-high line is the whole state space, so the stationary law of the
+    low-box fraction is $e^{-P\Phi(x)}$ itself, quartic terms and all:
+    $V_0 = N(N-1)\,P\,E[(x - 1/2)^2]$ (for a quadratic $\Phi$ this is $1/G''(1/2)$,
+    as $\Phi'' = N(N-1)G''$ on the line). At the pitchfork $G''(1/2) = 0$ and the
+    Gaussian width diverges, while this one stays finite ($\propto \sqrt P$): it
+    replaces the MIN_CURVATURE floor there, and above $B_{bif}$ it grows smoothly as the
+    law moves to the clustered states. With the Euler–Maclaurin half-terms of the discrete
+    sums this matches the exact P-bead law to ~1% (tests). Trapezoid rule on PAIR_SPREAD_NODES even nodes in
+    (0, 1/2] (the law is symmetric about 1/2).
+    """
+    x = jnp.linspace(0.5 / PAIR_SPREAD_NODES, 0.5, PAIR_SPREAD_NODES)
+    # ln pi(m) = -sum_{i<=m} ln F(i/P) - sum_{i<=P-m} ln F(i/P); Euler-Maclaurin turns
+    # each sum into P G(m/P) + ln F(m/P)/2 (the half-term moves the variance by ~8% at
+    # B = 1 for P = 600).
+    log_pi = lambda v: -P * line.potential(v, B) - 0.5 * (jnp.log(line.F(v, B)) + jnp.log(line.F(1 - v, B)))
+    log_w = jax.vmap(log_pi)(x) - log_pi(jnp.asarray(0.5))
+    log_w = log_w.at[-1].add(-jnp.log(2.0))  # the end node of the trapezoid rule
+    w = jnp.exp(log_w - jnp.max(log_w))
+    return 2 * P * jnp.sum(w * (x - 0.5) ** 2) / jnp.sum(w)
+
+
 UNIFORM_SPIN_DOWN_STEPS = 128  # midpoint-frozen steps: 1e-3 relative at A t_off = 8 against Radau
 
 
@@ -539,7 +567,10 @@ def run_log_likelihood(line: LineModel, counts, B, clustered_start, A_T, A_t_off
         # Beads leave the low boxes during spin-down: their spread thins with their mean.
         g_low = g_low * x_nodes / jnp.maximum(x_counted, MIN_FRACTION)
         x_nodes = x_counted
-    g_uniform = soft_floor_curvature(curvature(line, jnp.asarray(uniform), B))
+    if N == 2:  # the exact stationary spread (see `pair_uniform_spread`)
+        g_uniform = 1.0 / pair_uniform_spread(line, B, P)
+    else:
+        g_uniform = soft_floor_curvature(curvature(line, jnp.asarray(uniform), B))
     if use_spin_down:
         # The uniform state spreads while B(t) passes B_bif during the stop.
         g_uniform = 1.0 / uniform_spin_down_variance(line, 1.0 / g_uniform, B, A_t_off, gamma)

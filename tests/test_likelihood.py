@@ -116,6 +116,25 @@ def test_uniform_spin_down_variance_matches_radau(line, B0, A_t_off):
     assert ours == pytest.approx(ref, rel=2e-3)
 
 
+@pytest.mark.parametrize("B, P", [(0.7, 600), (0.95, 600), (1.0, 600), (1.05, 600), (1.0, 150)])
+def test_pair_uniform_spread_matches_the_exact_product_form(B, P):
+    # The zero-range stationary law of the pair, summed exactly over the P + 1 states:
+    # pi(m) ~ prod_{i<=m} 1/F(i/P) prod_{i<=P-m} 1/F(i/P). Its variance of m_1 is P V0 / 2.
+    i = np.arange(1, P + 1) / P
+    log_F = 2 * np.log(i) - 4 * B * i**2  # Eggers with N = 2
+    cum = np.concatenate([[0.0], np.cumsum(log_F)])
+    m = np.arange(P + 1)
+    log_p = -(cum[m] + cum[P - m])
+    p = np.exp(log_p - log_p.max())
+    p /= p.sum()
+    exact = np.sum(p * (m - P / 2) ** 2)
+    ours = P * float(jax.jit(L.pair_uniform_spread, static_argnums=())(LINE2, B, float(P))) / 2
+    assert ours == pytest.approx(exact, rel=1e-2)
+    if B < 1:  # and the Gaussian limit away from the pitchfork
+        g = float(L.curvature(LINE2, jnp.asarray(0.5), B))
+        assert ours == pytest.approx(P / (2 * g), rel=0.3 if B > 0.9 else 0.02)
+
+
 def test_uniform_spin_down_variance_matches_the_jump_process():
     # Exact P = 600 jump process, N = 2 from uniform at B0 = 0.8 (stationary after 30 flux
     # times), then a 4-flux-time stop: the count variance grows by the predicted factor
