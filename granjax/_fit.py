@@ -318,6 +318,10 @@ def _newton(evaluate, thetas, *, hessians=None, iterations=40, tol=1e-9, progres
             H = np.where(done[:, None, None], H, hessian_by_differences(evaluate, theta))
         # Saddle-free: the Hessian with its eigenvalues' magnitudes (floored), so that a
         # step never heads uphill along a direction of negative curvature.
+        # A start whose difference Hessian is not finite (a shifted point left the region
+        # where the likelihood is finite) steps along the scaled gradient this time.
+        H = np.where(np.all(np.isfinite(H), axis=(1, 2))[:, None, None], H,
+                     np.eye(p) * np.maximum(np.abs(value), 1.0)[:, None, None])
         lam, V = np.linalg.eigh(H)
         mag = np.maximum(np.abs(lam), 1e-10 * np.maximum(np.abs(lam).max(axis=1, keepdims=True), 1e-300))
         H_pd = np.einsum("kij,kj,klj->kil", V, mag, V)
@@ -400,6 +404,9 @@ def fit(dataset, *, free=("kappa", "beta", "rate", "spin_down"), fixed=None, use
     best = int(np.nanargmin(np.where(finite, values, np.inf)))
     theta, value, gnorm = thetas[best], float(values[best]), float(gnorms[best])
     H = hessian_by_differences(evaluate, theta)[0]
+    if not np.all(np.isfinite(H)):
+        raise RuntimeError(f"the difference Hessian at the optimum is not finite (loss {value}, parameters "
+                           f"{dict(zip(free, theta.tolist()))}); the likelihood is not finite around it")
     eigenvalues, eigenvectors = np.linalg.eigh(H)
     scale = max(abs(eigenvalues).max(), 1e-300)
     weak = eigenvalues < 1e-9 * scale

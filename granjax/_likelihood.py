@@ -295,6 +295,50 @@ def pair_uniform_spread(line: LineModel, B, P):
     return 2 * P * jnp.sum(w * (x - 0.5) ** 2) / jnp.sum(w)
 
 
+def _pair_log_law(line: LineModel, y, B, P):
+    """log of the pair's product-form law at low-box fraction y (continuum with the
+    Euler–Maclaurin half-terms, see `pair_uniform_spread`; the half-term floored at half a
+    bead, where the continuum form of the empty sum diverges)."""
+    y = jnp.clip(y, MIN_FRACTION, 1 - MIN_FRACTION)
+    half = lambda v: jnp.log(line.F(jnp.maximum(v, 0.5 / P), B))  # noqa: E731
+    return -P * line.potential(y, B) - 0.5 * (half(y) + half(1 - y))
+
+
+PAIR_WELL_NODES = 256
+PAIR_WELL_WINDOW = 0.02  # width of the logistic split between the pair's two wells
+
+
+def pair_cluster_log_density(line: LineModel, counts, B, x_c, x_nodes, widths):
+    r"""N = 2: log density of the counts given the run sits at each node x_k (low-box
+    fraction), with the *exact* well shape of the pair's product-form law instead of a
+    Gaussian.
+
+    The stationary law of the pair, $\pi(y) \propto e^{-P\Phi(y)}$ (with half-terms), is split
+    into its two wells by a logistic window $\sigma(y) = 1/(1 + e^{(y - 1/2)/w})$, which has
+    $\sigma(y) + \sigma(1-y) = 1$, so that the label average of the two wells is exactly
+    $\pi$: at equilibrium ($x_k = x_c$, width factor 1) this *is* the exact law, also near
+    the pitchfork, where the wells are flat and join and a Gaussian at $x_c$ misreads the
+    counts badly. Away from equilibrium (a drain not finished, or the spin-down's shift)
+    the well is translated to $x_k$ and scaled by `widths[k]`:
+    $y = x_c + (m_\mathrm{low}/P - x_k)/s_k$.
+    """
+    P = jnp.sum(counts)
+    t = jnp.linspace(0.0, jnp.sqrt(0.5 + 10 * PAIR_WELL_WINDOW), PAIR_WELL_NODES + 1)[1:]
+    y = t**2  # nodes dense near 0, where deep wells are narrow
+    log_sigma = lambda v: -jax.nn.softplus((v - 0.5) / PAIR_WELL_WINDOW)  # noqa: E731
+    log_q = lambda v: _pair_log_law(line, v, B, P) + log_sigma(v)  # noqa: E731
+    ref = log_q(x_c)
+    vals = jax.vmap(log_q)(y) - ref
+    dy = jnp.diff(jnp.concatenate([jnp.zeros(1), y]))
+    log_Z = logsumexp(vals + jnp.log(dy))  # ∫ q dy (left Riemann on the fine grid), relative to ref
+
+    def one(x_k, s_k):
+        terms = jnp.stack([log_q(x_c + (counts[j] / P - x_k) / s_k) - ref for j in range(2)])
+        return logsumexp(terms) - jnp.log(2.0) - log_Z - jnp.log(P * s_k)
+
+    return jax.vmap(one)(x_nodes, widths)
+
+
 UNIFORM_SPIN_DOWN_STEPS = 128  # midpoint-frozen steps: 1e-3 relative at A t_off = 8 against Radau
 
 
@@ -557,6 +601,8 @@ def run_log_likelihood(line: LineModel, counts, B, clustered_start, A_T, A_t_off
                       log_w)
     g_low = curvature(line, x_nodes, B)
     g_high = curvature(line, 1 - (N - 1) * x_nodes, B)
+    x_fresh = x_nodes  # the nodes before the spin-down moves them
+    width_change = jnp.ones_like(x_nodes)
     if use_spin_down:
         # Spin-down is a smooth, monotone map of the fraction: computed at every
         # SPIN_DOWN_STRIDE-th node (the last one, where a full drain or a clustered start
@@ -566,17 +612,44 @@ def run_log_likelihood(line: LineModel, counts, B, clustered_start, A_T, A_t_off
         x_counted = x_nodes - jnp.interp(jnp.arange(SWITCH_NODES), anchors, shift)
         # Beads leave the low boxes during spin-down: their spread thins with their mean.
         g_low = g_low * x_nodes / jnp.maximum(x_counted, MIN_FRACTION)
+        width_change = jnp.sqrt(jnp.maximum(x_counted, MIN_FRACTION) / jnp.maximum(x_nodes, MIN_FRACTION))
         x_nodes = x_counted
     if N == 2:  # the exact stationary spread (see `pair_uniform_spread`)
         g_uniform = 1.0 / pair_uniform_spread(line, B, P)
     else:
         g_uniform = soft_floor_curvature(curvature(line, jnp.asarray(uniform), B))
+    V0 = 1.0 / g_uniform
     if use_spin_down:
         # The uniform state spreads while B(t) passes B_bif during the stop.
-        g_uniform = 1.0 / uniform_spin_down_variance(line, 1.0 / g_uniform, B, A_t_off, gamma)
-    log_uniform = log_counts_gaussian(counts, jnp.full((N,), uniform), jnp.full((N,), g_uniform), floor=False)
-    log_cluster = logsumexp(log_w + jax.vmap(lambda x, gl, gh: _log_counts_given_line(counts, x, gl, gh))(
-        x_nodes, g_low, g_high))
+        g_uniform = 1.0 / uniform_spin_down_variance(line, V0, B, A_t_off, gamma)
+    if N == 2:
+        # The pair's exact law at the uniform state (flat-topped near the pitchfork), widened
+        # by the spin-down; the same law as the clustered component's as x_c -> 1/2, so the
+        # two agree where the pitchfork makes them one state.
+        half = jnp.full((1,), 0.5)
+        log_uniform = pair_cluster_log_density(line, counts, B, jnp.asarray(0.5), half,
+                                               jnp.sqrt(V0 * g_uniform)[None] ** -1.0)[0]
+        # Within the pitchfork's critical window, |B - B_bif| ~ B_bif / sqrt(P) (where the
+        # quartic term of the law matters as much as the quadratic), "uniform" and
+        # "clustered" are one state: the switch to the clustered reading is phased in
+        # smoothly there instead of jumping at B_bif.
+        z = jnp.maximum(B / line.B_bif() - 1.0, 0.0) * jnp.sqrt(P)
+        p_cluster = p_cluster * -jnp.expm1(-(z**2))
+    else:
+        log_uniform = log_counts_gaussian(counts, jnp.full((N,), uniform), jnp.full((N,), g_uniform), floor=False)
+    if N == 2:
+        # The exact well shape of the pair, translated to each node; its width follows the
+        # local stiffness (floored near the pitchfork, where it is ~ the well's own) and
+        # the spin-down's thinning, as the Gaussian's would.
+        # Below B_bif the pair has no clustered state (and p_cluster = 0): x_c is then the
+        # "bottleneck" of a flow with none, which can be anywhere; use the uniform state.
+        x_well = jnp.where(exists, jnp.clip(x_c, MIN_FRACTION, 0.5), 0.5)
+        g_c = soft_floor_curvature(curvature(line, x_well, B))
+        widths = jnp.sqrt(g_c / soft_floor_curvature(curvature(line, x_fresh, B))) * width_change
+        log_cluster = logsumexp(log_w + pair_cluster_log_density(line, counts, B, x_well, x_nodes, widths))
+    else:
+        log_cluster = logsumexp(log_w + jax.vmap(lambda x, gl, gh: _log_counts_given_line(counts, x, gl, gh))(
+            x_nodes, g_low, g_high))
     tiny = 1e-300
     return logsumexp(jnp.stack([jnp.log(jnp.maximum(1 - p_cluster, tiny)) + log_uniform,
                                 jnp.log(jnp.maximum(p_cluster, tiny)) + log_cluster]))

@@ -145,3 +145,21 @@ def test_ten_starts_reach_the_same_optimum():
 def test_fit_rejects_wrong_initial_points():
     with pytest.raises(ValueError, match="initial has 3 columns"):
         gj.fit(_small_dataset(), initial=np.zeros((2, 3)), progress=False)
+
+
+def test_newton_survives_a_non_finite_difference_hessian():
+    # A quadratic bowl around (1, 1) whose value is NaN where theta_0 > 5: the row started
+    # at the edge gets a non-finite difference Hessian on its first iteration and must
+    # still reach the minimum (by a gradient step first), as must the ordinary row.
+    from granjax._fit import _newton
+
+    def evaluate(thetas):
+        thetas = np.atleast_2d(thetas)
+        values = np.sum((thetas - 1.0) ** 2, axis=1)
+        grads = 2 * (thetas - 1.0)
+        bad = thetas[:, 0] > 5.0
+        return np.where(bad, np.nan, values), np.where(bad[:, None], np.nan, grads)
+
+    theta, values, gnorm, _ = _newton(evaluate, np.array([[4.9999, -2.0], [0.0, 0.0]]), iterations=60)
+    np.testing.assert_allclose(theta, np.ones((2, 2)), atol=1e-6)
+    assert np.all(values < 1e-10)

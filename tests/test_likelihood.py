@@ -135,6 +135,41 @@ def test_pair_uniform_spread_matches_the_exact_product_form(B, P):
         assert ours == pytest.approx(P / (2 * g), rel=0.3 if B > 0.9 else 0.02)
 
 
+@pytest.mark.parametrize("B", [1.03, 1.085, 1.3])
+def test_pair_run_likelihood_at_equilibrium_is_the_exact_law(B):
+    # A pair shaken long from uniform (A T = 3000 flux times), counted without spin-down:
+    # the run likelihood over all m_1 = 0..P must be the zero-range stationary law,
+    # summed exactly over the P + 1 states (near the pitchfork the two wells join and a
+    # Gaussian around the clustered state is far off).
+    P = 600
+    i = np.arange(1, P + 1) / P
+    cum = np.concatenate([[0.0], np.cumsum(2 * np.log(i) - 4 * B * i**2)])
+    m = np.arange(P + 1)
+    log_p = -(cum[m] + cum[P - m])
+    exact = np.exp(log_p - log_p.max())
+    exact /= exact.sum()
+    counts = jnp.stack([jnp.asarray(m), P - jnp.asarray(m)], axis=1)
+    ll = jax.jit(jax.vmap(lambda c: L.run_log_likelihood(LINE2, c, B, False, 3000.0, 0.0, 2.0,
+                                                         use_spin_down=False)))(counts)
+    model = np.exp(np.asarray(ll))
+    assert model.sum() == pytest.approx(1.0, abs=0.01)
+    assert 0.5 * np.abs(model - exact).sum() < 0.01  # total variation distance (measured 0.0014-0.0023)
+
+
+def test_pair_run_likelihood_is_continuous_through_the_pitchfork():
+    # At B_bif the pair's uniform and clustered readings are one state: no jump in the
+    # run likelihood (a jump would pin a fitted kappa to kappa = B_bif f^2 at a data
+    # frequency f). Central differences across B_bif stay bounded, like those beside it.
+    f = jax.jit(jax.vmap(lambda B, m: L.run_log_likelihood(LINE2, jnp.stack([m, 600.0 - m]), B, False,
+                                                           120.0, 0.5, 2.0), in_axes=(0, None)))
+    for m in (250.0, 300.0, 180.0):
+        at = np.asarray(f(jnp.array([1 - 1e-6, 1 + 1e-6, 1 - 2e-3, 1 - 1e-3, 1 + 1e-3, 1 + 2e-3]), m))
+        assert np.all(np.isfinite(at))
+        across = abs(at[1] - at[0]) / 2e-6
+        beside = max(abs(at[3] - at[2]), abs(at[5] - at[4])) / 1e-3
+        assert across < 3 * beside + 1.0, (m, at)
+
+
 def test_uniform_spin_down_variance_matches_the_jump_process():
     # Exact P = 600 jump process, N = 2 from uniform at B0 = 0.8 (stationary after 30 flux
     # times), then a 4-flux-time stop: the count variance grows by the predicted factor
