@@ -47,7 +47,9 @@ N = 2 pitchfork's bias. Parameter `log_spin_down` = log(A t_off); switch it off 
 
 **Counts.** Gaussian around each state with the width of the product-form law
 (`log_counts_gaussian`), mixed over the states' probabilities and over which box holds
-the cluster. Not modelled: runs caught in the two-high saddle transient at the end of
+the cluster. For the pair (N = 2) the line is the whole state space and the exact
+product-form law is used instead (`pair_uniform_spread`, `pair_cluster_log_density`):
+near the pitchfork its wells are flat and join, where a Gaussian misreads the counts. Not modelled: runs caught in the two-high saddle transient at the end of
 the shaking time (largest fraction near 1/2), which the seed sees at B >> 1.
 """
 
