@@ -76,7 +76,9 @@ def bench_granjax(repeats, n_beta):
     diagram = gj.bifurcation_diagram(eggers, 0.05, 2.0)
     out["diagram_cold_s"] = time.perf_counter() - t0
     warm = []
-    for _ in range(max(3, repeats // 20)):
+    for _ in range(2):  # warm-up: the first calls after compiling still touch lazy caches
+        gj.bifurcation_diagram(eggers, 0.05, 2.0)
+    for _ in range(max(20, repeats // 4)):
         t0 = time.perf_counter()
         gj.bifurcation_diagram(eggers, 0.05, 2.0)
         warm.append(time.perf_counter() - t0)
