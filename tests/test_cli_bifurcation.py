@@ -129,3 +129,23 @@ def test_bifurcation_json_same_with_the_start_up_cache(capsys, tmp_path, monkeyp
         jax.config.update("jax_compilation_cache_dir", None)
     assert list((tmp_path / "exported").glob("*.bin"))
     assert plain == stored == loaded
+
+
+def test_console_script_exits_fast_with_the_actions_status(tmp_path):
+    # `python -m granjax` goes through `entry()`, which ends with os._exit after flushing:
+    # the JSON must arrive whole and the exit status must be the action's own.
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, GRANJAX_CACHE_DIR="")
+    ok = subprocess.run([sys.executable, "-m", "granjax", "simulate", "--boxes", "2", "--beads", "20", "--B", "0.5",
+                         "--time", "1", "--runs", "2", "--seed", "1", "--json"],
+                        capture_output=True, text=True, timeout=300, env=env)
+    assert ok.returncode == 0, ok.stderr
+    counts = np.asarray(json.loads(ok.stdout)["counts"])
+    assert counts.shape == (2, 2) and np.all(counts.sum(axis=1) == 20)
+    bad = subprocess.run([sys.executable, "-m", "granjax", "bifurcation", "--B-range", "1.0", "--json"],
+                         capture_output=True, text=True, timeout=300, env=env)
+    assert bad.returncode == 2
+    assert "--B-range expects START:STOP, got '1.0'" in bad.stderr
