@@ -272,6 +272,18 @@ def spin_down(line: LineModel, x, B0, A_t_off, gamma):
 PAIR_SPREAD_NODES = 256
 
 
+def _pair_log_law(line: LineModel, y, B, P):
+    r"""log of the pair's product-form law at low-box fraction y, up to a constant.
+
+    $\ln\pi(m) = -\sum_{i\le m}\ln F(i/P) - \sum_{i\le P-m}\ln F(i/P)$; Euler–Maclaurin
+    turns each sum into $P\,G(m/P) + \ln F(m/P)/2$ (the half-term moves the variance by
+    ~8% at B = 1 for P = 600). The half-term is floored at half a bead, where the
+    continuum form of the empty sum diverges."""
+    y = jnp.clip(y, MIN_FRACTION, 1 - MIN_FRACTION)
+    half = lambda v: jnp.log(line.F(jnp.maximum(v, 0.5 / P), B))  # noqa: E731
+    return -P * line.potential(y, B) - 0.5 * (half(y) + half(1 - y))
+
+
 def pair_uniform_spread(line: LineModel, B, P):
     r"""N = 2: the spread of the uniform state from the exact product-form law, in units
     of 1/G'' (the units of `log_counts_gaussian`'s precision).
@@ -287,30 +299,32 @@ def pair_uniform_spread(line: LineModel, B, P):
     (0, 1/2] (the law is symmetric about 1/2).
     """
     x = jnp.linspace(0.5 / PAIR_SPREAD_NODES, 0.5, PAIR_SPREAD_NODES)
-    # ln pi(m) = -sum_{i<=m} ln F(i/P) - sum_{i<=P-m} ln F(i/P); Euler-Maclaurin turns
-    # each sum into P G(m/P) + ln F(m/P)/2 (the half-term moves the variance by ~8% at
-    # B = 1 for P = 600).
-    log_pi = lambda v: -P * line.potential(v, B) - 0.5 * (jnp.log(line.F(v, B)) + jnp.log(line.F(1 - v, B)))
+    log_pi = lambda v: _pair_log_law(line, v, B, P)  # noqa: E731
     log_w = jax.vmap(log_pi)(x) - log_pi(jnp.asarray(0.5))
     log_w = log_w.at[-1].add(-jnp.log(2.0))  # the end node of the trapezoid rule
     w = jnp.exp(log_w - jnp.max(log_w))
     return 2 * P * jnp.sum(w * (x - 0.5) ** 2) / jnp.sum(w)
 
 
-def _pair_log_law(line: LineModel, y, B, P):
-    """log of the pair's product-form law at low-box fraction y (continuum with the
-    Euler–Maclaurin half-terms, see `pair_uniform_spread`; the half-term floored at half a
-    bead, where the continuum form of the empty sum diverges)."""
-    y = jnp.clip(y, MIN_FRACTION, 1 - MIN_FRACTION)
-    half = lambda v: jnp.log(line.F(jnp.maximum(v, 0.5 / P), B))  # noqa: E731
-    return -P * line.potential(y, B) - 0.5 * (half(y) + half(1 - y))
-
-
 PAIR_WELL_NODES = 256
 PAIR_WELL_WINDOW = 0.02  # width of the logistic split between the pair's two wells
 
 
-def pair_cluster_log_density(line: LineModel, counts, B, x_c, x_nodes, widths):
+def _pair_well_log_q(line: LineModel, y, B, P):
+    """log of one well of the pair's law: `_pair_log_law` times the logistic window."""
+    return _pair_log_law(line, y, B, P) - jax.nn.softplus((y - 0.5) / PAIR_WELL_WINDOW)
+
+
+def pair_well_log_normaliser(line: LineModel, B, P):
+    """log of the integral of one well (`_pair_well_log_q`) over y: left Riemann sum on
+    PAIR_WELL_NODES nodes even in sqrt(y) (dense near 0, where deep wells are narrow)."""
+    t = jnp.linspace(0.0, jnp.sqrt(0.5 + 10 * PAIR_WELL_WINDOW), PAIR_WELL_NODES + 1)[1:]
+    y = t**2
+    dy = jnp.diff(jnp.concatenate([jnp.zeros(1), y]))
+    return logsumexp(jax.vmap(lambda v: _pair_well_log_q(line, v, B, P))(y) + jnp.log(dy))
+
+
+def pair_cluster_log_density(line: LineModel, counts, B, x_c, x_nodes, widths, log_Z):
     r"""N = 2: log density of the counts given the run sits at each node x_k (low-box
     fraction), with the *exact* well shape of the pair's product-form law instead of a
     Gaussian.
@@ -322,20 +336,13 @@ def pair_cluster_log_density(line: LineModel, counts, B, x_c, x_nodes, widths):
     the pitchfork, where the wells are flat and join and a Gaussian at $x_c$ misreads the
     counts badly. Away from equilibrium (a drain not finished, or the spin-down's shift)
     the well is translated to $x_k$ and scaled by `widths[k]`:
-    $y = x_c + (m_\mathrm{low}/P - x_k)/s_k$.
+    $y = x_c + (m_\mathrm{low}/P - x_k)/s_k$. `log_Z` is `pair_well_log_normaliser`
+    (the same for every node and x_c, so computed once per run).
     """
     P = jnp.sum(counts)
-    t = jnp.linspace(0.0, jnp.sqrt(0.5 + 10 * PAIR_WELL_WINDOW), PAIR_WELL_NODES + 1)[1:]
-    y = t**2  # nodes dense near 0, where deep wells are narrow
-    log_sigma = lambda v: -jax.nn.softplus((v - 0.5) / PAIR_WELL_WINDOW)  # noqa: E731
-    log_q = lambda v: _pair_log_law(line, v, B, P) + log_sigma(v)  # noqa: E731
-    ref = log_q(x_c)
-    vals = jax.vmap(log_q)(y) - ref
-    dy = jnp.diff(jnp.concatenate([jnp.zeros(1), y]))
-    log_Z = logsumexp(vals + jnp.log(dy))  # ∫ q dy (left Riemann on the fine grid), relative to ref
 
     def one(x_k, s_k):
-        terms = jnp.stack([log_q(x_c + (counts[j] / P - x_k) / s_k) - ref for j in range(2)])
+        terms = jnp.stack([_pair_well_log_q(line, x_c + (counts[j] / P - x_k) / s_k, B, P) for j in range(2)])
         return logsumexp(terms) - jnp.log(2.0) - log_Z - jnp.log(P * s_k)
 
     return jax.vmap(one)(x_nodes, widths)
@@ -625,21 +632,18 @@ def run_log_likelihood(line: LineModel, counts, B, clustered_start, A_T, A_t_off
         # The uniform state spreads while B(t) passes B_bif during the stop.
         g_uniform = 1.0 / uniform_spin_down_variance(line, V0, B, A_t_off, gamma)
     if N == 2:
+        log_Z = pair_well_log_normaliser(line, B, P)
         # The pair's exact law at the uniform state (flat-topped near the pitchfork), widened
-        # by the spin-down; the same law as the clustered component's as x_c -> 1/2, so the
-        # two agree where the pitchfork makes them one state.
-        half = jnp.full((1,), 0.5)
-        log_uniform = pair_cluster_log_density(line, counts, B, jnp.asarray(0.5), half,
-                                               jnp.sqrt(V0 * g_uniform)[None] ** -1.0)[0]
+        # by the spin-down (width sqrt(V / V0)); the same law as the clustered component's
+        # as x_c -> 1/2, so the two agree where the pitchfork makes them one state.
+        log_uniform = pair_cluster_log_density(line, counts, B, jnp.asarray(0.5), jnp.full((1,), 0.5),
+                                               (1.0 / jnp.sqrt(V0 * g_uniform))[None], log_Z)[0]
         # Within the pitchfork's critical window, |B - B_bif| ~ B_bif / sqrt(P) (where the
         # quartic term of the law matters as much as the quadratic), "uniform" and
         # "clustered" are one state: the switch to the clustered reading is phased in
         # smoothly there instead of jumping at B_bif.
         z = jnp.maximum(B / line.B_bif() - 1.0, 0.0) * jnp.sqrt(P)
         p_cluster = p_cluster * -jnp.expm1(-(z**2))
-    else:
-        log_uniform = log_counts_gaussian(counts, jnp.full((N,), uniform), jnp.full((N,), g_uniform), floor=False)
-    if N == 2:
         # The exact well shape of the pair, translated to each node; its width follows the
         # local stiffness (floored near the pitchfork, where it is ~ the well's own) and
         # the spin-down's thinning, as the Gaussian's would.
@@ -648,8 +652,9 @@ def run_log_likelihood(line: LineModel, counts, B, clustered_start, A_T, A_t_off
         x_well = jnp.where(exists, jnp.clip(x_c, MIN_FRACTION, 0.5), 0.5)
         g_c = soft_floor_curvature(curvature(line, x_well, B))
         widths = jnp.sqrt(g_c / soft_floor_curvature(curvature(line, x_fresh, B))) * width_change
-        log_cluster = logsumexp(log_w + pair_cluster_log_density(line, counts, B, x_well, x_nodes, widths))
+        log_cluster = logsumexp(log_w + pair_cluster_log_density(line, counts, B, x_well, x_nodes, widths, log_Z))
     else:
+        log_uniform = log_counts_gaussian(counts, jnp.full((N,), uniform), jnp.full((N,), g_uniform), floor=False)
         log_cluster = logsumexp(log_w + jax.vmap(lambda x, gl, gh: _log_counts_given_line(counts, x, gl, gh))(
             x_nodes, g_low, g_high))
     tiny = 1e-300
