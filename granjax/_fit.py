@@ -1,7 +1,9 @@
 """Calibration: maximum likelihood fit of the drive map and flux shape to end counts.
 
-Unconstrained coordinates (what the optimiser moves): log κ, γ, β, α, log A (the flux
-rate, 1/s), log t_off (spin-down time, s). B = κ / f^γ with f in Hz.
+Unconstrained coordinates (what the optimiser moves): log κ, γ, the flux law's shape
+parameters (α, β for the power family $F = A n^\alpha e^{-N^2 B n^\beta}$, or the scalar
+float fields of a user's `AbstractFlux`), log A (the flux rate, 1/s) and sqrt(t_off)
+(spin-down time, s). B = κ / f^γ with f in Hz.
 
 One compiled function does all the work: the likelihood's value and forward-mode
 gradient, vmapped over a fixed batch of parameter vectors (`Evaluator`). Every stage
@@ -15,6 +17,7 @@ by the same Newton, started from the Hessian's conditional optimum).
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 
@@ -25,17 +28,60 @@ import numpy as np
 import optax
 
 from ._checks import require_x64
+from ._flux import AbstractFlux, PowerFlux
 from ._likelihood import LineModel, run_log_likelihood
 
 
-PARAMETERS = ("kappa", "gamma", "beta", "alpha", "rate", "spin_down")
+DRIVE_PARAMETERS = ("kappa", "gamma")
+TIME_PARAMETERS = ("rate", "spin_down")
 LOG_SCALED = {"kappa", "rate"}
 # The spin-down time is fitted as its square root: its best value is often 0 (a fast
 # stop barely moves the counts), which a logarithm would chase to -infinity forever; in
 # sqrt(t_off) that boundary is an ordinary stationary point at 0.
 SQRT_SCALED = {"spin_down"}
-DEFAULTS = {"kappa": None, "gamma": 2.0, "beta": 2.0, "alpha": 2.0, "rate": 1.0, "spin_down": 0.5}
-UNITS = {"kappa": "Hz^gamma", "gamma": "", "beta": "", "alpha": "", "rate": "1/s", "spin_down": "s"}
+DEFAULTS = {"kappa": None, "gamma": 2.0, "rate": 1.0, "spin_down": 0.5}
+UNITS = {"kappa": "Hz^gamma", "gamma": "", "rate": "1/s", "spin_down": "s"}
+
+
+def flux_parameter_names(law) -> tuple[str, ...]:
+    """The fittable parameters of a flux law: its scalar float fields, in declaration
+    order, except `A` (the overall rate, which the fit carries as `rate`)."""
+    if not isinstance(law, AbstractFlux):
+        raise TypeError(f"fit(flux=...) needs a granjax.AbstractFlux (an equinox Module with __call__(n, B, N)), "
+                        f"got {type(law).__name__}")
+    names = []
+    for field in dataclasses.fields(law):
+        if field.name == "A" or field.metadata.get("static", False):
+            continue
+        value = getattr(law, field.name)
+        if isinstance(value, bool) or not (isinstance(value, float) or eqx.is_inexact_array(value)):
+            continue  # integers, strings, callables: not parameters
+        if np.ndim(value) != 0:
+            raise ValueError(f"fit(flux={type(law).__name__}(...)): field {field.name!r} has shape "
+                             f"{np.shape(value)}; only scalar float fields can be fitted")
+        if field.name in DRIVE_PARAMETERS + TIME_PARAMETERS:
+            raise ValueError(f"fit(flux={type(law).__name__}(...)): field {field.name!r} clashes with the fit's "
+                             f"own parameter of that name; rename it")
+        names.append(field.name)
+    return tuple(names)
+
+
+# The fit's parameters with the default law, the power family (`parameter_names(PowerFlux())`).
+PARAMETERS = DRIVE_PARAMETERS + ("alpha", "beta") + TIME_PARAMETERS
+
+
+def parameter_names(law=None) -> tuple[str, ...]:
+    """All parameters of a fit with this flux law (default: the power family)."""
+    if law is None:
+        return PARAMETERS
+    return DRIVE_PARAMETERS + flux_parameter_names(law) + TIME_PARAMETERS
+
+
+def _shape_law(law):
+    """The law at unit rate: a field `A` is set to 1 (the fit's `rate` is the time scale)."""
+    if any(f.name == "A" for f in dataclasses.fields(law)):
+        return eqx.tree_at(lambda m: m.A, law, jnp.asarray(1.0, dtype=jnp.float64))
+    return law
 
 
 def _to_internal(name, value):
@@ -62,27 +108,43 @@ def _physical_stderr(name, internal, se):
 
 
 class Problem(eqx.Module):
-    """The data as arrays plus which parameters are free (static)."""
+    """The data as arrays, the flux law (its shape, at unit rate) and which parameters
+    are free (static)."""
 
     frequency_hz: jax.Array
     counts: jax.Array
     clustered: jax.Array
     shake_time_s: jax.Array
-    fixed: jax.Array  # internal values of all parameters; free ones are overwritten
+    fixed: jax.Array  # internal values of all parameters (order `names`); free ones are overwritten
+    flux: AbstractFlux
+    names: tuple[str, ...] = eqx.field(static=True)
     free: tuple[str, ...] = eqx.field(static=True)
     n_boxes: int = eqx.field(static=True)
     use_spin_down: bool = eqx.field(static=True)
 
+    @property
+    def flux_names(self):
+        return self.names[len(DRIVE_PARAMETERS):len(self.names) - len(TIME_PARAMETERS)]
+
     def parameters(self, theta):
-        values = dict(zip(PARAMETERS, self.fixed))
+        values = dict(zip(self.names, self.fixed))
         for name, v in zip(self.free, theta):
             values[name] = v
-        return {name: _to_physical(name, values[name]) for name in PARAMETERS}
+        return {name: _to_physical(name, values[name]) for name in self.names}
+
+    def line(self, p):
+        """The one-high line of the law with the flux parameters of `p`."""
+        names = self.flux_names
+        law = self.flux
+        if names:
+            law = eqx.tree_at(lambda m: tuple(getattr(m, n) for n in names), law,
+                              tuple(jnp.asarray(p[n], dtype=jnp.float64) for n in names))
+        return LineModel(N=self.n_boxes, flux=law)
 
 
 def _negative_log_likelihood(theta, problem: Problem):
     p = problem.parameters(theta)
-    line = LineModel(N=problem.n_boxes, alpha=p["alpha"], beta=p["beta"])
+    line = problem.line(p)
     B = p["kappa"] / problem.frequency_hz ** p["gamma"]
     A_T = p["rate"] * problem.shake_time_s
     A_t_off = p["rate"] * p["spin_down"]
@@ -138,14 +200,56 @@ class FitResult(eqx.Module):
     iterations: int
     gradient_norm: float
     starts_parameters: tuple  # each start's end point (internal coordinates of `free`)
+    flux: AbstractFlux  # the fitted law (its `A`, if it has one, set to the fitted rate)
 
 
-def build_problem(dataset, *, free=("kappa", "beta", "rate", "spin_down"), fixed=None,
-                  use_spin_down=True, default_shake_time_s=60.0) -> Problem:
+def default_free(law=None) -> tuple[str, ...]:
+    """What `fit` frees by default: κ, the law's shape parameters, the rate and the
+    spin-down; for the power family β only (α is tied to κ: equilibria depend on B/α)."""
+    shape = ("beta",) if law is None or isinstance(law, PowerFlux) else flux_parameter_names(law)
+    return ("kappa",) + shape + TIME_PARAMETERS
+
+
+def _check_law(law, N, values, names):
+    """The law at the start values must have a clustering transition and finite fluxes."""
+    where = f"fit(flux={type(law).__name__}(...))"
+    law_at = law
+    shape_names = [n for n in names if n not in DRIVE_PARAMETERS + TIME_PARAMETERS]
+    if shape_names:
+        law_at = eqx.tree_at(lambda m: tuple(getattr(m, n) for n in shape_names), law,
+                             tuple(jnp.asarray(values[n], dtype=jnp.float64) for n in shape_names))
+    line = LineModel(N=N, flux=law_at)
+    B_bif = float(line.B_bif())
+    if not (np.isfinite(B_bif) and B_bif > 0):
+        raise ValueError(f"{where}: at the start values {dict((n, values[n]) for n in shape_names)} F'(1/N) "
+                         f"does not change sign for B in [e^-20, e^5] (N={N}): the law has no clustering "
+                         f"transition to calibrate")
+    n = jnp.linspace(1e-3, 1.0, 64)
+    F = np.asarray(line.F(n, B_bif))
+    if not np.all(np.isfinite(F) & (F > 0)):
+        bad = float(np.asarray(n)[np.argmax(~(np.isfinite(F) & (F > 0)))])
+        raise ValueError(f"{where}: F(n={bad:.3g}, B={B_bif:.3g}, N={N}) = {F[np.argmax(~(np.isfinite(F) & (F > 0)))]}; "
+                         f"a flux law must be finite and positive for 0 < n <= 1")
+    return B_bif
+
+
+def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default_shake_time_s=60.0,
+                  flux=None) -> Problem:
+    """The data of `dataset` as arrays, with the flux law `flux` (default `PowerFlux()`;
+    any `AbstractFlux`, whose scalar float fields become parameters, their values the
+    start point) and the free parameters (default `default_free(flux)`)."""
     require_x64("fit")
-    unknown = [f for f in free if f not in PARAMETERS]
+    law = _shape_law(PowerFlux() if flux is None else flux)
+    names = parameter_names(law)
+    free = default_free(law) if free is None else tuple(free)
+    unknown = [f for f in free if f not in names]
     if unknown:
-        raise ValueError(f"unknown parameter(s) {unknown} in free=...; choose from {', '.join(PARAMETERS)}.")
+        raise ValueError(f"unknown parameter(s) {unknown} in free=...; with flux {type(law).__name__} "
+                         f"choose from {', '.join(names)}.")
+    unknown = [f for f in (fixed or {}) if f not in names]
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {unknown} in fixed=...; with flux {type(law).__name__} "
+                         f"choose from {', '.join(names)}.")
     if not use_spin_down and "spin_down" in free:
         free = tuple(f for f in free if f != "spin_down")
     if dataset.n_boxes not in (2, 3):
@@ -153,9 +257,11 @@ def build_problem(dataset, *, free=("kappa", "beta", "rate", "spin_down"), fixed
     if dataset.topology not in (None, "cyclic", "pair"):
         raise ValueError(f"`fit` needs the pair or the 3-ring; the dataset has topology {dataset.topology!r}.")
     values = dict(DEFAULTS)
+    values.update({n: float(getattr(law, n)) for n in flux_parameter_names(law)})
     values.update(fixed or {})
+    B_bif = _check_law(law, dataset.n_boxes, values, names)
     if values["kappa"] is None:
-        values["kappa"] = guess_kappa(dataset, values["gamma"])
+        values["kappa"] = guess_kappa(dataset, values["gamma"], B_bif)
     shake = np.asarray(dataset.shake_time_s, dtype=float)
     shake = np.where(np.isnan(shake), default_shake_time_s, shake)
     return Problem(
@@ -163,15 +269,17 @@ def build_problem(dataset, *, free=("kappa", "beta", "rate", "spin_down"), fixed
         counts=jnp.asarray(dataset.counts),
         clustered=jnp.asarray(dataset.start_clustered, dtype=bool),
         shake_time_s=jnp.asarray(shake),
-        fixed=jnp.asarray([_to_internal(k, values[k]) for k in PARAMETERS]),
-        free=tuple(free),
+        fixed=jnp.asarray([_to_internal(k, values[k]) for k in names]),
+        flux=law,
+        names=names,
+        free=free,
         n_boxes=dataset.n_boxes,
         use_spin_down=use_spin_down,
     )
 
 
-def guess_kappa(dataset, gamma):
-    """κ from the frequency where runs from the uniform start begin to cluster (B ≈ 1)."""
+def guess_kappa(dataset, gamma, B_bif=1.0):
+    """κ from the frequency where runs from the uniform start begin to cluster (B ≈ B_bif)."""
     f = np.asarray(dataset.frequency_hz)
     N = dataset.n_boxes
     peak = np.asarray(dataset.counts).max(axis=1) / np.asarray(dataset.counts).sum(axis=1)
@@ -182,7 +290,7 @@ def guess_kappa(dataset, gamma):
         f_switch = 0.5 * (f[sel][clustered[sel]].max() + f[sel][~clustered[sel]].min())
     else:
         f_switch = float(np.median(f))
-    return float(f_switch**gamma)
+    return float(B_bif * f_switch**gamma)
 
 
 _batched_value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(negative_log_likelihood), in_axes=(0, None)))
@@ -360,29 +468,39 @@ def _newton(evaluate, thetas, *, hessians=None, iterations=40, tol=1e-9, progres
     return theta, value, np.max(np.abs(grad), axis=1), used
 
 
-def fit(dataset, *, free=("kappa", "beta", "rate", "spin_down"), fixed=None, use_spin_down=True,
-        starts=6, adam_steps=40, learning_rate=0.05, seed=0, profile=("kappa", "beta"),
+def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
+        starts=6, adam_steps=40, learning_rate=0.05, seed=0, profile=None,
         progress=True, default_shake_time_s=60.0, initial=None) -> FitResult:
     """Maximum-likelihood calibration of a `CountsDataset`; see the module docstring.
+
+    `flux`: the flux law, `PowerFlux()` by default, or a user's `AbstractFlux` whose
+    scalar float fields (other than `A`) are its shape parameters, their values the start
+    point. `free`: the parameters to fit (default `default_free(flux)`); the others are
+    held at `fixed` or their defaults. `profile`: the free parameters that get profile
+    intervals (default κ and the law's shape parameters).
 
     Starts: the defaults (κ guessed from where uniform starts begin to cluster) and
     `starts - 1` random points around them, or the rows of `initial` (internal
     coordinates of the free parameters: logarithms for `LOG_SCALED`, square roots for
     `SQRT_SCALED`)."""
     problem = build_problem(dataset, free=free, fixed=fixed, use_spin_down=use_spin_down,
-                            default_shake_time_s=default_shake_time_s)
+                            default_shake_time_s=default_shake_time_s, flux=flux)
     free = problem.free
+    if profile is None:
+        profile = ("kappa",) + problem.flux_names
     rng = np.random.default_rng(seed)
-    center = np.asarray(problem.fixed)[[PARAMETERS.index(f) for f in free]]
-    # Random starts: kappa is scanned on a grid anyway; the flux rate within a factor ~2.
+    center = np.asarray(problem.fixed)[[problem.names.index(f) for f in free]]
+    # Random starts: kappa is scanned on a grid anyway; the flux rate within a factor ~2;
+    # a user's shape parameter within ~15% of its start value.
     spread = {"kappa": 0.3, "gamma": 0.2, "beta": 0.3, "alpha": 0.3, "rate": 0.7, "spin_down": 0.4}
+    spread_of = [spread.get(f, 0.15 * max(abs(c), 0.1)) for f, c in zip(free, center)]
     if initial is not None:
         thetas0 = np.atleast_2d(np.asarray(initial, dtype=float))
         if thetas0.shape[1] != len(free):
             raise ValueError(f"initial has {thetas0.shape[1]} columns; the free parameters are {free}")
         starts = thetas0.shape[0]
     else:
-        thetas0 = np.stack([center + (0 if s == 0 else rng.normal(size=len(free)) * [spread[f] for f in free])
+        thetas0 = np.stack([center + (0 if s == 0 else rng.normal(size=len(free)) * spread_of)
                             for s in range(starts)])
     t_start = time.perf_counter()
     say = (lambda msg: print(msg, file=sys.stderr, flush=True)) if progress else (lambda msg: None)
@@ -429,7 +547,10 @@ def fit(dataset, *, free=("kappa", "beta", "rate", "spin_down"), fixed=None, use
     say(f"granjax fit: done ({time.perf_counter() - t_start:.1f} s, {evaluate.calls} batched evaluations "
         f"of {starts})")
     converged = bool(gnorm < 1e-3 * max(1.0, abs(value)))
-    return FitResult(parameters=parameters, stderr=stderr, covariance=covariance, free=free,
+    law = problem.line(phys).flux
+    if any(f.name == "A" for f in dataclasses.fields(law)):
+        law = eqx.tree_at(lambda m: m.A, law, jnp.asarray(parameters["rate"], dtype=jnp.float64))
+    return FitResult(parameters=parameters, stderr=stderr, covariance=covariance, free=free, flux=law,
                      loss=value, converged=converged, non_identifiable=tuple(non_identifiable),
                      starts_losses=tuple(float(v) for v in values), profile_intervals=intervals,
                      iterations=adam_steps + used, gradient_norm=gnorm,

@@ -60,7 +60,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.special import logsumexp
 
-from ._flux import PowerFlux
+from ._flux import AbstractFlux, PowerFlux
 
 
 # The low-box fraction is kept above this in the counting model, so a run that found a
@@ -69,30 +69,43 @@ MIN_FRACTION = 1e-12
 
 
 class LineModel(eqx.Module):
-    """Flux F(n) = n^alpha exp(-N^2 B n^beta) restricted to the one-high line (A = 1)."""
+    """A flux law restricted to the one-high line, at unit rate (the rate A is the fit's
+    `rate`): `LineModel(N, alpha, beta)` for the power family
+    $F(n) = n^\alpha e^{-N^2 B n^\beta}$, or `LineModel(N, flux=law)` for any
+    `AbstractFlux` (a user's law; its closed forms are used where it has them)."""
 
     N: int = eqx.field(static=True)
-    alpha: jax.Array
-    beta: jax.Array
+    flux: AbstractFlux
+
+    def __init__(self, N, alpha=None, beta=None, *, flux=None):
+        if flux is None:
+            flux = PowerFlux(A=1.0, alpha=2.0 if alpha is None else alpha, beta=2.0 if beta is None else beta)
+        elif alpha is not None or beta is not None:
+            raise TypeError("LineModel: give either alpha/beta (the power family) or flux=..., not both")
+        if not isinstance(flux, AbstractFlux):
+            raise TypeError(f"LineModel(flux=...) needs a granjax.AbstractFlux, got {type(flux).__name__}")
+        self.N = int(N)
+        self.flux = flux
 
     def F(self, n, B):
-        return PowerFlux(A=1.0, alpha=self.alpha, beta=self.beta)(n, B, self.N)
+        return self.flux(n, B, self.N)
 
     def h(self, x, B):
         """dx/dt on the line: the low boxes gain F(high) - F(low) (pair and 3-ring)."""
         return self.F(1 - (self.N - 1) * x, B) - self.F(x, B)
 
     def G(self, n, B):
-        n = jnp.maximum(n, 1e-300)
-        return self.alpha * (n * jnp.log(n) - n) - self.N**2 * B * n ** (self.beta + 1) / (self.beta + 1)
+        r"""$G(n) = \int_0^n \ln F$, the product-form quasi-potential of one box."""
+        return self.flux.log_integral(n, B, self.N)
 
     def potential(self, x, B):
         """Phi on the line, per bead (the P in the exponent is applied by the caller)."""
         return self.G(1 - (self.N - 1) * x, B) + (self.N - 1) * self.G(x, B)
 
     def B_bif(self):
-        r"""Uniform state loses stability where F'(1/N) = 0: $B = \alpha N^{\beta-2}/\beta$."""
-        return self.alpha * self.N ** (self.beta - 2) / self.beta
+        r"""Uniform state loses stability where F'(1/N) = 0 ($\alpha N^{\beta-2}/\beta$ for
+        the power family)."""
+        return self.flux.uniform_instability_B(self.N)
 
 
 def _bisect(f, lo, hi, iterations=56):
@@ -377,8 +390,14 @@ def uniform_spin_down_variance(line: LineModel, V0, B0, A_t_off, gamma):
     du = SPIN_DOWN_LOG_RANGE / UNIFORM_SPIN_DOWN_STEPS
     u = (jnp.arange(UNIFORM_SPIN_DOWN_STEPS) + 0.5) * du
     B = B0 * jnp.exp(u)
-    a = 2 * N * line.F(x, B) * scale * jnp.exp(-u / gamma)
-    c = a * curvature(line, x, B) * du
+    F = line.F(x, B)
+    a = 2 * N * F * scale * jnp.exp(-u / gamma)
+    # Once the fluxes have frozen the step does nothing; a law without a closed-form F'/F
+    # cannot give G'' there (ln 0, and its derivatives divide by F^2), so it is taken only
+    # where F > 1e-100 (a step with less moves V by < 1e-98).
+    live = F > 1e-100
+    g = curvature(line, x, jnp.where(live, B, B0))
+    c = jnp.where(live, a * g, 0.0) * du
     small = jnp.abs(c) < 1e-8
     phi = jnp.where(small, 1 - c / 2, -jnp.expm1(-c) / jnp.where(small, 1.0, c))
     later = jnp.cumsum(c[::-1])[::-1] - c  # sum over j > k of c_j (no cancellation)
@@ -521,10 +540,10 @@ def switch_time_nodes(line: LineModel, B, x_start, x_end, x_attractor, shape, lo
 
 
 def curvature(line: LineModel, n, B):
-    r"""$G''(n) = F'(n)/F(n) = \alpha/n - N^2 B \beta n^{\beta-1}$: the stiffness of the
-    quasi-potential in each box, which sets the finite-P count fluctuations."""
-    n = jnp.maximum(n, MIN_FRACTION)
-    return line.alpha / n - line.N**2 * B * line.beta * n ** (line.beta - 1)
+    r"""$G''(n) = F'(n)/F(n)$ ($\alpha/n - N^2 B \beta n^{\beta-1}$ for the power family):
+    the stiffness of the quasi-potential in each box, which sets the finite-P count
+    fluctuations."""
+    return line.flux.log_derivative(jnp.maximum(n, MIN_FRACTION), B, line.N)
 
 
 # Floor on G'' (per box, in units of 1/fraction). Near B_bif the uniform state's stiffness

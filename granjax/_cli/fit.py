@@ -5,19 +5,27 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._common import CLIError, emit_json
+from ._common import CLIError, emit_json, parse_number
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "fit",
         help="calibrate the model to a CSV of bead counts (see data/README.md)",
-        description="Maximum-likelihood fit of B = kappa/f^gamma, the flux exponent beta, the flux "
-        "rate A and the spin-down time to end counts from uniform (dots) and clustered (crosses) starts.",
+        description="Maximum-likelihood fit of B = kappa/f^gamma, the flux law's shape (beta by default, "
+        "or the parameters of a user's law, --flux), the flux rate A and the spin-down time to end counts from uniform (dots) and clustered (crosses) starts.",
     )
     p.add_argument("file", help="CSV with frequency_hz, start, count_1..count_N (data/README.md)")
-    p.add_argument("--free", default="kappa,beta,rate,spin_down",
-                   help="comma-separated parameters to fit, from kappa,gamma,beta,alpha,rate,spin_down")
+    p.add_argument("--flux", default="power", metavar="LAW",
+                   help="the flux law: power (A n^alpha exp(-N^2 B n^beta), the default), eggers (alpha = "
+                   "beta = 2, nothing to fit in its shape), or a user's law as MODULE:NAME or FILE.py:NAME, "
+                   "NAME a granjax.AbstractFlux subclass or instance whose scalar float fields are its parameters")
+    p.add_argument("--flux-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="start (or, if not free, fixed) value of a flux-law parameter; repeatable")
+    p.add_argument("--free", default=None,
+                   help="comma-separated parameters to fit, from kappa, gamma, the law's parameters (alpha, beta "
+                   "for power), rate, spin_down; default kappa, the law's shape parameters (beta only for power: "
+                   "alpha is tied to kappa), rate, spin_down")
     p.add_argument("--no-spin-down", action="store_true", help="model counting without the spin-down bias")
     p.add_argument("--starts", type=int, default=6, help="optimiser starts (run side by side)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random starts")
@@ -29,24 +37,94 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def load_flux_law(spec: str, params: list[str]):
+    """The flux law named on the command line, with `--flux-param` values applied."""
+    import dataclasses
+    import importlib
+    import importlib.util
+    import pathlib
+
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    import granjax as gj
+
+    values = {}
+    for item in params:
+        name, sep, text = item.partition("=")
+        if not sep or not name.strip():
+            raise CLIError(f"--flux-param expects NAME=VALUE, got {item!r}")
+        values[name.strip()] = parse_number(text, f"--flux-param {name.strip()}")
+    if spec in ("power", "eggers"):
+        cls = gj.PowerFlux if spec == "power" else gj.EggersFlux
+        target = cls
+    else:
+        module_name, sep, attr = spec.rpartition(":")
+        if not sep or not module_name or not attr:
+            raise CLIError(f"--flux expects power, eggers, MODULE:NAME or FILE.py:NAME, got {spec!r}")
+        try:
+            if module_name.endswith(".py"):
+                path = pathlib.Path(module_name)
+                if not path.is_file():
+                    raise CLIError(f"--flux {spec!r}: no file {str(path)!r}")
+                module_spec = importlib.util.spec_from_file_location(path.stem, path)
+                module = importlib.util.module_from_spec(module_spec)
+                module_spec.loader.exec_module(module)
+            else:
+                module = importlib.import_module(module_name)
+        except CLIError:
+            raise
+        except Exception as error:  # the user's module failed to import: say so, with why
+            raise CLIError(f"--flux {spec!r}: importing {module_name!r} failed: {type(error).__name__}: {error}") from None
+        if not hasattr(module, attr):
+            raise CLIError(f"--flux {spec!r}: {module_name!r} has no attribute {attr!r}")
+        target = getattr(module, attr)
+    if isinstance(target, type):
+        if not issubclass(target, gj.AbstractFlux):
+            raise CLIError(f"--flux {spec!r}: {target.__name__} is not a granjax.AbstractFlux subclass")
+        try:
+            law = target(**values)
+        except (TypeError, ValueError) as error:
+            raise CLIError(f"--flux {spec!r} with --flux-param {values}: {error}") from None
+        return law
+    if not isinstance(target, gj.AbstractFlux):
+        raise CLIError(f"--flux {spec!r} is a {type(target).__name__}, not a granjax.AbstractFlux (class or instance)")
+    fields = {f.name for f in dataclasses.fields(target)}
+    unknown = sorted(set(values) - fields)
+    if unknown:
+        raise CLIError(f"--flux-param {unknown}: {type(target).__name__} has fields {sorted(fields)}")
+    if values:
+        target = eqx.tree_at(lambda m: tuple(getattr(m, n) for n in values), target,
+                             tuple(jnp.asarray(v, dtype=jnp.float64) for v in values.values()))
+    return target
+
+
 def run(args) -> int:
     import granjax as gj
-    from granjax._fit import PARAMETERS, fit
+    from granjax._fit import default_free, fit, parameter_names
     from granjax._likelihood import LineModel, line_equilibria
 
-    free = tuple(s.strip() for s in args.free.split(",") if s.strip())
-    bad = [f for f in free if f not in PARAMETERS]
+    law = load_flux_law(args.flux, args.flux_param)
+    try:
+        names = parameter_names(law)
+    except (TypeError, ValueError) as error:
+        raise CLIError(f"--flux {args.flux!r}: {error}") from None
+    if args.free is None:
+        free = default_free(law)
+    else:
+        free = tuple(s.strip() for s in args.free.split(",") if s.strip())
+    bad = [f for f in free if f not in names]
     if bad:
-        raise CLIError(f"--free has unknown parameter(s) {bad}; choose from {', '.join(PARAMETERS)}")
+        raise CLIError(f"--free has unknown parameter(s) {bad}; with --flux {args.flux} choose from {', '.join(names)}")
     if args.starts < 1:
         raise CLIError(f"--starts must be >= 1, got {args.starts}")
     dataset = gj.load_counts(args.file)
-    result = fit(dataset, free=free, use_spin_down=not args.no_spin_down, starts=args.starts,
+    result = fit(dataset, flux=law, free=free, use_spin_down=not args.no_spin_down, starts=args.starts,
                  seed=args.seed, progress=not args.quiet, default_shake_time_s=args.shake_time)
     p = result.parameters
-    line = LineModel(N=dataset.n_boxes, alpha=np.float64(p["alpha"]), beta=np.float64(p["beta"]))
+    line = LineModel(N=dataset.n_boxes, flux=result.flux)
     topology = gj.Topology.from_name(dataset.topology or "cyclic", dataset.n_boxes)
-    model = gj.GranularModel(topology, gj.PowerFlux(alpha=p["alpha"], beta=p["beta"]))
+    model = gj.GranularModel(topology, result.flux)
     B_bif = float(gj.bifurcation_B(model)[0])
     # N = 2 has a pitchfork (no fold): the two transitions coincide.
     B_sn = float(gj.single_peak_fold(model).B) if dataset.n_boxes >= 3 else B_bif
@@ -56,7 +134,9 @@ def run(args) -> int:
         "n_boxes": dataset.n_boxes,
         "runs": len(dataset),
         "parameters": {name: {"value": p[name], "stderr": result.stderr.get(name)} for name in result.free},
-        "fixed": {name: p[name] for name in PARAMETERS if name not in result.free},
+        "fixed": {name: p[name] for name in names if name not in result.free},
+        "flux": {"law": args.flux, "class": type(law).__name__,
+                 "parameters": [n for n in names if n not in ("kappa", "gamma", "rate", "spin_down")]},
         "B_sn": B_sn,
         "B_bif": B_bif,
         "f_sn_hz": f_of(B_sn),
@@ -111,6 +191,7 @@ def _plot(path, dataset, p, line, B_sn, B_bif, line_equilibria):
     ax.axvspan(min(f_sn, f_bif), max(f_sn, f_bif), color="0.9", zorder=0, label="hysteresis band (fit)")
     ax.set_xlabel("shaking frequency f (Hz)")
     ax.set_ylabel("largest box fraction")
-    ax.set_title(f"{dataset.source}: N={N}, kappa={p['kappa']:.4g}, beta={p['beta']:.3g}")
+    shape = ", ".join(f"{k}={p[k]:.3g}" for k in p if k not in ("kappa", "gamma", "rate", "spin_down"))
+    ax.set_title(f"{dataset.source}: N={N}, kappa={p['kappa']:.4g}" + (f", {shape}" if shape else ""))
     ax.legend(fontsize=7, loc="center right")
     gp.save(fig, path)

@@ -1,0 +1,196 @@
+"""A user's flux law in the calibration: the generic derived quantities (F'/F, G = ∫ ln F,
+the uniform state's instability point) against closed forms and mpmath quadrature, the
+likelihood through the generic path against the power family's closed forms, the fit's
+parameter handling, and (slow) recovery and non-identifiability with known truth."""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import mpmath as mp
+import numpy as np
+import pytest
+
+import granjax as gj
+from granjax import _likelihood as L
+from granjax._fit import build_problem, default_free, flux_parameter_names, parameter_names
+from granjax._flux import _positive_part_power
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+from user_flux_law import ScaledEggers, SoftWall  # noqa: E402
+
+
+class GenericPower(gj.AbstractFlux):
+    """The power family written as a user would: only __call__, no closed forms, so every
+    derived quantity goes through the generic autodiff and quadrature path."""
+
+    alpha: jax.Array
+    beta: jax.Array
+
+    def __call__(self, n, B, N):
+        return _positive_part_power(n, self.alpha) * jnp.exp(-(N**2) * B * _positive_part_power(n, self.beta))
+
+
+SHAPES = [(2.0, 2.0), (1.8, 2.3), (2.2, 1.7)]
+
+
+@pytest.mark.parametrize("alpha,beta", SHAPES)
+@pytest.mark.parametrize("N,B", [(3, 0.8), (2, 1.2)])
+def test_generic_derived_quantities_match_power_closed_forms(alpha, beta, N, B):
+    generic = GenericPower(jnp.asarray(alpha), jnp.asarray(beta))
+    closed = gj.PowerFlux(alpha=alpha, beta=beta)
+    n = jnp.asarray([1e-9, 1e-4, 0.01, 0.1, 0.3, 0.5, 0.9])
+    np.testing.assert_allclose(generic.log_integral(n, B, N), closed.log_integral(n, B, N), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(generic.log_derivative(n, B, N), closed.log_derivative(n, B, N), rtol=1e-13)
+    # B_bif = alpha N^(beta-2) / beta, and its derivative in beta through the bisection's
+    # Newton polish: d/dbeta = B_bif (ln N - 1/beta).
+    bif = float(alpha * N ** (beta - 2) / beta)
+    assert float(generic.uniform_instability_B(N)) == pytest.approx(bif, rel=1e-13)
+    d_beta = jax.grad(lambda b: GenericPower(jnp.asarray(alpha), b).uniform_instability_B(N))(jnp.asarray(beta))
+    assert float(d_beta) == pytest.approx(bif * (np.log(N) - 1 / beta), rel=1e-10)
+
+
+def test_generic_log_integral_against_mpmath_quadrature():
+    # A law with no closed form for G: SoftWall, G(n) = ∫_0^n ln F by mpmath's tanh-sinh.
+    law = SoftWall(c=0.45)
+    B, N = 0.9, 3
+    mp.mp.dps = 30
+
+    def G_ref(n):
+        lnF = lambda x: 2 * mp.log(x) - N**2 * B * x**2 / (1 + mp.mpf("0.45") * x)  # noqa: E731
+        return float(mp.quad(lnF, [0, n]))
+
+    for n in (1e-6, 0.02, 0.2, 1 / 3, 0.8):
+        assert float(law.log_integral(jnp.asarray(n), B, N)) == pytest.approx(G_ref(n), rel=1e-12, abs=1e-15)
+
+
+def test_law_without_transition_gives_nan_instability_point():
+    class Rising(gj.AbstractFlux):  # F = n^2 (1 + B n): never one-humped, no clustering
+        def __call__(self, n, B, N):
+            return n**2 * (1 + B * n)
+
+    assert np.isnan(float(Rising().uniform_instability_B(3)))
+    ds = gj.CountsDataset.from_arrays(frequency_hz=np.array([20.0, 30.0]), start=["uniform"] * 2,
+                                      counts=np.array([[200, 200, 200], [190, 210, 200]]))
+    with pytest.raises(ValueError, match="F'\\(1/N\\) does not change sign.*no clustering"):
+        build_problem(ds, flux=Rising())
+
+
+@pytest.mark.parametrize("N,counts,clustered", [
+    (3, [12, 580, 8], False), (3, [12, 580, 8], True), (2, [250, 350], False)])
+def test_likelihood_through_the_generic_path_equals_the_closed_forms(N, counts, clustered):
+    generic = L.LineModel(N, flux=GenericPower(jnp.asarray(2.0), jnp.asarray(2.1)))
+    closed = L.LineModel(N, 2.0, 2.1)
+    counts = jnp.asarray(counts)
+
+    @jax.jit
+    def both(B):
+        f = lambda line: L.run_log_likelihood(line, counts, B, clustered, 60.0, 1.5, 2.0)  # noqa: E731
+        return f(generic), f(closed)
+
+    for B in (0.8, 0.97, 1.1):
+        g, c = both(jnp.asarray(B))
+        assert np.isfinite(float(c))
+        assert float(g) == pytest.approx(float(c), rel=1e-11, abs=1e-9)
+
+
+def test_parameters_of_a_user_law():
+    assert flux_parameter_names(gj.PowerFlux()) == ("alpha", "beta")  # A is the fit's `rate`
+    assert flux_parameter_names(gj.EggersFlux()) == ()
+    assert parameter_names(SoftWall()) == ("kappa", "gamma", "c", "rate", "spin_down")
+    assert default_free(SoftWall()) == ("kappa", "c", "rate", "spin_down")
+    assert default_free() == ("kappa", "beta", "rate", "spin_down")
+
+    class Clash(gj.AbstractFlux):
+        kappa: jax.Array = 1.0
+
+        def __call__(self, n, B, N):
+            return n**2 * jnp.exp(-(N**2) * B * n**2)
+
+    with pytest.raises(ValueError, match="field 'kappa' clashes"):
+        parameter_names(Clash())
+    with pytest.raises(TypeError, match="needs a granjax.AbstractFlux"):
+        parameter_names(lambda n, B, N: n)
+    ds = gj.CountsDataset.from_arrays(frequency_hz=np.array([20.0, 30.0]), start=["uniform"] * 2,
+                                      counts=np.array([[10, 580, 10], [190, 210, 200]]))
+    with pytest.raises(ValueError, match="unknown parameter.*'beta'.*choose from kappa, gamma, c, rate"):
+        build_problem(ds, flux=SoftWall(), free=("kappa", "beta"))
+    # The start value comes from the law; kappa is guessed at B_bif of that law.
+    problem = build_problem(ds, flux=SoftWall(c=0.6))
+    p = problem.parameters(np.asarray(problem.fixed)[[problem.names.index(f) for f in problem.free]])
+    assert float(p["c"]) == 0.6
+    assert float(p["kappa"]) == pytest.approx(float(SoftWall(c=0.6).uniform_instability_B(3)) * 25.0**2)
+    line = problem.line(p)
+    assert isinstance(line.flux, SoftWall) and float(line.flux.c) == 0.6
+
+
+def test_user_law_gradient_matches_finite_differences():
+    # d(-log L)/dc through the generic path against central differences.
+    ds = gj.CountsDataset.from_arrays(
+        frequency_hz=np.array([22.0, 26.0, 30.0, 24.0, 28.0]), start=["uniform"] * 3 + ["clustered"] * 2,
+        counts=np.array([[8, 584, 8], [205, 190, 205], [199, 201, 200], [590, 5, 5], [560, 20, 20]]),
+        shake_time_s=np.full(5, 120.0))
+    problem = build_problem(ds, flux=SoftWall(c=0.3), free=("c",), fixed={"kappa": 720.0})
+    nll = jax.jit(gj.negative_log_likelihood)
+    g = float(jax.jit(jax.grad(gj.negative_log_likelihood))(jnp.asarray([0.3]), problem)[0])
+    h = 1e-5
+    fd = (float(nll(jnp.asarray([0.3 + h]), problem)) - float(nll(jnp.asarray([0.3 - h]), problem))) / (2 * h)
+    assert np.isfinite(g) and g == pytest.approx(fd, rel=1e-5, abs=1e-6)
+
+
+def test_cli_flux_errors_are_named(tmp_path):
+    def run(*extra):
+        return subprocess.run([sys.executable, "-m", "granjax", "fit", "data/seed_N3_simulated.csv", "--json", *extra],
+                              capture_output=True, text=True, timeout=120)
+
+    done = run("--flux", "experiments/user_flux_law.py:Nope")
+    assert done.returncode == 2 and "has no attribute 'Nope'" in done.stderr
+    done = run("--flux", "nosuchmodule_xyz:Law")
+    assert done.returncode == 2 and "importing 'nosuchmodule_xyz' failed" in done.stderr
+    done = run("--flux", "experiments/user_flux_law.py:SoftWall", "--free", "kappa,beta")
+    assert done.returncode == 2 and "unknown parameter(s) ['beta']" in done.stderr and "c, rate" in done.stderr
+    done = run("--flux", "experiments/user_flux_law.py:SoftWall", "--flux-param", "c")
+    assert done.returncode == 2 and "--flux-param expects NAME=VALUE, got 'c'" in done.stderr
+    done = run("--flux", "experiments/user_flux_law.py:SoftWall", "--flux-param", "width=2")
+    assert done.returncode == 2 and "width" in done.stderr
+
+
+@pytest.mark.slow
+def test_user_law_recovered_and_redundant_parameter_detected():
+    # Known truth: exact jump-process data with SoftWall(c = 0.6) (experiments/fit_user_flux.py).
+    import fit_user_flux as exp
+
+    data = exp.simulate(7)
+    r = gj.fit(data, flux=SoftWall(c=0.0), seed=7, progress=False)
+    assert r.converged and not r.non_identifiable
+    assert abs(r.parameters["kappa"] / exp.TRUTH["kappa"] - 1) < 0.05
+    lo, hi = r.profile_intervals["c"]
+    assert abs(r.parameters["c"] - exp.C_TRUE) < 0.2 and lo < exp.C_TRUE < hi
+    assert isinstance(r.flux, SoftWall) and float(r.flux.c) == r.parameters["c"]
+    # s only rescales B: s and kappa together are not identifiable, and are reported so.
+    r = gj.fit(data, flux=ScaledEggers(s=1.0), starts=2, adam_steps=10, profile=(), seed=7, progress=False)
+    assert set(r.non_identifiable) == {"kappa", "s"}
+    assert np.isnan(r.stderr["kappa"]) and np.isnan(r.stderr["s"])
+
+
+@pytest.mark.slow
+def test_cli_fit_with_a_user_law(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "granjax", "fit", "data/seed_N3_simulated.csv", "--json", "--quiet",
+                           "--flux", "experiments/user_flux_law.py:SoftWall", "--flux-param", "c=0.1",
+                           "--starts", "2", "--plot", str(tmp_path / "fit.png")],
+                          capture_output=True, text=True, timeout=1800)
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout)
+    assert set(out["parameters"]) == {"kappa", "c", "rate", "spin_down"}
+    assert out["flux"]["class"] == "SoftWall" and out["flux"]["parameters"] == ["c"]
+    # The shipped data come from Eggers' law (c = 0): c's interval contains 0.
+    lo, hi = out["profile_intervals_95"]["c"]
+    assert lo < 0.0 < hi
+    # B_bif at the fitted c, from the full model's bifurcation analysis.
+    law = SoftWall(c=out["parameters"]["c"]["value"])
+    assert out["B_bif"] == pytest.approx(float(law.uniform_instability_B(3)), rel=1e-9)
+    assert (tmp_path / "fit.png").stat().st_size > 10_000
