@@ -35,7 +35,7 @@ def main():
     dataset = gj.load_counts(args.data)
     problem = build_problem(dataset)
     load_s = time.perf_counter() - t0
-    theta = jnp.asarray(problem.fixed)[jnp.array([0, 2, 4, 5])]
+    theta = jnp.asarray(problem.fixed)[jnp.array([problem.names.index(f) for f in problem.free])]
     t0 = time.perf_counter()
     thetas = jnp.stack([theta] * args.starts)
     jax.block_until_ready(_batched_value_and_grad(thetas, problem))  # compiles (and caches)
