@@ -104,6 +104,12 @@ def run(args) -> int:
     from granjax._fit import default_free, fit, parameter_names
     from granjax._likelihood import LineModel, line_equilibria
 
+    from .bifurcation import enable_compilation_cache
+
+    # The likelihood's compile (~20 s) is saved to disk: a second fit of data of the same
+    # shape loads it instead.
+    enable_compilation_cache()
+
     law = load_flux_law(args.flux, args.flux_param)
     try:
         names = parameter_names(law)
