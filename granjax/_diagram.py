@@ -33,7 +33,7 @@ import numpy as np
 
 from ._bifurcations import detect_special_points
 from ._checks import require_x64
-from ._continuation import _H, ContinuationSettings, _continuation, correct
+from ._continuation import _H, Branch, ContinuationSettings, _continuation, _point_data, correct
 from ._model import GranularModel, tangent_basis, tangent_jacobian
 from ._diagram_seeds import seed_equilibria
 from ._exported import exported_jit
@@ -89,6 +89,33 @@ def _run(model, n0, B0, tangents, settings):
     pad = lambda x: np.concatenate([np.asarray(x, np.float64), np.repeat(np.asarray(x[:1], np.float64), size - k, axis=0)])
     # One transfer to host numpy: indexing device arrays element by element is slow.
     return jax.device_get(_run_padded(model, pad(n0), pad(B0), pad(tangents), _traced_floats(settings)))
+
+
+# Points of the uniform branch's grid in [B_min, B_max] (spacing 0.015 on the default range,
+# finer than the continuation's largest step).
+UNIFORM_GRID = 128
+
+
+@exported_jit
+def _uniform_branch(model, settings):
+    """The uniform branch n = 1/N with its special points, as a batch of one run.
+
+    n = 1/N is an equilibrium at every B on any wall graph (every wall carries F(1/N) both
+    ways), so its branch is known and needs no continuation: its point data (stability,
+    sigma_min, residual) are computed on UNIFORM_GRID values of B at once, vectorised,
+    instead of step by step in a while loop (4x cheaper here). Its tangent is e_B."""
+    N = model.n_boxes
+    B = settings.B_min + (settings.B_max - settings.B_min) * jnp.linspace(0.0, 1.0, UNIFORM_GRID)
+    n = jnp.full((UNIFORM_GRID, N), 1.0 / N)
+    z = jnp.concatenate([n, B[:, None]], axis=1)
+    n_unstable, near_zero, sigma, residual = jax.vmap(lambda zi: _point_data(model, zi))(z)
+    valid = jnp.ones(UNIFORM_GRID, dtype=bool)
+    branch = Branch(B=B, n=n, tangent=jnp.zeros((UNIFORM_GRID, N + 1)).at[:, -1].set(1.0),
+                    n_unstable=n_unstable, eigenvalue_near_zero=near_zero, sigma_min=sigma,
+                    residual=residual, valid=valid, n_valid=jnp.sum(valid),
+                    converged=jnp.all(residual < 10 * settings.newton_tol))
+    specials = detect_special_points(model, branch)
+    return jax.tree_util.tree_map(lambda x: x[None], (branch, specials))
 
 
 def _traced_floats(settings):
@@ -192,7 +219,7 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
     converged = True
 
     # 1. The uniform branch.
-    br, sp = _run(model, np.full((1, N), 1.0 / N), np.array([B_min], np.float64), e_B[None], settings)
+    br, sp = jax.device_get(_uniform_branch(model, _traced_floats(settings)))
     converged &= bool(br.converged[0])
     B, n, u = _numpy_branch(br, sp, 0)
     families = [Family("uniform", (), 1, "uniform", B, n, u, [])]
