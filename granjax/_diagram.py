@@ -2,8 +2,9 @@ r"""The whole bifurcation diagram of a model in a B range: every branch, fold an
 
 Strategy (host-side orchestration of a few jit-compiled, vmapped calls):
 
-1. continue the uniform state $n = 1/N$ (an equilibrium for every B on any wall graph
-   with one flux law) and refine its branch points;
+1. the uniform branch $n = 1/N$ (an equilibrium for every B on any wall graph with one
+   flux law, so known without continuation): its stability on a grid of B, vectorised
+   (`_uniform_branch`), and its branch points refined;
 2. **branch switching** at each of them onto every emanating branch: a simple branch
    point has one kernel direction v of the tangent Jacobian; a multiple one (with equal
    walls $J = -F'(1/N)\,L$ vanishes entirely at $B_{bif}$) has the two-level directions
