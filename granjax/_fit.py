@@ -196,6 +196,7 @@ class FitResult(eqx.Module):
     converged: bool
     non_identifiable: tuple
     starts_losses: tuple
+    starts_at_optimum: int  # starts that ended within STARTS_AGREE of the best loss
     profile_intervals: dict
     iterations: int
     gradient_norm: float
@@ -219,17 +220,19 @@ def _check_law(law, N, values, names):
         law_at = eqx.tree_at(lambda m: tuple(getattr(m, n) for n in shape_names), law,
                              tuple(jnp.asarray(values[n], dtype=jnp.float64) for n in shape_names))
     line = LineModel(N=N, flux=law_at)
+    n = jnp.linspace(1e-3, 1.0, 64)
+    for B in (0.5, 1.0, 2.0):
+        F = np.asarray(line.F(n, B))
+        bad = ~(np.isfinite(F) & (F > 0))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(f"{where}: F(n={float(n[i]):.3g}, B={B}, N={N}) = {F[i]!r}; a flux law must be "
+                             f"finite and positive for 0 < n <= 1")
     B_bif = float(line.B_bif())
     if not (np.isfinite(B_bif) and B_bif > 0):
         raise ValueError(f"{where}: at the start values {dict((n, values[n]) for n in shape_names)} F'(1/N) "
                          f"does not change sign for B in [e^-20, e^5] (N={N}): the law has no clustering "
                          f"transition to calibrate")
-    n = jnp.linspace(1e-3, 1.0, 64)
-    F = np.asarray(line.F(n, B_bif))
-    if not np.all(np.isfinite(F) & (F > 0)):
-        bad = float(np.asarray(n)[np.argmax(~(np.isfinite(F) & (F > 0)))])
-        raise ValueError(f"{where}: F(n={bad:.3g}, B={B_bif:.3g}, N={N}) = {F[np.argmax(~(np.isfinite(F) & (F > 0)))]}; "
-                         f"a flux law must be finite and positive for 0 < n <= 1")
     return B_bif
 
 
@@ -547,16 +550,25 @@ def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
     say(f"granjax fit: done ({time.perf_counter() - t_start:.1f} s, {evaluate.calls} batched evaluations "
         f"of {starts})")
     converged = bool(gnorm < 1e-3 * max(1.0, abs(value)))
+    at_optimum = int(np.sum(np.isfinite(values) & (values - value < STARTS_AGREE)))
+    if at_optimum < len(values):
+        # Not an error (the best start is what is reported), but worth knowing: the
+        # likelihood has other local optima, and a single start could have missed this one.
+        others = sorted(float(v - value) for v in values if not v - value < STARTS_AGREE)
+        say(f"granjax fit: {at_optimum} of {len(values)} starts reached the best optimum; the others stopped "
+            f"{', '.join(f'{d:.3g}' for d in others)} loss units higher (local optima)")
     law = problem.line(phys).flux
     if any(f.name == "A" for f in dataclasses.fields(law)):
         law = eqx.tree_at(lambda m: m.A, law, jnp.asarray(parameters["rate"], dtype=jnp.float64))
     return FitResult(parameters=parameters, stderr=stderr, covariance=covariance, free=free, flux=law,
                      loss=value, converged=converged, non_identifiable=tuple(non_identifiable),
-                     starts_losses=tuple(float(v) for v in values), profile_intervals=intervals,
+                     starts_losses=tuple(float(v) for v in values), starts_at_optimum=at_optimum,
+                     profile_intervals=intervals,
                      iterations=adam_steps + used, gradient_norm=gnorm,
                      starts_parameters=tuple(tuple(float(x) for x in t) for t in thetas))
 
 
+STARTS_AGREE = 1e-3  # loss units: starts closer than this to the best ended at the same optimum
 PROFILE_OFFSETS = (1.0, 2.0, 3.0)  # standard errors either side of the optimum
 
 

@@ -123,6 +123,7 @@ def test_cli_fit_recovers_shipped_truth(tmp_path):
     assert out["converged"]
     # Every start ends at the same optimum.
     assert max(out["start_losses"]) - min(out["start_losses"]) < 1e-6
+    assert out["starts_at_optimum"] == len(out["start_losses"]) == 6
 
 
 @pytest.mark.slow
@@ -136,6 +137,7 @@ def test_ten_starts_reach_the_same_optimum():
     result = gj.fit(ds, initial=initial, progress=False, profile=())
     losses = np.array(result.starts_losses)
     assert np.ptp(losses) < 1e-6, losses
+    assert result.starts_at_optimum == 10
     ends = np.array(result.starts_parameters)
     np.testing.assert_allclose(ends[:, :3], np.broadcast_to(ends[0, :3], (10, 3)), atol=1e-4)  # log kappa, beta, log A
     # sqrt(t_off) enters squared: +u and -u are the same spin-down.

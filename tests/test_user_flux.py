@@ -80,6 +80,17 @@ def test_law_without_transition_gives_nan_instability_point():
         build_problem(ds, flux=Rising())
 
 
+def test_law_with_negative_flux_is_refused():
+    class Leaky(gj.AbstractFlux):  # negative at small n
+        def __call__(self, n, B, N):
+            return n**2 * jnp.exp(-(N**2) * B * n**2) - 1e-4
+
+    ds = gj.CountsDataset.from_arrays(frequency_hz=np.array([20.0, 30.0]), start=["uniform"] * 2,
+                                      counts=np.array([[200, 200, 200], [190, 210, 200]]))
+    with pytest.raises(ValueError, match="F\\(n=0.001, B=0.5, N=3\\) = .*must be finite and positive"):
+        build_problem(ds, flux=Leaky())
+
+
 @pytest.mark.parametrize("N,counts,clustered", [
     (3, [12, 580, 8], False), (3, [12, 580, 8], True), (2, [250, 350], False)])
 def test_likelihood_through_the_generic_path_equals_the_closed_forms(N, counts, clustered):

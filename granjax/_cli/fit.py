@@ -152,6 +152,7 @@ def run(args) -> int:
         "non_identifiable": list(result.non_identifiable),
         "profile_intervals_95": {k: list(v) for k, v in result.profile_intervals.items()},
         "start_losses": list(result.starts_losses),
+        "starts_at_optimum": result.starts_at_optimum,
         "gradient_norm": result.gradient_norm,
         "spin_down_model": not args.no_spin_down,
     }
