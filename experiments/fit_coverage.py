@@ -33,16 +33,18 @@ BEADS = 600
 SHAKE_TIME_S = 120.0
 
 
-def simulate(seed):
-    model = gj.GranularModel(gj.Topology.cyclic(3), gj.EggersFlux(A=TRUTH["rate"]))
-    fmap = gj.FrequencyMap(kappa=TRUTH["kappa"], gamma=2.0)
+def simulate(seed, *, law=None, kappa=TRUTH["kappa"], spin_down=TRUTH["spin_down"]):
+    """One dataset of the design above from the exact jump process (the N = 3 ring), with
+    Eggers' law at rate TRUTH["rate"] unless `law` is given."""
+    law = gj.EggersFlux(A=TRUTH["rate"]) if law is None else law
+    model = gj.GranularModel(gj.Topology.cyclic(3), law)
+    fmap = gj.FrequencyMap(kappa=kappa, gamma=2.0)
     key = jax.random.key(seed)
     f, start, counts = [], [], []
     for name in ("uniform", "clustered"):
         key, sub = jax.random.split(key)
         c = np.asarray(experiment(model, BEADS, start=name, time=SHAKE_TIME_S, key=sub, runs=REPETITIONS,
-                                  frequency=jnp.asarray(FREQUENCIES), frequency_map=fmap,
-                                  spin_down=TRUTH["spin_down"]))
+                                  frequency=jnp.asarray(FREQUENCIES), frequency_map=fmap, spin_down=spin_down))
         for i, fi in enumerate(FREQUENCIES):
             for r in range(REPETITIONS):
                 f.append(fi)

@@ -25,40 +25,20 @@ import pathlib  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
 import granjax as gj  # noqa: E402
 from granjax._cli._common import to_jsonable  # noqa: E402
-from granjax._protocols import experiment  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import fit_coverage  # noqa: E402  (the same design and simulator)
 from user_flux_law import ScaledEggers, SoftWall  # noqa: E402
 
 C_TRUE = 0.6
 B_BIF_TRUE = float(SoftWall(c=C_TRUE).uniform_instability_B(3))
 TRUTH = {"c": C_TRUE, "kappa": B_BIF_TRUE * 25.0**2, "rate": 1.0, "spin_down": 0.5}
-FREQUENCIES = np.linspace(21.0, 33.0, 10)
-REPETITIONS = 3
 
 
 def simulate(seed):
-    model = gj.GranularModel(gj.Topology.cyclic(3), SoftWall(c=C_TRUE))
-    fmap = gj.FrequencyMap(kappa=TRUTH["kappa"], gamma=2.0)
-    key = jax.random.key(seed)
-    f, start, counts = [], [], []
-    for name in ("uniform", "clustered"):
-        key, sub = jax.random.split(key)
-        c = np.asarray(experiment(model, 600, start=name, time=120.0, key=sub, runs=REPETITIONS,
-                                  frequency=jnp.asarray(FREQUENCIES), frequency_map=fmap,
-                                  spin_down=TRUTH["spin_down"]))
-        for i, fi in enumerate(FREQUENCIES):
-            for r in range(REPETITIONS):
-                f.append(fi)
-                start.append(name)
-                counts.append(c[i, r])
-    return gj.CountsDataset.from_arrays(frequency_hz=np.array(f), start=start, counts=np.array(counts),
-                                        shake_time_s=np.full(len(f), 120.0), topology="cyclic")
+    return fit_coverage.simulate(seed, law=SoftWall(c=C_TRUE), kappa=TRUTH["kappa"], spin_down=TRUTH["spin_down"])
 
 
 def summary(result):
