@@ -92,26 +92,36 @@ def _run(model, n0, B0, tangents, settings):
     return jax.device_get(_run_padded(model, pad(n0), pad(B0), pad(tangents), _traced_floats(settings)))
 
 
-# Points of the uniform branch's grid in [B_min, B_max] (spacing 0.015 on the default range,
-# finer than the continuation's largest step).
+# Fewest points of the uniform branch's grid (spacing 0.016 on the default range, finer
+# than the continuation's largest step); more where the range needs them (`_uniform_grid_size`).
 UNIFORM_GRID = 128
 
 
+def _uniform_grid_size(settings) -> int:
+    """Grid points for the uniform branch: spacing at most `ds_max` over [B_min, B_max]
+    plus one point past B_max, rounded up to a power of two (few compiled shapes)."""
+    needed = int(np.ceil((settings.B_max - settings.B_min) / settings.ds_max)) + 2
+    return max(UNIFORM_GRID, 1 << (needed - 1).bit_length())
+
+
 @exported_jit
-def _uniform_branch(model, settings):
+def _uniform_branch(model, settings, size):
     """The uniform branch n = 1/N with its special points, as a batch of one run.
 
     n = 1/N is an equilibrium at every B on any wall graph (every wall carries F(1/N) both
     ways), so its branch is known and needs no continuation: its point data (stability,
-    sigma_min, residual) are computed on UNIFORM_GRID values of B at once, vectorised,
-    instead of step by step in a while loop (4x cheaper here). Its tangent is e_B."""
+    sigma_min, residual) are computed at `size` values of B at once, vectorised, instead of
+    step by step in a while loop (4x cheaper here). Like a continuation run, the grid
+    covers [B_min, B_max] and keeps one point past B_max, so that a branch point at B_max
+    is still bracketed. Its tangent is e_B."""
     N = model.n_boxes
-    B = settings.B_min + (settings.B_max - settings.B_min) * jnp.linspace(0.0, 1.0, UNIFORM_GRID)
-    n = jnp.full((UNIFORM_GRID, N), 1.0 / N)
+    h = (settings.B_max - settings.B_min) / (size - 2)
+    B = settings.B_min + h * jnp.arange(size)
+    n = jnp.full((size, N), 1.0 / N)
     z = jnp.concatenate([n, B[:, None]], axis=1)
     n_unstable, near_zero, sigma, residual = jax.vmap(lambda zi: _point_data(model, zi))(z)
-    valid = jnp.ones(UNIFORM_GRID, dtype=bool)
-    branch = Branch(B=B, n=n, tangent=jnp.zeros((UNIFORM_GRID, N + 1)).at[:, -1].set(1.0),
+    valid = jnp.ones(size, dtype=bool)
+    branch = Branch(B=B, n=n, tangent=jnp.zeros((size, N + 1)).at[:, -1].set(1.0),
                     n_unstable=n_unstable, eigenvalue_near_zero=near_zero, sigma_min=sigma,
                     residual=residual, valid=valid, n_valid=jnp.sum(valid),
                     converged=jnp.all(residual < 10 * settings.newton_tol))
@@ -220,7 +230,7 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
     converged = True
 
     # 1. The uniform branch.
-    br, sp = jax.device_get(_uniform_branch(model, _traced_floats(settings)))
+    br, sp = jax.device_get(_uniform_branch(model, _traced_floats(settings), _uniform_grid_size(settings)))
     converged &= bool(br.converged[0])
     B, n, u = _numpy_branch(br, sp, 0)
     families = [Family("uniform", (), 1, "uniform", B, n, u, [])]

@@ -43,19 +43,30 @@ DEFAULTS = {"kappa": None, "gamma": 2.0, "rate": 1.0, "spin_down": 0.5}
 UNITS = {"kappa": "Hz^gamma", "gamma": "", "rate": "1/s", "spin_down": "s"}
 
 
-def flux_parameter_names(law) -> tuple[str, ...]:
-    """The fittable parameters of a flux law: its scalar float fields, in declaration
-    order, except `A` (the overall rate, which the fit carries as `rate`)."""
+def _float_like(field) -> bool:
+    # The annotation, a type or (under `from __future__ import annotations`) a string.
+    text = field.type if isinstance(field.type, str) else getattr(field.type, "__name__", str(field.type))
+    return "float" in text or "Array" in text
+
+
+def _law_fields(law):
+    """(parameters, skipped): the law's scalar float fields (ints too where annotated float
+    or Array), except `A`; and its other numeric fields, which cannot be fitted."""
     if not isinstance(law, AbstractFlux):
         raise TypeError(f"fit(flux=...) needs a granjax.AbstractFlux (an equinox Module with __call__(n, B, N)), "
                         f"got {type(law).__name__}")
-    names = []
+    names, skipped = [], []
     for field in dataclasses.fields(law):
-        if field.name == "A" or field.metadata.get("static", False):
+        if field.name == "A":
             continue
         value = getattr(law, field.name)
-        if isinstance(value, bool) or not (isinstance(value, float) or eqx.is_inexact_array(value)):
-            continue  # integers, strings, callables: not parameters
+        numeric = not isinstance(value, bool) and (isinstance(value, (int, float)) or eqx.is_array(value))
+        if not numeric:
+            continue  # strings, callables, ...: not parameters
+        integer = isinstance(value, int) or (eqx.is_array(value) and not eqx.is_inexact_array(value))
+        if field.metadata.get("static", False) or (integer and not _float_like(field)):
+            skipped.append(f"{field.name} ({'static' if field.metadata.get('static', False) else 'integer'})")
+            continue
         if np.ndim(value) != 0:
             raise ValueError(f"fit(flux={type(law).__name__}(...)): field {field.name!r} has shape "
                              f"{np.shape(value)}; only scalar float fields can be fitted")
@@ -63,7 +74,22 @@ def flux_parameter_names(law) -> tuple[str, ...]:
             raise ValueError(f"fit(flux={type(law).__name__}(...)): field {field.name!r} clashes with the fit's "
                              f"own parameter of that name; rename it")
         names.append(field.name)
-    return tuple(names)
+    return tuple(names), tuple(skipped)
+
+
+def flux_parameter_names(law) -> tuple[str, ...]:
+    """The fittable parameters of a flux law: its scalar float fields (and int-valued ones
+    annotated float), in declaration order, except `A` (the overall rate, which the fit
+    carries as `rate`)."""
+    return _law_fields(law)[0]
+
+
+def _unknown_parameter_error(kind, unknown, law, names):
+    skipped = _law_fields(law)[1]
+    note = (f" ({type(law).__name__}'s fields {', '.join(skipped)} are not fittable: a parameter must be a "
+            f"scalar float field)") if skipped else ""
+    return ValueError(f"unknown parameter(s) {unknown} in {kind}=...; with flux {type(law).__name__} "
+                      f"choose from {', '.join(names)}.{note}")
 
 
 # The fit's parameters with the default law, the power family (`parameter_names(PowerFlux())`).
@@ -207,7 +233,7 @@ class FitResult(eqx.Module):
 def default_free(law=None) -> tuple[str, ...]:
     """What `fit` frees by default: κ, the law's shape parameters, the rate and the
     spin-down; for the power family β only (α is tied to κ: equilibria depend on B/α)."""
-    shape = ("beta",) if law is None or isinstance(law, PowerFlux) else flux_parameter_names(law)
+    shape = ("beta",) if law is None or type(law) is PowerFlux else flux_parameter_names(law)
     return ("kappa",) + shape + TIME_PARAMETERS
 
 
@@ -247,12 +273,10 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
     free = default_free(law) if free is None else tuple(free)
     unknown = [f for f in free if f not in names]
     if unknown:
-        raise ValueError(f"unknown parameter(s) {unknown} in free=...; with flux {type(law).__name__} "
-                         f"choose from {', '.join(names)}.")
+        raise _unknown_parameter_error("free", unknown, law, names)
     unknown = [f for f in (fixed or {}) if f not in names]
     if unknown:
-        raise ValueError(f"unknown parameter(s) {unknown} in fixed=...; with flux {type(law).__name__} "
-                         f"choose from {', '.join(names)}.")
+        raise _unknown_parameter_error("fixed", unknown, law, names)
     if not use_spin_down and "spin_down" in free:
         free = tuple(f for f in free if f != "spin_down")
     if dataset.n_boxes not in (2, 3):
@@ -554,9 +578,11 @@ def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
     if at_optimum < len(values):
         # Not an error (the best start is what is reported), but worth knowing: the
         # likelihood has other local optima, and a single start could have missed this one.
-        others = sorted(float(v - value) for v in values if not v - value < STARTS_AGREE)
-        say(f"granjax fit: {at_optimum} of {len(values)} starts reached the best optimum; the others stopped "
-            f"{', '.join(f'{d:.3g}' for d in others)} loss units higher (local optima)")
+        others = sorted(float(v - value) for v in values if np.isfinite(v) and not v - value < STARTS_AGREE)
+        lost = int(np.sum(~np.isfinite(values)))
+        say(f"granjax fit: {at_optimum} of {len(values)} starts reached the best optimum"
+            + (f"; {len(others)} stopped {', '.join(f'{d:.3g}' for d in others)} loss units higher (local optima)"
+               if others else "") + (f"; {lost} ended at a non-finite loss" if lost else ""))
     law = problem.line(phys).flux
     if any(f.name == "A" for f in dataclasses.fields(law)):
         law = eqx.tree_at(lambda m: m.A, law, jnp.asarray(parameters["rate"], dtype=jnp.float64))

@@ -58,8 +58,15 @@ class AbstractFlux(eqx.Module):
         Gauss–Legendre in $s = t^2$. Fractions below 1e-30 count as empty (G ~ 0)."""
         n = jnp.maximum(jnp.asarray(n, dtype=jnp.float64), _EMPTY)
         B = jnp.asarray(B, dtype=jnp.float64)
+        B_nodes = B[..., None] if B.ndim else B
         x = n[..., None] * jnp.asarray(_GL_NODES)
-        psi = x * self.log_derivative(x, B[..., None] if B.ndim else B, N)
+        # Nodes where F < 1e-140 (a steep law very near 0) are left out, psi = 0 there: the
+        # derivatives of F'/F divide by F^2, which would underflow, and those nodes move G
+        # by < n * (their weight) * psi(0), negligible where they occur. Double where: the
+        # left-out nodes are evaluated at a harmless point, so no NaN reaches a gradient.
+        kept = jax.lax.stop_gradient(self(x, B_nodes, N)) > 1e-140
+        x_kept = jnp.where(kept, x, 0.5 / N)
+        psi = jnp.where(kept, x_kept * self.log_derivative(x_kept, B_nodes, N), 0.0)
         return n * jnp.log(self(n, B, N)) - n * jnp.sum(psi * jnp.asarray(_GL_WEIGHTS), axis=-1)
 
     def uniform_instability_B(self, N: int):
@@ -87,6 +94,11 @@ class AbstractFlux(eqx.Module):
         return jnp.where(ok, jnp.exp(root), jnp.nan)
 
 
+def _same_law(law, cls) -> bool:
+    """True when `law` computes F with `cls`'s own __call__ (so `cls`'s closed forms apply)."""
+    return type(law).__call__ is cls.__call__
+
+
 def _positive_part_power(n, p):
     # n**p for n > 0 and 0 for n <= 0, with finite values *and* gradients at n = 0 for any
     # p > 0 (the double-where trick: the discarded branch never sees log(0)).
@@ -111,14 +123,22 @@ class EggersFlux(AbstractFlux):
         n2 = jnp.where(n > 0, n, 0.0) ** 2
         return self.A * n2 * jnp.exp(-(N**2) * B * n2)
 
+    # The closed forms hold for this class's own __call__: a subclass that changes the law
+    # gets the generic versions (`_same_law`).
     def log_derivative(self, n, B, N: int):
+        if not _same_law(self, EggersFlux):
+            return super().log_derivative(n, B, N)
         return 2.0 / n - 2 * N**2 * B * n
 
     def log_integral(self, n, B, N: int):
+        if not _same_law(self, EggersFlux):
+            return super().log_integral(n, B, N)
         n = jnp.maximum(n, 1e-300)
         return 2 * (n * jnp.log(n) - n) - N**2 * B * n**3 / 3 + n * jnp.log(self.A)
 
     def uniform_instability_B(self, N: int):
+        if not _same_law(self, EggersFlux):
+            return super().uniform_instability_B(N)
         return jnp.asarray(1.0)
 
 
@@ -149,16 +169,22 @@ class PowerFlux(AbstractFlux):
 
     def log_derivative(self, n, B, N: int):
         r"""$\alpha/n - N^2 B \beta n^{\beta-1}$."""
+        if not _same_law(self, PowerFlux):
+            return super().log_derivative(n, B, N)
         return self.alpha / n - N**2 * B * self.beta * n ** (self.beta - 1)
 
     def log_integral(self, n, B, N: int):
         r"""$\alpha(n\ln n - n) - N^2 B\, n^{\beta+1}/(\beta+1) + n\ln A$."""
+        if not _same_law(self, PowerFlux):
+            return super().log_integral(n, B, N)
         n = jnp.maximum(n, 1e-300)
         return (self.alpha * (n * jnp.log(n) - n) - N**2 * B * n ** (self.beta + 1) / (self.beta + 1)
                 + n * jnp.log(self.A))
 
     def uniform_instability_B(self, N: int):
         r"""$\alpha N^{\beta-2}/\beta$."""
+        if not _same_law(self, PowerFlux):
+            return super().uniform_instability_B(N)
         return self.alpha * N ** (self.beta - 2) / self.beta
 
 

@@ -4,11 +4,11 @@ likelihood through the generic path against the power family's closed forms, the
 parameter handling, and (slow) recovery and non-identifiability with known truth."""
 
 import json
+import os
 import pathlib
 import subprocess
 import sys
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import mpmath as mp
@@ -167,7 +167,83 @@ def test_cli_flux_errors_are_named(tmp_path):
     done = run("--flux", "experiments/user_flux_law.py:SoftWall", "--flux-param", "c")
     assert done.returncode == 2 and "--flux-param expects NAME=VALUE, got 'c'" in done.stderr
     done = run("--flux", "experiments/user_flux_law.py:SoftWall", "--flux-param", "width=2")
-    assert done.returncode == 2 and "width" in done.stderr
+    assert done.returncode == 2 and "unexpected keyword argument 'width'" in done.stderr
+    done = run("--flux", "experiments/user_flux_law.py:SoftWall", "--flux-param", "A=2")
+    assert done.returncode == 2 and "--flux-param A: the law's overall rate is the fit's `rate`" in done.stderr
+
+
+LAW_FILE = """
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+import granjax as gj
+
+
+class Soft(gj.AbstractFlux):
+    c: float = 0            # an int default, annotated float: a parameter
+    order: int = 2          # an integer: not a parameter
+
+    def __call__(self, n, B, N):
+        n = jnp.where(n > 0, n, 0.0)
+        return n**self.order * jnp.exp(-(N**2) * B * n**2 / (1 + self.c * n))
+
+
+SOFT = Soft(c=0.25)
+"""
+
+
+def test_cli_loads_a_law_file_by_class_and_by_instance(tmp_path):
+    from granjax._cli._common import CLIError
+    from granjax._cli.fit import load_flux_law
+
+    path = tmp_path / "laws.py"
+    path.write_text(LAW_FILE)
+    law = load_flux_law(f"{path}:Soft", ["c=0.4"])  # a file with string annotations
+    assert type(law).__name__ == "Soft" and float(law.c) == 0.4
+    assert flux_parameter_names(law) == ("c",)
+    # The same law as SoftWall (c = 0.4), through the generic path.
+    np.testing.assert_allclose(float(law.uniform_instability_B(3)), float(SoftWall(c=0.4).uniform_instability_B(3)),
+                               rtol=1e-13)
+    instance = load_flux_law(f"{path}:SOFT", ["c=0.1"])
+    assert float(instance.c) == 0.1 and instance.order == 2
+    with pytest.raises(CLIError, match="Soft has fields \\['c', 'order'\\]"):
+        load_flux_law(f"{path}:SOFT", ["width=1"])
+    with pytest.raises(CLIError, match="is a int, not a granjax.AbstractFlux"):
+        (tmp_path / "other.py").write_text("VALUE = 3\n")
+        load_flux_law(f"{tmp_path / 'other.py'}:VALUE", [])
+    ds = gj.CountsDataset.from_arrays(frequency_hz=np.array([20.0, 30.0]), start=["uniform"] * 2,
+                                      counts=np.array([[10, 580, 10], [190, 210, 200]]))
+    with pytest.raises(ValueError, match="order \\(integer\\) are not fittable"):
+        build_problem(ds, flux=law, free=("kappa", "order"))
+
+
+def test_subclass_that_changes_the_law_gets_the_generic_forms():
+    class SoftEggers(gj.EggersFlux):  # inherits EggersFlux's closed forms, which no longer hold
+        c: float = 0.5
+
+        def __call__(self, n, B, N):
+            return SoftWall(c=self.c)(n, B, N)
+
+    law, ref = SoftEggers(), SoftWall(c=0.5)
+    assert float(law.uniform_instability_B(3)) == pytest.approx(float(ref.uniform_instability_B(3)), rel=1e-13)
+    assert float(law.uniform_instability_B(3)) == pytest.approx(1.2566, abs=1e-3)
+    n = jnp.asarray([1e-3, 0.1, 0.5])
+    np.testing.assert_allclose(law.log_integral(n, 0.9, 3), ref.log_integral(n, 0.9, 3), rtol=1e-13)
+    np.testing.assert_allclose(law.log_derivative(n, 0.9, 3), ref.log_derivative(n, 0.9, 3), rtol=1e-13)
+    assert default_free(law) == ("kappa", "c", "rate", "spin_down")
+
+
+def test_steep_law_gives_finite_gradients_at_an_empty_box():
+    # F ~ n^alpha with alpha = 5: F^2 underflows near 0, where the quadrature of G samples.
+    for alpha in (4.0, 5.0, 7.0):
+        g = jax.grad(lambda a: GenericPower(a, jnp.asarray(2.0)).log_integral(jnp.asarray(0.0), 0.9, 3))(alpha)
+        assert np.isfinite(float(g))
+        g = jax.grad(lambda a: GenericPower(a, jnp.asarray(2.0)).log_integral(jnp.asarray(1e-6), 0.9, 3))(alpha)
+        ref = gj.PowerFlux(alpha=alpha, beta=2.0)
+        g_ref = jax.grad(lambda a: gj.PowerFlux(alpha=a, beta=2.0).log_integral(jnp.asarray(1e-6), 0.9, 3))(alpha)
+        assert float(g) == pytest.approx(float(g_ref), rel=1e-8), ref
 
 
 @pytest.mark.slow
@@ -205,3 +281,21 @@ def test_cli_fit_with_a_user_law(tmp_path):
     law = SoftWall(c=out["parameters"]["c"]["value"])
     assert out["B_bif"] == pytest.approx(float(law.uniform_instability_B(3)), rel=1e-9)
     assert (tmp_path / "fit.png").stat().st_size > 10_000
+
+
+def test_fit_command_line_keeps_no_exported_programs(tmp_path):
+    # `granjax fit` may run a user's law, which the exported programs' keys do not hash: it
+    # enables only the XLA cache (keyed on the compiled program itself).
+    code = ("import os, granjax._exported as e\n"
+            "from granjax._cli.bifurcation import enable_compilation_cache\n"
+            "enable_compilation_cache(exported=False)\n"
+            "import jax\n"
+            "assert e._DIR is None, e._DIR\n"
+            "assert jax.config.jax_compilation_cache_dir == os.environ['GRANJAX_CACHE_DIR']\n"
+            "enable_compilation_cache()\n"
+            "assert e._DIR is not None\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "GRANJAX_CACHE_DIR": str(tmp_path)})
+    assert done.returncode == 0, done.stderr
+    src = pathlib.Path("granjax/_cli/fit.py").read_text()
+    assert "enable_compilation_cache(exported=False)" in src and "enable_compilation_cache()" not in src

@@ -25,9 +25,12 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def enable_compilation_cache() -> None:
+def enable_compilation_cache(*, exported: bool = True) -> None:
     # The command line runs the same few programs again and again: a persistent XLA cache
     # turns their compile time (seconds) into a load on every call after the first.
+    # `exported=False`: the XLA cache only (keyed on the compiled program itself, so always
+    # safe), not the `jax.export` artifacts, whose keys hash granjax's source but not a
+    # user's flux law (an edited law would load the program of its old formula).
     import os
 
     import jax
@@ -43,6 +46,8 @@ def enable_compilation_cache() -> None:
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     except Exception:  # an old jax without the option: just compile
         pass
+    if not exported:
+        return
     from granjax import _exported
 
     _exported.enable(path)

@@ -3,6 +3,8 @@ time scales to measured end counts, with uncertainties."""
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 from ._common import CLIError, emit_json, parse_number
@@ -54,7 +56,11 @@ def load_flux_law(spec: str, params: list[str]):
         name, sep, text = item.partition("=")
         if not sep or not name.strip():
             raise CLIError(f"--flux-param expects NAME=VALUE, got {item!r}")
-        values[name.strip()] = parse_number(text, f"--flux-param {name.strip()}")
+        name = name.strip()
+        if name == "A":
+            raise CLIError("--flux-param A: the law's overall rate is the fit's `rate` parameter (fitted by "
+                           "default; see --free), not a shape parameter")
+        values[name] = parse_number(text, f"--flux-param {name}")
     if spec in ("power", "eggers"):
         cls = gj.PowerFlux if spec == "power" else gj.EggersFlux
         target = cls
@@ -67,8 +73,12 @@ def load_flux_law(spec: str, params: list[str]):
                 path = pathlib.Path(module_name)
                 if not path.is_file():
                     raise CLIError(f"--flux {spec!r}: no file {str(path)!r}")
-                module_spec = importlib.util.spec_from_file_location(path.stem, path)
+                # Registered under a private name before it runs: dataclasses (equinox
+                # Modules) look their module up in sys.modules, e.g. for string annotations.
+                name = f"_granjax_user_flux_{path.stem}"
+                module_spec = importlib.util.spec_from_file_location(name, path)
                 module = importlib.util.module_from_spec(module_spec)
+                sys.modules[name] = module
                 module_spec.loader.exec_module(module)
             else:
                 module = importlib.import_module(module_name)
@@ -89,10 +99,13 @@ def load_flux_law(spec: str, params: list[str]):
         return law
     if not isinstance(target, gj.AbstractFlux):
         raise CLIError(f"--flux {spec!r} is a {type(target).__name__}, not a granjax.AbstractFlux (class or instance)")
-    fields = {f.name for f in dataclasses.fields(target)}
-    unknown = sorted(set(values) - fields)
+    fields = {f.name: f for f in dataclasses.fields(target)}
+    unknown = sorted(set(values) - set(fields))
     if unknown:
         raise CLIError(f"--flux-param {unknown}: {type(target).__name__} has fields {sorted(fields)}")
+    static = sorted(n for n in values if fields[n].metadata.get("static", False))
+    if static:
+        raise CLIError(f"--flux-param {static}: static field(s) of {type(target).__name__}, not parameters")
     if values:
         target = eqx.tree_at(lambda m: tuple(getattr(m, n) for n in values), target,
                              tuple(jnp.asarray(v, dtype=jnp.float64) for v in values.values()))
@@ -106,11 +119,10 @@ def run(args) -> int:
 
     from .bifurcation import enable_compilation_cache
 
-    # The likelihood's compile (~20 s) is saved to disk: a second fit of data of the same
-    # shape loads it instead.
-    enable_compilation_cache()
-
     law = load_flux_law(args.flux, args.flux_param)
+    # The likelihood's compile (~20 s) is saved to disk (the XLA cache, keyed on the program,
+    # so also safe for a user's law): a second fit of data of the same shape loads it.
+    enable_compilation_cache(exported=False)
     try:
         names = parameter_names(law)
     except (TypeError, ValueError) as error:
@@ -121,7 +133,12 @@ def run(args) -> int:
         free = tuple(s.strip() for s in args.free.split(",") if s.strip())
     bad = [f for f in free if f not in names]
     if bad:
-        raise CLIError(f"--free has unknown parameter(s) {bad}; with --flux {args.flux} choose from {', '.join(names)}")
+        from granjax._fit import _law_fields
+
+        skipped = _law_fields(law)[1]
+        note = f" ({', '.join(skipped)}: not fittable, a parameter must be a scalar float field)" if skipped else ""
+        raise CLIError(f"--free has unknown parameter(s) {bad}; with --flux {args.flux} choose from "
+                       f"{', '.join(names)}{note}")
     if args.starts < 1:
         raise CLIError(f"--starts must be >= 1, got {args.starts}")
     dataset = gj.load_counts(args.file)
@@ -131,9 +148,21 @@ def run(args) -> int:
     line = LineModel(N=dataset.n_boxes, flux=result.flux)
     topology = gj.Topology.from_name(dataset.topology or "cyclic", dataset.n_boxes)
     model = gj.GranularModel(topology, result.flux)
-    B_bif = float(gj.bifurcation_B(model)[0])
-    # N = 2 has a pitchfork (no fold): the two transitions coincide.
-    B_sn = float(gj.single_peak_fold(model).B) if dataset.n_boxes >= 3 else B_bif
+    # The transitions at the fitted law, by the full model's bifurcation analysis (Newton
+    # from the line's own B_bif); a solver failure is reported (null, flag), not a number.
+    guess = float(line.B_bif())
+    B_bif, bif_ok = gj.bifurcation_B(model, B_guess=guess if np.isfinite(guess) else 1.0)
+    bif_ok = bool(bif_ok)
+    B_bif = float(B_bif) if bif_ok else float("nan")
+    if dataset.n_boxes >= 3:
+        fold = gj.single_peak_fold(model)
+        sn_ok = bool(fold.converged)
+        B_sn = float(fold.B) if sn_ok else float("nan")
+    else:  # N = 2 has a pitchfork (no fold): the two transitions coincide.
+        sn_ok, B_sn = bif_ok, B_bif
+    if not (bif_ok and sn_ok):
+        print(f"granjax fit: warning: at the fitted law the {'B_bif' if not bif_ok else 'B_sn'} solve did not "
+              f"converge; reported as null", file=sys.stderr)
     f_of = lambda B: (p["kappa"] / B) ** (1 / p["gamma"])  # noqa: E731
     payload = {
         "file": args.file,
@@ -145,6 +174,7 @@ def run(args) -> int:
                  "parameters": [n for n in names if n not in ("kappa", "gamma", "rate", "spin_down")]},
         "B_sn": B_sn,
         "B_bif": B_bif,
+        "transitions_converged": {"B_sn": sn_ok, "B_bif": bif_ok},
         "f_sn_hz": f_of(B_sn),
         "f_bif_hz": f_of(B_bif),
         "loss": result.loss,
@@ -195,7 +225,8 @@ def _plot(path, dataset, p, line, B_sn, B_bif, line_equilibria):
     ax.plot(f_grid[B_grid >= B_bif], np.full((B_grid >= B_bif).sum(), 1 / N), "k--", lw=1)
     f_sn = (p["kappa"] / B_sn) ** (1 / p["gamma"])
     f_bif = (p["kappa"] / B_bif) ** (1 / p["gamma"])
-    ax.axvspan(min(f_sn, f_bif), max(f_sn, f_bif), color="0.9", zorder=0, label="hysteresis band (fit)")
+    if np.isfinite(f_sn) and np.isfinite(f_bif):
+        ax.axvspan(min(f_sn, f_bif), max(f_sn, f_bif), color="0.9", zorder=0, label="hysteresis band (fit)")
     ax.set_xlabel("shaking frequency f (Hz)")
     ax.set_ylabel("largest box fraction")
     shape = ", ".join(f"{k}={p[k]:.3g}" for k in p if k not in ("kappa", "gamma", "rate", "spin_down"))
