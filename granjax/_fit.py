@@ -103,10 +103,19 @@ def parameter_names(law=None) -> tuple[str, ...]:
     return DRIVE_PARAMETERS + flux_parameter_names(law) + TIME_PARAMETERS
 
 
+def law_with(law, values: dict):
+    """`law` with the fields named in `values` set to those values (float64 arrays)."""
+    if not values:
+        return law
+    names = tuple(values)
+    return eqx.tree_at(lambda m: tuple(getattr(m, n) for n in names), law,
+                       tuple(jnp.asarray(values[n], dtype=jnp.float64) for n in names))
+
+
 def _shape_law(law):
     """The law at unit rate: a field `A` is set to 1 (the fit's `rate` is the time scale)."""
     if any(f.name == "A" for f in dataclasses.fields(law)):
-        return eqx.tree_at(lambda m: m.A, law, jnp.asarray(1.0, dtype=jnp.float64))
+        return law_with(law, {"A": 1.0})
     return law
 
 
@@ -160,11 +169,7 @@ class Problem(eqx.Module):
 
     def line(self, p):
         """The one-high line of the law with the flux parameters of `p`."""
-        names = self.flux_names
-        law = self.flux
-        if names:
-            law = eqx.tree_at(lambda m: tuple(getattr(m, n) for n in names), law,
-                              tuple(jnp.asarray(p[n], dtype=jnp.float64) for n in names))
+        law = law_with(self.flux, {n: p[n] for n in self.flux_names})
         return LineModel(N=self.n_boxes, flux=law)
 
 
@@ -240,11 +245,8 @@ def default_free(law=None) -> tuple[str, ...]:
 def _check_law(law, N, values, names):
     """The law at the start values must have a clustering transition and finite fluxes."""
     where = f"fit(flux={type(law).__name__}(...))"
-    law_at = law
     shape_names = [n for n in names if n not in DRIVE_PARAMETERS + TIME_PARAMETERS]
-    if shape_names:
-        law_at = eqx.tree_at(lambda m: tuple(getattr(m, n) for n in shape_names), law,
-                             tuple(jnp.asarray(values[n], dtype=jnp.float64) for n in shape_names))
+    law_at = law_with(law, {n: values[n] for n in shape_names})
     line = LineModel(N=N, flux=law_at)
     n = jnp.linspace(1e-3, 1.0, 64)
     for B in (0.5, 1.0, 2.0):
@@ -585,7 +587,7 @@ def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
                if others else "") + (f"; {lost} ended at a non-finite loss" if lost else ""))
     law = problem.line(phys).flux
     if any(f.name == "A" for f in dataclasses.fields(law)):
-        law = eqx.tree_at(lambda m: m.A, law, jnp.asarray(parameters["rate"], dtype=jnp.float64))
+        law = law_with(law, {"A": parameters["rate"]})
     return FitResult(parameters=parameters, stderr=stderr, covariance=covariance, free=free, flux=law,
                      loss=value, converged=converged, non_identifiable=tuple(non_identifiable),
                      starts_losses=tuple(float(v) for v in values), starts_at_optimum=at_optimum,

@@ -46,9 +46,6 @@ def load_flux_law(spec: str, params: list[str]):
     import importlib.util
     import pathlib
 
-    import equinox as eqx
-    import jax.numpy as jnp
-
     import granjax as gj
 
     values = {}
@@ -106,10 +103,9 @@ def load_flux_law(spec: str, params: list[str]):
     static = sorted(n for n in values if fields[n].metadata.get("static", False))
     if static:
         raise CLIError(f"--flux-param {static}: static field(s) of {type(target).__name__}, not parameters")
-    if values:
-        target = eqx.tree_at(lambda m: tuple(getattr(m, n) for n in values), target,
-                             tuple(jnp.asarray(v, dtype=jnp.float64) for v in values.values()))
-    return target
+    from granjax._fit import law_with
+
+    return law_with(target, values)
 
 
 def run(args) -> int:
