@@ -303,8 +303,15 @@ def detect_special_points(model: GranularModel, branch: Branch, *, max_points: i
 
         # After the coarse search σ is below ~1e-4 of the bracket's scale at a branch point
         # and O(σ_max) at a fold: the threshold only decides whether to refine further.
-        z_bp, sig_bp = jax.lax.cond(sig_g < 1e-3 * sig_scale, fine, lambda _: (z_g, sig_g), None)
-        is_bp = sig_bp < bp_tol * sig_scale
+        # The scale is the bracket's own (its ends' σ) where that is below the branch's
+        # largest. Deep in the clustered regime every low-box rate, and with them σ, falls
+        # like exp(-N²B/2) until σ is rounding noise (~1e-16 of the largest entry of H_z):
+        # a dip of that noise is no branch point, and where the bracket's σ is within 1e-9
+        # of the branch's largest none can be resolved.
+        ends = jnp.maximum(sig[a], sig[b])
+        scale = jnp.minimum(sig_scale, ends)
+        z_bp, sig_bp = jax.lax.cond(sig_g < 1e-3 * scale, fine, lambda _: (z_g, sig_g), None)
+        is_bp = (sig_bp < bp_tol * scale) & (ends > 1e-9 * sig_scale)
         window_turn = turn[a] | turn[jnp.minimum(b - 1, S - 2)]
         k = jnp.argmin(jnp.abs(jnp.array([tB[a], tB[m], tB[b]])))
         z_f = jnp.stack([z_a, z_m, z_b])[k]

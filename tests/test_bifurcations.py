@@ -360,6 +360,21 @@ def test_branch_switching_from_the_uniform_branch_point(diagram3):
     assert fam.origin == "switch"
 
 
+@pytest.mark.parametrize("topology", [gj.Topology.cyclic(3), pytest.param(gj.Topology.cyclic(4), marks=pytest.mark.slow),
+                                      pytest.param(gj.Topology.row(4), marks=pytest.mark.slow)],
+                         ids=["ring3", "ring4", "row4"])
+def test_no_spurious_branch_points_deep_in_the_clustered_regime(topology):
+    # With equal walls and a one-humped F, F(n_i) = F(n_j) across every wall allows two
+    # levels only, and two-level states of different arrangements meet only where the
+    # levels do, at the uniform state: the only branch point at any B is B_bif = 1. Deep
+    # in the clustered regime (B up to 20, low fractions ~ exp(-N^2 B / 2) ~ 1e-70) the
+    # rates and sigma_min fall to rounding noise, whose dips must not be reported.
+    wide = gj.bifurcation_diagram(gj.GranularModel(topology), 0.05, 20.0)
+    assert [round(b["B"], 10) for b in wide.branch_points] == [1.0]
+    narrow = gj.bifurcation_diagram(gj.GranularModel(topology), 0.05, 2.0)
+    np.testing.assert_allclose([f["B"] for f in wide.folds], [f["B"] for f in narrow.folds], rtol=1e-10)
+
+
 def test_subset_orbits_counts():
     # Ring of 4: unordered two-level partitions {1|3}: 4 copies, {2|2} adjacent: 2, opposite: 1.
     orbits = gj.subset_orbits(gj.Topology.cyclic(4), unordered=True)
