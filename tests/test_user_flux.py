@@ -146,10 +146,12 @@ def test_user_law_gradient_matches_finite_differences():
         counts=np.array([[8, 584, 8], [205, 190, 205], [199, 201, 200], [590, 5, 5], [560, 20, 20]]),
         shake_time_s=np.full(5, 120.0))
     problem = build_problem(ds, flux=SoftWall(c=0.3), free=("c",), fixed={"kappa": 720.0})
-    nll = jax.jit(gj.negative_log_likelihood)
-    g = float(jax.jit(jax.grad(gj.negative_log_likelihood))(jnp.asarray([0.3]), problem)[0])
+    # One compiled program for the value and the gradient (compiling two doubles the cost).
+    value_and_grad = jax.jit(jax.value_and_grad(gj.negative_log_likelihood))
+    g = float(value_and_grad(jnp.asarray([0.3]), problem)[1][0])
     h = 1e-5
-    fd = (float(nll(jnp.asarray([0.3 + h]), problem)) - float(nll(jnp.asarray([0.3 - h]), problem))) / (2 * h)
+    nll = lambda c: float(value_and_grad(jnp.asarray([c]), problem)[0])  # noqa: E731
+    fd = (nll(0.3 + h) - nll(0.3 - h)) / (2 * h)
     assert np.isfinite(g) and g == pytest.approx(fd, rel=1e-5, abs=1e-6)
 
 
