@@ -224,13 +224,31 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
         settings = ContinuationSettings(B_min=B_min, B_max=B_max)
     else:
         settings = dataclasses.replace(settings, B_min=B_min, B_max=B_max)
+    # Dispatched first (JAX runs them asynchronously): the uniform branch, and the seeds of
+    # step 3, which depend on nothing computed here; the host prepares meanwhile.
+    uniform_run = _uniform_branch(model, _traced_floats(settings), _uniform_grid_size(settings))
+    # 3 (its Newton solves). Seeds: two-level guesses (`_diagram_seeds`), one per orbit of
+    # (ordered) subsets. Equal walls, one-humped F: F(n_i) = F(n_j) across every wall allows
+    # two levels only, and a two-level family is one curve in x (B = B(x) from F(x) = F(y))
+    # through the uniform branch point, which switching covers; one seed B is a check.
+    # Unequal walls unfold the pitchforks into branches that may live in a B window only:
+    # six seed B.
+    subsets = subset_orbits(model.topology, unordered=False)
+    masks = np.zeros((len(subsets), N))
+    for i, (S, _) in enumerate(subsets):
+        masks[i, list(S)] = 1.0
+    fractions = [1.0] if _equal_walls(model.topology) else [1.0, 0.8, 0.6, 0.45, 0.3, 0.15]
+    B_seeds = B_min + (B_max - B_min) * np.array(fractions)
+    seed_run = seed_equilibria(model, masks, B_seeds)
     group = automorphisms(model.topology)
     e_B = np.zeros(N + 1)
     e_B[-1] = 1.0
     converged = True
+    Q = tangent_basis(N)
+    partitions = subset_orbits(model.topology, unordered=True)
 
     # 1. The uniform branch.
-    br, sp = jax.device_get(_uniform_branch(model, _traced_floats(settings), _uniform_grid_size(settings)))
+    br, sp = jax.device_get(uniform_run)
     converged &= bool(br.converged[0])
     B, n, u = _numpy_branch(br, sp, 0)
     families = [Family("uniform", (), 1, "uniform", B, n, u, [])]
@@ -238,8 +256,6 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
     folds: list[dict] = []
 
     # 2. Branch switching at each branch point of the uniform branch.
-    Q = tangent_basis(N)
-    partitions = subset_orbits(model.topology, unordered=True)
     starts, meta = [], []
     for bp in bps:
         z_bp = np.concatenate([bp["n"], [bp["B"]]])
@@ -336,21 +352,10 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
 
     switch_secondary()
 
-    # 3. Seeds: two-level guesses (`_diagram_seeds`), one per orbit of (ordered) subsets, at
-    # several B (continued both ways), for branches that no branch point connects to (with
-    # unequal walls, e.g. ones that end in folds on both sides); then switching at the
-    # branch points of the new branches.
-    subsets = subset_orbits(model.topology, unordered=False)
-    masks = np.zeros((len(subsets), N))
-    for i, (S, _) in enumerate(subsets):
-        masks[i, list(S)] = 1.0
-    # Equal walls, one-humped F: F(n_i) = F(n_j) across every wall allows two levels only,
-    # and a two-level family is one curve in x (B = B(x) from F(x) = F(y)) through the
-    # uniform branch point, which switching covers; one seed B is a check. Unequal walls
-    # unfold the pitchforks into branches that may live in a B window only: six seed B.
-    fractions = [1.0] if _equal_walls(model.topology) else [1.0, 0.8, 0.6, 0.45, 0.3, 0.15]
-    B_seeds = B_min + (B_max - B_min) * np.array(fractions)
-    seed_n, seed_ok = jax.device_get(seed_equilibria(model, masks, B_seeds))
+    # 3. The seeds (dispatched at the start), continued both ways, for branches that no
+    # branch point connects to (with unequal walls, e.g. ones that end in folds on both
+    # sides); then switching at the branch points of the new branches.
+    seed_n, seed_ok = jax.device_get(seed_run)
     for j, B_seed in enumerate(B_seeds):
         new = []
         for i in range(seed_n.shape[1]):
