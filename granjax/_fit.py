@@ -84,12 +84,16 @@ def flux_parameter_names(law) -> tuple[str, ...]:
     return _law_fields(law)[0]
 
 
-def _unknown_parameter_error(kind, unknown, law, names):
+def unfittable_note(law) -> str:
+    """For error messages: the law's numeric fields that are not parameters, if any."""
     skipped = _law_fields(law)[1]
-    note = (f" ({type(law).__name__}'s fields {', '.join(skipped)} are not fittable: a parameter must be a "
+    return (f" ({type(law).__name__}'s fields {', '.join(skipped)} are not fittable: a parameter must be a "
             f"scalar float field)") if skipped else ""
+
+
+def _unknown_parameter_error(kind, unknown, law, names):
     return ValueError(f"unknown parameter(s) {unknown} in {kind}=...; with flux {type(law).__name__} "
-                      f"choose from {', '.join(names)}.{note}")
+                      f"choose from {', '.join(names)}.{unfittable_note(law)}")
 
 
 # The fit's parameters with the default law, the power family (`parameter_names(PowerFlux())`).
@@ -242,10 +246,9 @@ def default_free(law=None) -> tuple[str, ...]:
     return ("kappa",) + shape + TIME_PARAMETERS
 
 
-def _check_law(law, N, values, names):
+def _check_law(law, N, values, shape_names):
     """The law at the start values must have a clustering transition and finite fluxes."""
     where = f"fit(flux={type(law).__name__}(...))"
-    shape_names = [n for n in names if n not in DRIVE_PARAMETERS + TIME_PARAMETERS]
     law_at = law_with(law, {n: values[n] for n in shape_names})
     line = LineModel(N=N, flux=law_at)
     n = jnp.linspace(1e-3, 1.0, 64)
@@ -271,7 +274,8 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
     start point) and the free parameters (default `default_free(flux)`)."""
     require_x64("fit")
     law = _shape_law(PowerFlux() if flux is None else flux)
-    names = parameter_names(law)
+    shape_names = flux_parameter_names(law)
+    names = DRIVE_PARAMETERS + shape_names + TIME_PARAMETERS
     free = default_free(law) if free is None else tuple(free)
     unknown = [f for f in free if f not in names]
     if unknown:
@@ -286,9 +290,9 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
     if dataset.topology not in (None, "cyclic", "pair"):
         raise ValueError(f"`fit` needs the pair or the 3-ring; the dataset has topology {dataset.topology!r}.")
     values = dict(DEFAULTS)
-    values.update({n: float(getattr(law, n)) for n in flux_parameter_names(law)})
+    values.update({n: float(getattr(law, n)) for n in shape_names})
     values.update(fixed or {})
-    B_bif = _check_law(law, dataset.n_boxes, values, names)
+    B_bif = _check_law(law, dataset.n_boxes, values, shape_names)
     if values["kappa"] is None:
         values["kappa"] = guess_kappa(dataset, values["gamma"], B_bif)
     shake = np.asarray(dataset.shake_time_s, dtype=float)

@@ -110,7 +110,7 @@ def load_flux_law(spec: str, params: list[str]):
 
 def run(args) -> int:
     import granjax as gj
-    from granjax._fit import default_free, fit, parameter_names
+    from granjax._fit import default_free, fit, flux_parameter_names, parameter_names, unfittable_note
     from granjax._likelihood import LineModel, line_equilibria
 
     from .bifurcation import enable_compilation_cache
@@ -129,12 +129,8 @@ def run(args) -> int:
         free = tuple(s.strip() for s in args.free.split(",") if s.strip())
     bad = [f for f in free if f not in names]
     if bad:
-        from granjax._fit import _law_fields
-
-        skipped = _law_fields(law)[1]
-        note = f" ({', '.join(skipped)}: not fittable, a parameter must be a scalar float field)" if skipped else ""
         raise CLIError(f"--free has unknown parameter(s) {bad}; with --flux {args.flux} choose from "
-                       f"{', '.join(names)}{note}")
+                       f"{', '.join(names)}{unfittable_note(law)}")
     if args.starts < 1:
         raise CLIError(f"--starts must be >= 1, got {args.starts}")
     dataset = gj.load_counts(args.file)
@@ -167,7 +163,7 @@ def run(args) -> int:
         "parameters": {name: {"value": p[name], "stderr": result.stderr.get(name)} for name in result.free},
         "fixed": {name: p[name] for name in names if name not in result.free},
         "flux": {"law": args.flux, "class": type(law).__name__,
-                 "parameters": [n for n in names if n not in ("kappa", "gamma", "rate", "spin_down")]},
+                 "parameters": list(flux_parameter_names(law))},
         "B_sn": B_sn,
         "B_bif": B_bif,
         "transitions_converged": {"B_sn": sn_ok, "B_bif": bif_ok},
@@ -225,7 +221,9 @@ def _plot(path, dataset, p, line, B_sn, B_bif, line_equilibria):
         ax.axvspan(min(f_sn, f_bif), max(f_sn, f_bif), color="0.9", zorder=0, label="hysteresis band (fit)")
     ax.set_xlabel("shaking frequency f (Hz)")
     ax.set_ylabel("largest box fraction")
-    shape = ", ".join(f"{k}={p[k]:.3g}" for k in p if k not in ("kappa", "gamma", "rate", "spin_down"))
+    from granjax._fit import DRIVE_PARAMETERS, TIME_PARAMETERS
+
+    shape = ", ".join(f"{k}={p[k]:.3g}" for k in p if k not in DRIVE_PARAMETERS + TIME_PARAMETERS)
     ax.set_title(f"{dataset.source}: N={N}, kappa={p['kappa']:.4g}" + (f", {shape}" if shape else ""))
     ax.legend(fontsize=7, loc="center right")
     gp.save(fig, path)
