@@ -88,7 +88,7 @@ def bench_granjax(repeats, n_beta):
     out["diagram_branch_points"] = [b["B"] for b in diagram.branch_points]
     f0 = diagram.folds[0]
     build = lambda p: gj.GranularModel(top, gj.PowerFlux(alpha=p[0], beta=p[1]))
-    guess = (jnp.asarray(f0["n"]), jnp.asarray(f0["B"]), jnp.asarray(f0["v"]))
+    guess = (jnp.asarray(f0["B"]), jnp.asarray(f0["n"]), jnp.asarray(f0["v"]))
     fold = jax.jit(lambda p: gj.locate_fold(build(p), *guess))
     grad = jax.jit(jax.grad(lambda p: gj.locate_fold(build(p), *guess).B))
     p = jnp.array([2.0, 2.0])
@@ -97,7 +97,7 @@ def bench_granjax(repeats, n_beta):
     out["B_sn"], out["n_low"], out["gradient"] = float(res.B), float(res.n.min()), np.asarray(g)
     start = jax.tree_util.tree_map(lambda x: x, res)
     curve_build = lambda b: gj.GranularModel(top, gj.PowerFlux(alpha=2.0, beta=b))
-    curve = jax.jit(lambda v: gj.fold_curve(curve_build, v, start, 2.0))
+    curve = jax.jit(lambda v: gj.bifurcation.fold_curve(curve_build, v, start, 2.0))
     betas = jnp.linspace(1.0, 4.0, n_beta)
     folds, out["curve_cold_s"], out["curve_warm_s"] = timed(curve, betas, repeats=max(3, repeats // 50))
     out["curve_converged"] = int(jnp.sum(folds.converged))

@@ -22,7 +22,7 @@ import time  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax._fit import _batched_value_and_grad, build_problem  # noqa: E402
+from granjax._inference._fit import _batched_value_and_grad, build_problem  # noqa: E402
 
 
 def main():

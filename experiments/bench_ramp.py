@@ -40,7 +40,7 @@ def main():
     args = parser.parse_args()
     OUT.mkdir(exist_ok=True)
     model = gj.GranularModel(gj.Topology.cyclic(3))
-    B_sn = float(gj.symmetry_line_fold(model)[1])
+    B_sn = float(gj.phase_plane.symmetry_line_fold(model)[1])
     exps = np.arange(-3.0, -5.01, -0.5) if args.quick else np.arange(-3.0, -7.01, -0.5)
     rates = jnp.asarray(10.0 ** exps)
     points = 40001  # dB = 2.5e-5 between saved points: below the slowest offsets

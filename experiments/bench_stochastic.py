@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import granjax as gj
-from granjax._jump import simulate_runs
+from granjax.stochastic import simulate_runs
 
 
 def numpy_gillespie(rng, counts, B, T, walls, P, N):
@@ -56,11 +56,11 @@ def main():
     results = {}
     for method in ("exact", "tau"):
         t0 = time.perf_counter()
-        out = simulate_runs(model, m0, ts, B, key=jax.random.PRNGKey(0), runs=runs, method=method)
+        out = simulate_runs(model, B, m0, ts, key=jax.random.PRNGKey(0), runs=runs, method=method)
         out.counts.block_until_ready()
         first = time.perf_counter() - t0
         t0 = time.perf_counter()
-        out = simulate_runs(model, m0, ts, B, key=jax.random.PRNGKey(1), runs=runs, method=method)
+        out = simulate_runs(model, B, m0, ts, key=jax.random.PRNGKey(1), runs=runs, method=method)
         out.counts.block_until_ready()
         warm = time.perf_counter() - t0
         ev = np.asarray(out.events)
@@ -92,10 +92,10 @@ def main():
     P_big, T_big, runs_big = (6000, 3.0, 20) if args.quick else (6000, 12.0, 100)
     c_big = jnp.array([P_big // 3] * 3)
     for method, eps in (("exact", 0.01), ("tau", 0.01), ("tau", 0.03)):
-        simulate_runs(model, c_big, jnp.array([T_big]), B, key=jax.random.PRNGKey(0), runs=runs_big,
+        simulate_runs(model, B, c_big, jnp.array([T_big]), key=jax.random.PRNGKey(0), runs=runs_big,
                       method=method, epsilon=eps).counts.block_until_ready()
         t0 = time.perf_counter()
-        out = simulate_runs(model, c_big, jnp.array([T_big]), B, key=jax.random.PRNGKey(1), runs=runs_big,
+        out = simulate_runs(model, B, c_big, jnp.array([T_big]), key=jax.random.PRNGKey(1), runs=runs_big,
                             method=method, epsilon=eps)
         out.counts.block_until_ready()
         big[f"{method}_{eps}"] = dict(warm_s=time.perf_counter() - t0, steps=float(np.asarray(out.events).mean()))

@@ -32,8 +32,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax._lanes import default_lanes  # noqa: E402
-from granjax._sweep import _settle_batch, _settle_chunk, default_chunk_size  # noqa: E402
+from granjax.dynamics import default_lanes  # noqa: E402
+from granjax._dynamics._sweep import _settle_batch, _settle_chunk, default_chunk_size  # noqa: E402
 
 
 BASELINE_CHUNK = 256

@@ -21,7 +21,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax import _plots_phase as pp  # noqa: E402
+import granjax.plots as pp  # noqa: E402
+import matplotlib  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 
 B_VALUES = (0.72, 0.78, 1.0, 1.56)
@@ -36,25 +38,25 @@ def main():
     rays = 30 if args.quick else 60  # starting rays; refined adaptively near the arms
     OUT.mkdir(exist_ok=True)
     model = gj.GranularModel(gj.Topology.cyclic(3))
-    fig = pp.plt.figure(figsize=(12.0, 6.6))
+    fig = Figure(figsize=(12.0, 6.6))
     top = fig.add_axes([0.3, 0.58, 0.4, 0.38])
     n = np.linspace(0.0, 0.5, 600)
     report = {"resolution": resolution, "refine": refine, "panels": []}
     for k, B in enumerate(B_VALUES):
         t0 = time.perf_counter()
-        rates = np.asarray(gj.symmetry_line_rate(model, jnp.asarray(n), B))
-        z = gj.symmetry_line_zeros(model, B)
+        rates = np.asarray(gj.phase_plane.symmetry_line_rate(model, B, jnp.asarray(n)))
+        z = gj.phase_plane.symmetry_line_zeros(model, B)
         ok = np.asarray(z.valid)
         letter = "abcd"[k]
         pp.plot_line_rate(top, n, rates, np.asarray(z.n)[ok], np.asarray(z.stable)[ok],
                           np.asarray(z.n_unstable)[ok], label=f"{letter}) B = {B:g}",
-                          colour=pp.plt.cm.copper(k / 3.5))
-        eq = gj.triangle_equilibria(model, B)
+                          colour=matplotlib.colormaps["copper"](k / 3.5))
+        eq = gj.phase_plane.triangle_equilibria(model, B)
         valid = np.asarray(eq.valid)
-        basins = gj.basin_map(model, B, resolution=resolution, refine=refine)
-        finer = gj.basin_map(model, B, resolution=resolution, refine=refine + 1)
-        by_rays = gj.uniform_basin_rays(model, B, rays=rays)
-        separatrices = gj.uniform_basin_separatrices(model, B)
+        basins = gj.phase_plane.basin_map(model, B, resolution=resolution, refine=refine)
+        finer = gj.phase_plane.basin_map(model, B, resolution=resolution, refine=refine + 1)
+        by_rays = gj.phase_plane.uniform_basin_rays(model, B, rays=rays)
+        separatrices = gj.phase_plane.uniform_basin_separatrices(model, B)
         ax = fig.add_axes([0.02 + 0.245 * k, 0.02, 0.23, 0.5])
         field = jax.jit(jax.vmap(lambda y, B=B: model.vector_field(y, B)))
         pp.plot_flow_triangle(ax, field, (np.asarray(eq.n)[valid], np.asarray(eq.stable)[valid],
@@ -66,7 +68,7 @@ def main():
         panel = {
             "B": B,
             "equilibria": [{"n": y.tolist(), "residual": r, "eigenvalues": np.asarray(e).real.tolist(),
-                            "label": gj.stability_label(int(u), bool(s), 3)}
+                            "label": gj.dynamics.stability_label(int(u), bool(s), 3)}
                            for y, r, e, u, s in zip(np.asarray(eq.n)[valid], residual,
                                                     np.asarray(eq.eigenvalues)[valid],
                                                     np.asarray(eq.n_unstable)[valid], np.asarray(eq.stable)[valid])],

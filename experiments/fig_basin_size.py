@@ -26,8 +26,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax import _plots_phase as pp  # noqa: E402
-from granjax._basins import settle_labels  # noqa: E402
+import granjax.plots as pp  # noqa: E402
+from granjax.phase_plane import settle_labels  # noqa: E402
 
 
 OUT = pathlib.Path(__file__).parent / "output"
@@ -41,8 +41,8 @@ def sobol_simplex(samples, seed):
 
 
 def separatrix_curve(model, Bs):
-    fine = jax.vmap(lambda B: gj.uniform_basin_separatrices(model, B, eps=1e-7, rtol=1e-12, atol=1e-14))(Bs)
-    coarse = jax.vmap(lambda B: gj.uniform_basin_separatrices(model, B, eps=1e-5, rtol=1e-10, atol=1e-12))(Bs)
+    fine = jax.vmap(lambda B: gj.phase_plane.uniform_basin_separatrices(model, B, eps=1e-7, rtol=1e-12, atol=1e-14))(Bs)
+    coarse = jax.vmap(lambda B: gj.phase_plane.uniform_basin_separatrices(model, B, eps=1e-5, rtol=1e-10, atol=1e-12))(Bs)
     f, c = np.asarray(fine.fraction), np.asarray(coarse.fraction)
     return f, np.abs(f - c), bool(np.all(np.asarray(fine.ok) & np.asarray(coarse.ok)))
 
@@ -53,7 +53,7 @@ def main():
     args = parser.parse_args()
     OUT.mkdir(exist_ok=True)
     ring3 = gj.GranularModel(gj.Topology.cyclic(3))
-    B_sn = float(gj.symmetry_line_fold(ring3)[1])
+    B_sn = float(gj.phase_plane.symmetry_line_fold(ring3)[1])
     # Dense in B, and geometric in 1 - B towards 1 (the basin vanishes there).
     B3 = np.unique(np.concatenate([np.linspace(B_sn + 1e-3, 0.95, 40 if not args.quick else 12),
                                    1 - np.geomspace(0.05, 1e-4, 25 if not args.quick else 8)]))
@@ -61,7 +61,7 @@ def main():
     B_lattice = (0.8, 0.9, 0.95) if not args.quick else (0.9,)
     resolution, refine = (48, 4) if not args.quick else (24, 2)
     report = {"B_sn": B_sn, "N3": {}, "N4": {}}
-    fig, (a3, alog, a4) = pp.plt.subplots(1, 3, figsize=(15.0, 4.2))
+    fig, (a3, alog, a4) = pp.figure(1, 3, figsize=(15.0, 4.2))
     for name, style in (("cyclic", "-"), ("row", "--")):
         model = gj.GranularModel(gj.Topology.from_name(name, 3))
         t0 = time.perf_counter()
@@ -78,8 +78,8 @@ def main():
         # Independent check 1: adaptive rays (star-shaped basin: ring only; for the row the
         # curved arms are not star-shaped and rays undercount, reported as violations).
         t0 = time.perf_counter()
-        rays = [gj.uniform_basin_rays(model, B, chunk_size=256) for B in B_check]
-        ref = np.array([float(gj.uniform_basin_separatrices(model, B).fraction) for B in B_check])
+        rays = [gj.phase_plane.uniform_basin_rays(model, B, chunk_size=256) for B in B_check]
+        ref = np.array([float(gj.phase_plane.uniform_basin_separatrices(model, B).fraction) for B in B_check])
         entry["rays"] = {"B": list(B_check), "fraction": [r.fraction for r in rays],
                          "relative_to_separatrices": [r.fraction / s - 1 for r, s in zip(rays, ref)],
                          "last_refinement_change": [abs(r.fraction_levels[-1] / r.fraction_levels[-2] - 1)
@@ -92,9 +92,9 @@ def main():
         alog.loglog(1 - np.array(B_check), [r.fraction for r in rays], marker, color="C0", ms=7)
         # Independent check 2: the adaptive lattice at two refinements.
         t0 = time.perf_counter()
-        lat = [[gj.basin_map(model, B, resolution=resolution, refine=r, chunk_size=256).fractions.get(0, 0.0)
+        lat = [[gj.phase_plane.basin_map(model, B, resolution=resolution, refine=r, chunk_size=256).fractions.get(0, 0.0)
                 for r in (refine, refine + 1)] for B in B_lattice]
-        ref_l = np.array([float(gj.uniform_basin_separatrices(model, B).fraction) for B in B_lattice])
+        ref_l = np.array([float(gj.phase_plane.uniform_basin_separatrices(model, B).fraction) for B in B_lattice])
         entry["lattice"] = {"B": list(B_lattice), "resolution": resolution, "refine": [refine, refine + 1],
                             "fraction": lat, "relative_to_separatrices": [[x / s - 1 for x in pair]
                                                                           for pair, s in zip(lat, ref_l)],
@@ -130,7 +130,7 @@ def main():
         t0 = time.perf_counter()
         p, e, q = [], [], []
         for i, B in enumerate(B4):
-            frac, err = gj.basin_fractions_monte_carlo(model, B, samples=samples, key=jax.random.fold_in(key, i))
+            frac, err = gj.phase_plane.basin_fractions_monte_carlo(model, B, samples=samples, key=jax.random.fold_in(key, i))
             p.append(frac.get(0, 0.0))
             e.append(err.get(0, 0.0))
             # Independent estimate: scrambled Sobol starts (sorted spacings map the cube

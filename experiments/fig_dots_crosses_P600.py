@@ -25,7 +25,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax._protocols import experiment  # noqa: E402
+from granjax.stochastic import experiment  # noqa: E402
 
 
 OUT = pathlib.Path(__file__).resolve().parent / "output"
@@ -46,7 +46,7 @@ def symmetric_line_branches(model, B_values):
             n = grid[i]
             eq = gj.equilibrium(model, B, jnp.array([1 - 2 * n, n, n]))
             if bool(eq.converged):
-                st = gj.stability(model, eq.n, B)
+                st = gj.stability(model, B, eq.n)
                 out.append((float(B), float(jnp.max(eq.n)), bool(st.stable)))
     return out
 

@@ -36,11 +36,11 @@ def ratio_curve(N, betas, alpha=2.0):
 
     @jax.jit
     def curve(betas):
-        folds = gj.fold_curve(build, betas, start, 2.0)
+        folds = gj.bifurcation.fold_curve(build, betas, start, 2.0)
 
         def ratio(b, n, B, v):
             m = build(b)
-            return gj.locate_fold(m, n, B, v).B / gj.bifurcation_B(m)[0]
+            return gj.locate_fold(m, B, n, v).B / gj.bifurcation_B(m)[0]
 
         value = jax.vmap(ratio)(betas, folds.n, folds.B, folds.v)
         slope = jax.vmap(jax.grad(ratio))(betas, folds.n, folds.B, folds.v)

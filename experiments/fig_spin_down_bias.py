@@ -25,8 +25,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax._master import product_form_stationary  # noqa: E402
-from granjax._protocols import experiment  # noqa: E402
+from granjax.stochastic import product_form_stationary  # noqa: E402
+from granjax.stochastic import experiment  # noqa: E402
 
 
 OUT = pathlib.Path(__file__).resolve().parent / "output"

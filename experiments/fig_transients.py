@@ -21,7 +21,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax import _plots_phase as pp  # noqa: E402
+import granjax.plots as pp  # noqa: E402
 
 
 OUT = pathlib.Path(__file__).parent / "output"
@@ -39,9 +39,9 @@ def main():
     args = parser.parse_args()
     OUT.mkdir(exist_ok=True)
     model = gj.GranularModel(gj.Topology.cyclic(3))
-    run = eqx.filter_jit(lambda m, B, n0, ts: gj.saddle_transient(m, B, n0, ts, radius=RADIUS))
+    run = eqx.filter_jit(lambda m, B, n0, ts: gj.phase_plane.saddle_transient(m, B, n0, ts, radius=RADIUS))
     etas = (1e-5, 1e-6, 1e-7) if args.quick else (1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9)
-    fig, axes = pp.plt.subplots(1, 2, figsize=(11.0, 4.0))
+    fig, axes = pp.figure(1, 2, figsize=(11.0, 4.0))
     report = {"radius": RADIUS, "cases": []}
     for ax, (B, t_max) in zip(axes, ((1.56, 1e4), (5.0, 1e10))):
         ts = jnp.concatenate([jnp.zeros(1), jnp.logspace(-2, np.log10(t_max), 4000)])

@@ -24,7 +24,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax._protocols import experiment  # noqa: E402
+from granjax.stochastic import experiment  # noqa: E402
 
 TRUTH = {"kappa": 625.0, "beta": 2.0, "rate": 1.0, "spin_down": 0.5}
 FREQUENCIES = np.linspace(21.0, 33.0, 10)

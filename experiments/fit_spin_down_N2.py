@@ -27,7 +27,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax._protocols import experiment  # noqa: E402
+from granjax.stochastic import experiment  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 KAPPA = 625.0

@@ -20,7 +20,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax._protocols import experiment  # noqa: E402
+from granjax.stochastic import experiment  # noqa: E402
 
 
 HERE = pathlib.Path(__file__).resolve().parent.parent / "data"
@@ -47,7 +47,7 @@ def make(name, N, starts, frequencies, *, kappa, rate, spin_down, repetitions, s
         counts=np.array([r[2] for r in rows]), shake_time_s=np.full(len(rows), SHAKE_TIME_S),
         amplitude_mm=np.full(len(rows), 6.5), beads=np.full(len(rows), BEADS),
         topology="pair" if N == 2 else "cyclic", run=[f"sim-{i + 1:03d}" for i in range(len(rows))])
-    gj.write_counts(HERE / f"{name}.csv", ds)
+    gj.inference.write_counts(HERE / f"{name}.csv", ds)
     truth = {"simulated": True, "generator": "granjax._protocols.experiment (exact Gillespie)",
              "command": "python experiments/make_datasets.py", "beads": BEADS, "n_boxes": N,
              "flux": "Eggers, alpha = beta = 2", "kappa_hz2": kappa, "gamma": 2.0, "rate_per_s": rate,

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import granjax as gj
-from granjax._basins import UNIFORM, settle_labels
-from granjax._phase_plane import from_cartesian, to_cartesian
+from granjax.phase_plane import UNIFORM, settle_labels
+from granjax.phase_plane import from_cartesian, to_cartesian
 
 
 RING = gj.GranularModel(gj.Topology.cyclic(3))
@@ -74,7 +74,7 @@ def separatrices(request):
     B = jnp.array(NEAR_ONE + NEAR_ONE + EXTRA)
     k = len(NEAR_ONE)
     setting = lambda name: jnp.array([COARSE[name]] * k + [FINE[name]] * (k + len(EXTRA)))
-    out = jax.vmap(lambda b, e, r, a: gj.uniform_basin_separatrices(model, b, eps=e, rtol=r, atol=a))(
+    out = jax.vmap(lambda b, e, r, a: gj.phase_plane.uniform_basin_separatrices(model, b, eps=e, rtol=r, atol=a))(
         B, setting("eps"), setting("rtol"), setting("atol"))
     pick = lambda i: jax.tree_util.tree_map(lambda x: x[i], out)
     return request.param, model, out, pick
@@ -87,9 +87,9 @@ def test_separatrix_extremes_and_flags(separatrices):
     assert bool(below.ok) and float(below.fraction) == 1.0
     assert bool(above.ok) and float(above.fraction) == 0.0
     with pytest.raises(ValueError, match="needs the N=3 model .* got N=4"):
-        gj.uniform_basin_separatrices(gj.GranularModel(gj.Topology.cyclic(4)), 0.8)
+        gj.phase_plane.uniform_basin_separatrices(gj.GranularModel(gj.Topology.cyclic(4)), 0.8)
     with pytest.raises(ValueError, match="needs B > 0, got B=0.0"):
-        gj.uniform_basin_separatrices(RING, 0.0)
+        gj.phase_plane.uniform_basin_separatrices(RING, 0.0)
 
 
 def test_separatrix_matches_lattice_at_078(separatrices):
@@ -97,7 +97,7 @@ def test_separatrix_matches_lattice_at_078(separatrices):
     # the basin is a fat region and its refinement levels agree to 0.1%.
     name, model, _, pick = separatrices
     s = pick(2 * len(NEAR_ONE) + 2)
-    lattice = gj.basin_map(model, 0.78, resolution=24, refine=3).fractions[UNIFORM]
+    lattice = gj.phase_plane.basin_map(model, 0.78, resolution=24, refine=3).fractions[UNIFORM]
     assert bool(s.ok)
     assert abs(float(s.fraction) / lattice - 1) < 0.005
 
@@ -117,10 +117,10 @@ def test_separatrix_refinement_changes_little(separatrices):
 @pytest.mark.slow
 def test_separatrix_vmap_equals_single_call():
     # (The fixture's results are vmapped; the CLI and figures call it unbatched.)
-    out = jax.vmap(lambda b: gj.uniform_basin_separatrices(RING, b, **FINE))(jnp.array([0.9, 0.98]))
-    single = gj.uniform_basin_separatrices(RING, 0.98, **FINE)
+    out = jax.vmap(lambda b: gj.phase_plane.uniform_basin_separatrices(RING, b, **FINE))(jnp.array([0.9, 0.98]))
+    single = gj.phase_plane.uniform_basin_separatrices(RING, 0.98, **FINE)
     np.testing.assert_allclose(out.fraction[1], single.fraction, rtol=1e-12)
-    jitted = jax.jit(lambda b: gj.uniform_basin_separatrices(RING, b, **FINE).fraction)(0.98)
+    jitted = jax.jit(lambda b: gj.phase_plane.uniform_basin_separatrices(RING, b, **FINE).fraction)(0.98)
     np.testing.assert_allclose(jitted, single.fraction, rtol=1e-12)
 
 
@@ -141,7 +141,7 @@ def test_separatrix_is_the_settled_boundary(separatrices):
 @pytest.mark.parametrize("name", ["ring", "row"])
 def test_separatrix_is_the_settled_boundary_fine(name, B):
     model = MODELS[name]
-    s = gj.uniform_basin_separatrices(model, B)
+    s = gj.phase_plane.uniform_basin_separatrices(model, B)
     inside, outside = separatrix_probes(model, B, s, per_branch=25)
     labels = settle_labels(model, B, np.concatenate([inside, outside]))
     assert np.all(labels[: len(inside)] == UNIFORM) and np.all(labels[len(inside):] >= 1)
@@ -157,7 +157,7 @@ def test_rays_find_thin_arms_and_agree_with_separatrices(separatrices):
     if name == "row":
         pytest.skip("the row's basin is not star-shaped (checked by the lattice instead)")
     s = float(pick(len(NEAR_ONE) + 2).fraction)  # B = 0.98
-    rays = gj.uniform_basin_rays(model, 0.98)
+    rays = gj.phase_plane.uniform_basin_rays(model, 0.98)
     assert rays.star_violations == 0
     assert abs(rays.fraction / s - 1) < 0.01
     assert rays.fraction_levels[0] < 0.9 * s  # the unrefined 60 rays miss the arms
@@ -167,8 +167,8 @@ def test_rays_find_thin_arms_and_agree_with_separatrices(separatrices):
 @pytest.mark.slow
 @pytest.mark.parametrize("B", [0.95, 0.98, 0.99])
 def test_rays_agree_with_separatrices_near_one(B):
-    s = float(gj.uniform_basin_separatrices(RING, B).fraction)
-    rays = gj.uniform_basin_rays(RING, B)  # defaults: 60 rays, 16 passes
+    s = float(gj.phase_plane.uniform_basin_separatrices(RING, B).fraction)
+    rays = gj.phase_plane.uniform_basin_rays(RING, B)  # defaults: 60 rays, 16 passes
     assert rays.star_violations == 0
     assert abs(rays.fraction / s - 1) < 0.002
     assert abs(rays.fraction_levels[-1] / rays.fraction_levels[-2] - 1) < 0.002
@@ -181,8 +181,8 @@ def test_lattice_converges_to_separatrices(name):
     # within 0.2% once the finest cell (1/6144 of a side) is below the arms' width.
     model = MODELS[name]
     for B in (0.95, 0.98):
-        s = float(gj.uniform_basin_separatrices(model, B).fraction)
-        errors = [abs(gj.basin_map(model, B, resolution=48, refine=r).fractions[UNIFORM] / s - 1)
+        s = float(gj.phase_plane.uniform_basin_separatrices(model, B).fraction)
+        errors = [abs(gj.phase_plane.basin_map(model, B, resolution=48, refine=r).fractions[UNIFORM] / s - 1)
                   for r in (3, 5, 7)]
         assert errors[2] < 0.002 and errors[2] < errors[0]
 
@@ -192,8 +192,8 @@ def test_lattice_converges_to_separatrices(name):
 def test_monte_carlo_agrees_with_separatrices(name):
     model = MODELS[name]
     for B in (0.85, 0.95):
-        s = float(gj.uniform_basin_separatrices(model, B).fraction)
-        mc, err = gj.basin_fractions_monte_carlo(model, B, samples=16384, key=jax.random.key(7))
+        s = float(gj.phase_plane.uniform_basin_separatrices(model, B).fraction)
+        mc, err = gj.phase_plane.basin_fractions_monte_carlo(model, B, samples=16384, key=jax.random.key(7))
         assert abs(mc.get(UNIFORM, 0.0) - s) < 4 * max(err.get(UNIFORM, 0.0), np.sqrt(s / 16384))
 
 
@@ -213,7 +213,7 @@ def test_n4_monte_carlo_error_is_honest_and_matches_sobol():
     B, batches, size = 0.8, 8, 256
     estimates = []
     for k in range(batches):
-        frac, err = gj.basin_fractions_monte_carlo(model, B, samples=size, key=jax.random.key(100 + k))
+        frac, err = gj.phase_plane.basin_fractions_monte_carlo(model, B, samples=size, key=jax.random.key(100 + k))
         estimates.append(frac.get(UNIFORM, 0.0))
     p = float(np.mean(estimates))
     assert 0.05 < p < 0.95
@@ -234,7 +234,7 @@ def test_n4_basin_limits():
     # Independent anchors: below the N = 4 fold the uniform state is the only attractor;
     # above B = 1 it is unstable.
     model = gj.GranularModel(gj.Topology.cyclic(4))
-    low, _ = gj.basin_fractions_monte_carlo(model, 0.3, samples=256, key=jax.random.key(0))
-    high, _ = gj.basin_fractions_monte_carlo(model, 1.2, samples=256, key=jax.random.key(0))
+    low, _ = gj.phase_plane.basin_fractions_monte_carlo(model, 0.3, samples=256, key=jax.random.key(0))
+    high, _ = gj.phase_plane.basin_fractions_monte_carlo(model, 1.2, samples=256, key=jax.random.key(0))
     assert low == {UNIFORM: 1.0}
     assert UNIFORM not in high

@@ -157,7 +157,7 @@ def _branch_states_at(diagram, B, group):
 def test_brute_force_finds_nothing_the_branches_miss(N, diagram3):
     model = gj.GranularModel(gj.Topology.cyclic(N))
     diagram = diagram3 if N == 3 else gj.bifurcation_diagram(model, 0.05, 2.0)
-    group = gj.automorphisms(model.topology)
+    group = gj.model.automorphisms(model.topology)
     Bs = np.array([0.3, 0.75, 0.9, 1.2, 1.7])
     found = _brute_force(model, Bs, 300, jax.random.key(0))
     assert sum(len(u) for _, u in found) > len(Bs)  # the grid does find non-uniform states
@@ -186,7 +186,7 @@ def test_brute_force_other_topologies(topology):
     model = gj.GranularModel(topology)
     diagram = gj.bifurcation_diagram(model, 0.05, 2.0)
     assert diagram.converged
-    group = gj.automorphisms(topology)
+    group = gj.model.automorphisms(topology)
     Bs = np.array([0.3, 0.5, 0.65, 0.8, 0.95, 1.05, 1.1, 1.3, 1.6, 1.95])
     found = _brute_force(model, Bs, 400, jax.random.key(2))
     assert sum(len(u) for _, u in found) > 2 * len(Bs)
@@ -231,8 +231,8 @@ def test_branch_points_off_the_uniform_state_to_1e12():
     # switched at B = 1).
     model = gj.GranularModel(UNEVEN_RING4)
     settings = gj.ContinuationSettings(max_points=80, B_min=0.5, B_max=1.04, ds_max=2e-3)
-    run = jax.jit(lambda: gj.detect_special_points(
-        model, gj.continuation(model, jnp.array([0.32, 0.18, 0.18, 0.32]), 1.03, settings, direction=-1.0)))
+    run = jax.jit(lambda: gj.bifurcation.detect_special_points(
+        model, gj.continuation(model, 1.03, jnp.array([0.32, 0.18, 0.18, 0.32]), settings, direction=-1.0)))
     sp = run()
     found = []  # overlapping brackets may refine one point twice
     for k in np.argsort(np.asarray(sp.B)):
@@ -263,7 +263,7 @@ def test_row_and_cyclic_share_equilibria_unequal_walls_do_not():
 
 def _power_fold(alpha, beta, guess, N=3):
     model = gj.GranularModel(gj.Topology.cyclic(N), gj.PowerFlux(alpha=alpha, beta=beta))
-    return gj.locate_fold(model, guess.n, guess.B, guess.v)
+    return gj.locate_fold(model, guess.B, guess.n, guess.v)
 
 
 @pytest.fixture(scope="module")
@@ -271,7 +271,7 @@ def fold0(diagram3):
     # A guess from the Eggers diagram, polished on the power family at alpha = beta = 2.
     f = diagram3.folds[0]
     model = gj.GranularModel(gj.Topology.cyclic(3), gj.PowerFlux(alpha=2.0, beta=2.0))
-    return gj.locate_fold(model, jnp.asarray(f["n"]), f["B"], jnp.asarray(f["v"]))
+    return gj.locate_fold(model, f["B"], jnp.asarray(f["n"]), jnp.asarray(f["v"]))
 
 
 def _mp_derivatives(N, alpha, beta, guess=None, h=mp.mpf("1e-15")):
@@ -301,7 +301,7 @@ def test_fold_gradient_elsewhere_against_mpmath(fold0):
     alpha, beta = 1.7, 2.6
     top = gj.Topology.cyclic(3)
     # Walk there along beta (a parameter step beyond Newton's basin is not what is tested).
-    start = gj.fold_curve(lambda b: gj.GranularModel(top, gj.PowerFlux(alpha=alpha, beta=b)),
+    start = gj.bifurcation.fold_curve(lambda b: gj.GranularModel(top, gj.PowerFlux(alpha=alpha, beta=b)),
                           jnp.array([beta]), _power_fold(alpha, 2.0, fold0), 2.0)
     start = jax.tree_util.tree_map(lambda x: x[0], start)
     assert bool(start.converged)
@@ -318,13 +318,13 @@ def test_fold_curve_vmap_matches_reference(fold0):
     top = gj.Topology.cyclic(3)
     build = lambda b: gj.GranularModel(top, gj.PowerFlux(alpha=2.0, beta=b))
     betas = jnp.linspace(1.2, 3.5, 64)
-    folds = jax.jit(lambda v: gj.fold_curve(build, v, fold0, 2.0))(betas)
+    folds = jax.jit(lambda v: gj.bifurcation.fold_curve(build, v, fold0, 2.0))(betas)
     assert bool(jnp.all(folds.converged))
     for i in (0, 17, 63):
         B_ref, _ = mp_fold(3, 2.0, float(betas[i]), guess=(float(folds.n[i].min()), float(folds.B[i])))
         assert abs(float(folds.B[i]) - float(B_ref)) < 1e-11
     # And its derivative along beta, element by element, against mpmath.
-    dB = jax.jit(jax.vmap(jax.grad(lambda b: gj.fold_curve(build, b[None], fold0, 2.0).B[0])))(betas[:3])
+    dB = jax.jit(jax.vmap(jax.grad(lambda b: gj.bifurcation.fold_curve(build, b[None], fold0, 2.0).B[0])))(betas[:3])
     for i in range(3):
         _, ref = _mp_derivatives(3, 2.0, float(betas[i]), guess=(float(folds.n[i].min()), float(folds.B[i])))
         assert abs(float(dB[i]) - ref) < 1e-8 * abs(ref)
@@ -346,8 +346,8 @@ def test_fold_classification_uses_rank(diagram3):
     # At the fold [H_n | H_B] keeps full rank; at the branch point it loses rank.
     model = gj.GranularModel(gj.Topology.cyclic(3))
     fold, bp = diagram3.folds[0], diagram3.branch_points[0]
-    assert float(gj.sigma_min(model, jnp.asarray(fold["n"]), fold["B"])) > 1e-2
-    assert float(gj.sigma_min(model, jnp.asarray(bp["n"]), bp["B"])) < 1e-12
+    assert float(gj.bifurcation.sigma_min(model, fold["B"], jnp.asarray(fold["n"]))) > 1e-2
+    assert float(gj.bifurcation.sigma_min(model, bp["B"], jnp.asarray(bp["n"]))) < 1e-12
 
 
 def test_branch_switching_from_the_uniform_branch_point(diagram3):
@@ -377,22 +377,22 @@ def test_no_spurious_branch_points_deep_in_the_clustered_regime(topology):
 
 def test_subset_orbits_counts():
     # Ring of 4: unordered two-level partitions {1|3}: 4 copies, {2|2} adjacent: 2, opposite: 1.
-    orbits = gj.subset_orbits(gj.Topology.cyclic(4), unordered=True)
+    orbits = gj.model.subset_orbits(gj.Topology.cyclic(4), unordered=True)
     assert sorted(m for _, m in orbits) == [1, 2, 4]
     total = sum(m for _, m in orbits)
     assert total == sum(len(list(itertools.combinations(range(4), k))) for k in (1, 2)) - 3
-    assert len(gj.automorphisms(gj.Topology.cyclic(6))) == 12
-    assert len(gj.automorphisms(gj.Topology.row(5))) == 2
+    assert len(gj.model.automorphisms(gj.Topology.cyclic(6))) == 12
+    assert len(gj.model.automorphisms(gj.Topology.row(5))) == 2
     uneven = gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.6])
-    assert len(gj.automorphisms(uneven)) == 1
+    assert len(gj.model.automorphisms(uneven)) == 1
 
 
 def test_locate_fold_errors():
     model = gj.GranularModel(gj.Topology.cyclic(3))
     with pytest.raises(ValueError, match=r"locate_fold\(v_guess=...\)` must have shape \(3,\), got \(2,\)"):
-        gj.locate_fold(model, jnp.ones(3) / 3, 0.7, jnp.ones(2))
+        gj.locate_fold(model, 0.7, jnp.ones(3) / 3, jnp.ones(2))
     with pytest.raises(ValueError, match="needs B > 0, got B=0.0"):
-        gj.locate_fold(model, jnp.ones(3) / 3, 0.0, jnp.ones(3))
+        gj.locate_fold(model, 0.0, jnp.ones(3) / 3, jnp.ones(3))
     with pytest.raises(ValueError, match=r"needs equal wall factors, got \[1.0, 2.0\]"):
         gj.bifurcation_B(gj.GranularModel(gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 2.0])))
 
@@ -403,7 +403,7 @@ def test_large_N_discovery(N):
     model = gj.GranularModel(gj.Topology.cyclic(N))
     diagram = gj.bifurcation_diagram(model, 0.05, 2.0)
     assert diagram.converged
-    partitions = gj.subset_orbits(model.topology, unordered=True)
+    partitions = gj.model.subset_orbits(model.topology, unordered=True)
     assert len(diagram.families) == 1 + len(partitions)
     single = [f for f in diagram.folds if f["family"] == "high 1"]
     assert len(single) == 1

@@ -89,7 +89,7 @@ def test_exported_programs_round_trip(tmp_path, monkeypatch):
     import jax.numpy as jnp
 
     import granjax as gj
-    from granjax import _exported
+    from granjax._cli import _program_cache as _exported
 
     def f(model, n, B):
         return gj.Fold(B=B * 2.0, n=model.vector_field(n, B), v=n, converged=B > 0, residual=jnp.sum(n)), n[0]
@@ -106,7 +106,7 @@ def test_exported_programs_round_trip(tmp_path, monkeypatch):
         monkeypatch.setattr(_exported, "_MEMORY", {})
         again = call(*args)
     finally:
-        monkeypatch.setattr(_exported, "_DIR", None)
+        _exported.disable()
     for out in (first, again):
         assert isinstance(out[0], gj.Fold)
         for a, b in zip(jax.tree_util.tree_leaves(out), jax.tree_util.tree_leaves(reference)):
@@ -115,7 +115,7 @@ def test_exported_programs_round_trip(tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_bifurcation_json_same_with_the_start_up_cache(capsys, tmp_path, monkeypatch):
-    from granjax import _exported
+    from granjax._cli import _program_cache as _exported
 
     _, plain = run_json(capsys, ["bifurcation", "--boxes", "3", "--json"])
     monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
@@ -125,7 +125,7 @@ def test_bifurcation_json_same_with_the_start_up_cache(capsys, tmp_path, monkeyp
         monkeypatch.setattr(_exported, "_MEMORY", {})
         _, loaded = run_json(capsys, ["bifurcation", "--boxes", "3", "--json"])
     finally:
-        monkeypatch.setattr(_exported, "_DIR", None)
+        _exported.disable()
         jax.config.update("jax_compilation_cache_dir", None)
     assert list((tmp_path / "exported").glob("*.bin"))
     assert plain == stored == loaded

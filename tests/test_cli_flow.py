@@ -28,7 +28,7 @@ def test_flow_json_and_plot(capsys, tmp_path):
         # Each reported equilibrium is a root, and its label matches eigenvalues computed here.
         assert float(jnp.max(jnp.abs(model.vector_field(n, 0.78)))) < 1e-10
         J = np.asarray(jax.jacfwd(model.vector_field)(n, 0.78))
-        Q = gj.tangent_basis(3)
+        Q = gj.model.tangent_basis(3)
         eig = np.sort(np.linalg.eigvals(Q.T @ J @ Q).real)
         np.testing.assert_allclose(np.sort(e["eigenvalues"]), eig, atol=1e-12)
         assert e["stable"] == bool(np.all(eig < 0))
@@ -37,12 +37,12 @@ def test_flow_json_and_plot(capsys, tmp_path):
     assert set(fractions) == {"uniform", "peak_box_1", "peak_box_2", "peak_box_3"}
     assert sum(fractions.values()) == pytest.approx(1.0, abs=1e-12)
     # Same numbers as the library call with the same lattice.
-    direct = gj.basin_map(model, 0.78, resolution=8, refine=2)
+    direct = gj.phase_plane.basin_map(model, 0.78, resolution=8, refine=2)
     assert fractions["uniform"] == pytest.approx(direct.fractions[0], abs=1e-12)
     # The separatrix area is the library's, and lies within the coarse lattice's own
     # error bound (the area of its still-mixed cells).
     sep = out["uniform_basin_fraction_separatrices"]
-    assert sep == pytest.approx(float(gj.uniform_basin_separatrices(model, 0.78).fraction), rel=1e-12)
+    assert sep == pytest.approx(float(gj.phase_plane.uniform_basin_separatrices(model, 0.78).fraction), rel=1e-12)
     assert abs(sep - fractions["uniform"]) < out["basin_unresolved_area"]
 
 
@@ -63,7 +63,7 @@ def test_ramp_json_and_plot(capsys, tmp_path):
     direct = gj.ramp(model, 0.5, 1.5, 1e-3, points=1001)
     assert out["up_switch_B"] == pytest.approx(float(direct.up_switch_B), rel=1e-12)
     assert out["down_switch_B"] == pytest.approx(float(direct.down_switch_B), rel=1e-12)
-    B_sn = float(gj.symmetry_line_fold(model)[1])
+    B_sn = float(gj.phase_plane.symmetry_line_fold(model)[1])
     assert out["up_switch_B"] > 1.0 > B_sn > out["down_switch_B"]
 
 

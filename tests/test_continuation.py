@@ -29,7 +29,7 @@ def direct_unstable_count(topology, n, B, tol=1e-9):
 @pytest.fixture(scope="module")
 def pair_branch():
     model = gj.GranularModel(gj.Topology.pair())
-    run = jax.jit(lambda n0: gj.continuation(model, n0, 2.0, SETTINGS, direction=-1.0))
+    run = jax.jit(lambda n0: gj.continuation(model, 2.0, n0, SETTINGS, direction=-1.0))
     return model, run, run(jnp.array([0.95, 0.05]))
 
 
@@ -86,7 +86,7 @@ def test_fixed_buffers_valid_mask_and_jit(pair_branch):
 def test_vmap_equals_loop(pair_branch):
     model, run, _ = pair_branch
     starts = jnp.array([[0.95, 0.05], [0.05, 0.95]])
-    batched = jax.jit(jax.vmap(lambda n0: gj.continuation(model, n0, 2.0, SETTINGS, direction=-1.0)))(starts)
+    batched = jax.jit(jax.vmap(lambda n0: gj.continuation(model, 2.0, n0, SETTINGS, direction=-1.0)))(starts)
     for i in range(2):
         single = run(starts[i])
         assert int(batched.n_valid[i]) == int(single.n_valid)
@@ -98,12 +98,12 @@ def test_vmap_equals_loop(pair_branch):
 def test_bad_input_names_the_value():
     model = gj.GranularModel(gj.Topology.pair())
     with pytest.raises(ValueError, match=r"needs B > 0, got B=-1.0"):
-        gj.continuation(model, jnp.array([0.5, 0.5]), -1.0, SETTINGS)
+        gj.continuation(model, -1.0, jnp.array([0.5, 0.5]), SETTINGS)
     with pytest.raises(ValueError, match=r"must have shape \(2,\), got \(3,\)"):
-        gj.continuation(model, jnp.ones(3) / 3, 1.0, SETTINGS)
+        gj.continuation(model, 1.0, jnp.ones(3) / 3, SETTINGS)
     with pytest.raises(ValueError, match=r"0 < B_min < B_max, got B_min=2.0, B_max=1.0"):
         gj.ContinuationSettings(B_min=2.0, B_max=1.0)
     with pytest.raises(ValueError, match=r"ds_max=...\)` must be > 0, got ds_max=0.0"):
         gj.ContinuationSettings(ds_max=0.0)
     with pytest.raises(TypeError, match="float64"):
-        gj.continuation(model, jnp.array([0.5, 0.5], dtype=jnp.float32), 1.0, SETTINGS)
+        gj.continuation(model, 1.0, jnp.array([0.5, 0.5], dtype=jnp.float32), SETTINGS)

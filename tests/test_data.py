@@ -1,4 +1,4 @@
-"""Counts CSV loader/validator (granjax._data): round trips, every bad-input rule, jit/vmap."""
+"""Counts CSV loader/validator (granjax._inference._data): round trips, every bad-input rule, jit/vmap."""
 
 import re
 
@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from granjax import CountsDataset, DataError, Topology, load_counts, write_counts
+from granjax import CountsDataset, DataError, Topology, load_counts
+from granjax.inference import write_counts
 
 
 HEADER3 = "run,frequency_hz,start,count_1,count_2,count_3,n_boxes,topology,amplitude_mm,shake_time_s,operator,note"
@@ -335,7 +336,7 @@ def test_from_arrays_messages_name_argument():
 
 
 def test_needs_x64(tmp_path, monkeypatch):
-    import granjax._data as data
+    import granjax._inference._data as data
 
     def refuse(where):
         raise TypeError(f"`{where}` needs float64 but jax_enable_x64 is off")

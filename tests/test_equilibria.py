@@ -25,7 +25,7 @@ def test_uniform_state_loses_stability_at_B_equal_1(name, N):
         # Analytic: J = -L F'(1/N) with F'(1/N) = (2/N) e^{-B} (1 - B).
         Fprime = 2.0 / N * np.exp(-B) * (1 - B)
         expected = np.sort(-laplacian_modes * Fprime)
-        st = gj.stability(model, uniform, B)
+        st = gj.stability(model, B, uniform)
         np.testing.assert_allclose(np.sort(st.eigenvalues.real), expected, rtol=1e-10, atol=1e-15)
         assert bool(st.stable) == (B < 1)
         assert int(st.n_unstable) == (N - 1 if B > 1 else 0)
@@ -38,13 +38,13 @@ def test_clustered_equilibrium_matches_independent_1d_root():
         assert bool(eq.converged)
         x = depleted_fraction_on_symmetry_line(B, 1e-6, 0.124)
         np.testing.assert_allclose(eq.n, [1 - 2 * x, x, x], atol=1e-13)
-        assert bool(gj.stability(model, eq.n, B).stable)
+        assert bool(gj.stability(model, B, eq.n).stable)
         # The partner root on the same line (between the fold value and 1/3) is a saddle.
         xs = depleted_fraction_on_symmetry_line(B, 0.1256, 1 / 3 - 1e-9) if B < 1 else None
         if xs is not None:
             sad = gj.equilibrium(model, B, jnp.array([1 - 2 * xs + 1e-3, xs - 5e-4, xs - 5e-4]))
             np.testing.assert_allclose(sad.n, [1 - 2 * xs, xs, xs], atol=1e-12)
-            st = gj.stability(model, sad.n, B)
+            st = gj.stability(model, B, sad.n)
             assert int(st.n_unstable) == 1 and not bool(st.stable)
 
 
@@ -113,7 +113,7 @@ def test_bad_inputs_are_named():
 def test_host_eigen_path_matches_native():
     # The accelerator path (numpy on the host through pure_callback) must give the same
     # spectrum as XLA's CPU routine, also under vmap.
-    from granjax._linalg import eig, eigvals
+    from granjax._core._linalg import eig, eigvals
 
     rng = np.random.default_rng(3)
     J = jnp.asarray(rng.normal(size=(5, 4, 4)))

@@ -2,14 +2,15 @@ import json
 import subprocess
 import sys
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import granjax as gj
-from granjax._fit import build_problem, negative_log_likelihood
-from granjax._likelihood import LineModel, line_equilibria
+from granjax.inference import build_problem, negative_log_likelihood
+from granjax.inference import LineModel, line_equilibria
 from helpers import central_difference
 
 
@@ -25,7 +26,7 @@ def test_line_roots_are_the_full_model_equilibria():
             guess = jnp.array([1 - 2 * x, x, x]) + jnp.array([1e-4, -5e-5, -5e-5])
             eq = gj.equilibrium(model, B, guess)
             np.testing.assert_allclose(eq.n, [1 - 2 * x, x, x], atol=1e-11)
-            assert int(gj.stability(model, eq.n, B).n_unstable) == unstable
+            assert int(gj.stability(model, B, eq.n).n_unstable) == unstable
     assert not bool(line_equilibria(LINE3, jnp.asarray(0.72))[2])  # below B_sn: no cluster
     assert float(LINE3.B_bif()) == pytest.approx(1.0, abs=1e-15)
 
@@ -80,6 +81,18 @@ def test_likelihood_gradient_matches_finite_differences():
         # jumps of ~1e-8 in the likelihood, too small to matter but not to a 1e-6 step.
         fd = central_difference(lambda t: nll(theta.at[j].set(t), problem), float(theta[j]), rel_step=1e-5)
         np.testing.assert_allclose(g[j], fd, rtol=2e-5, atol=1e-6)
+
+
+def test_gradient_with_respect_to_the_problem_is_refused_not_zero():
+    # The likelihood's custom VJP carries no cotangent for the problem: asking for one must
+    # raise, not return a silent zero.
+    problem = build_problem(_small_dataset())
+    theta = jnp.asarray([np.log(640.0), 2.05, np.log(0.8), np.sqrt(0.6)])
+    with_f = lambda f: eqx.tree_at(lambda p: p.frequency_hz, problem, f)
+    with pytest.raises(ValueError, match="differentiable in theta only"):
+        jax.grad(lambda f: jnp.sum(negative_log_likelihood(theta, with_f(f))))(problem.frequency_hz)
+    # ... while the gradient in theta still works beside it.
+    assert np.all(np.isfinite(jax.grad(negative_log_likelihood)(theta, problem)))
 
 
 def test_fit_rejects_bad_requests():
@@ -153,7 +166,7 @@ def test_newton_survives_a_non_finite_difference_hessian():
     # A quadratic bowl around (1, 1) whose value is NaN where theta_0 > 5: the row started
     # at the edge gets a non-finite difference Hessian on its first iteration and must
     # still reach the minimum (by a gradient step first), as must the ordinary row.
-    from granjax._fit import _newton
+    from granjax._inference._fit import _newton
 
     def evaluate(thetas):
         thetas = np.atleast_2d(thetas)

@@ -45,7 +45,7 @@ def test_flux_derivative_matches_analytic():
     n = jnp.linspace(0.01, 0.99, 50)
     B, N = 0.7, 3
     ref = 2 * n * np.exp(-(N**2) * B * n**2) * (1 - (N**2) * B * n**2)
-    np.testing.assert_allclose(gj.flux_derivative(gj.EggersFlux(), n, B, N), ref, rtol=1e-12)
+    np.testing.assert_allclose(gj.model.flux_derivative(gj.EggersFlux(), n, B, N), ref, rtol=1e-12)
 
 
 def test_power_flux_rejects_non_positive_exponents():

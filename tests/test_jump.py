@@ -8,8 +8,8 @@ import pytest
 from scipy.stats import chi2
 
 import granjax as gj
-from granjax._jump import simulate_jump, simulate_runs
-from granjax._master import MasterEquation, evolve, product_form_stationary
+from granjax.stochastic import simulate_jump, simulate_runs
+from granjax.stochastic import MasterEquation, evolve, product_form_stationary
 
 
 def ring3():
@@ -37,7 +37,7 @@ def final_state_indices(me, counts):
 def small_ring_runs():
     model, P, B, T = ring3(), 12, 0.9, 2.0
     me = MasterEquation(model, P)
-    runs = simulate_runs(model, jnp.array([4, 4, 4]), jnp.array([T]), B, key=jax.random.PRNGKey(11), runs=20000)
+    runs = simulate_runs(model, B, jnp.array([4, 4, 4]), jnp.array([T]), key=jax.random.PRNGKey(11), runs=20000)
     return model, me, B, T, runs
 
 
@@ -45,7 +45,7 @@ def test_counts_are_conserved_integers(small_ring_runs):
     _, _, _, _, runs = small_ring_runs
     assert jnp.issubdtype(runs.counts.dtype, jnp.integer)
     assert np.all(np.asarray(runs.counts).sum(-1) == 12) and np.all(np.asarray(runs.counts) >= 0)
-    tau = simulate_runs(ring3(), jnp.array([200, 200, 200]), jnp.array([5.0, 10.0]), 0.9,
+    tau = simulate_runs(ring3(), 0.9, jnp.array([200, 200, 200]), jnp.array([5.0, 10.0]),
                         key=jax.random.PRNGKey(0), runs=50, method="tau")
     assert jnp.issubdtype(tau.counts.dtype, jnp.integer)
     assert np.all(np.asarray(tau.counts).sum(-1) == 600) and np.all(np.asarray(tau.counts) >= 0)
@@ -70,7 +70,7 @@ def test_exact_histogram_unequal_walls_row():
     # match the master equation.
     model = gj.GranularModel(gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.6]), gj.EggersFlux())
     me = MasterEquation(model, 10)
-    runs = simulate_runs(model, jnp.array([10, 0, 0]), jnp.array([3.0]), 0.7, key=jax.random.PRNGKey(5), runs=20000)
+    runs = simulate_runs(model, 0.7, jnp.array([10, 0, 0]), jnp.array([3.0]), key=jax.random.PRNGKey(5), runs=20000)
     p0 = jnp.zeros(me.n_states).at[me.index([10, 0, 0])].set(1.0)
     p_true = np.asarray(evolve(me, p0, [3.0], 0.7)[0])
     assert chi_square_pvalue(final_state_indices(me, runs.counts[:, -1]), p_true) > 1e-3
@@ -80,7 +80,7 @@ def test_long_runs_reach_product_form():
     # N = 2, P = 40, B = 0.5: relaxation time ~ 1/(2 |F'(1/2)|) ~ 1; T = 40 is stationary.
     model = gj.GranularModel(gj.Topology.pair(), gj.EggersFlux())
     me = MasterEquation(model, 40)
-    runs = simulate_runs(model, jnp.array([40, 0]), jnp.array([40.0]), 0.5, key=jax.random.PRNGKey(2), runs=10000)
+    runs = simulate_runs(model, 0.5, jnp.array([40, 0]), jnp.array([40.0]), key=jax.random.PRNGKey(2), runs=10000)
     states, pi = product_form_stationary(model, 40, 0.5)
     assert np.array_equal(states, me.states)
     assert chi_square_pvalue(final_state_indices(me, runs.counts[:, -1]), np.asarray(pi)) > 1e-3
@@ -95,7 +95,7 @@ def test_tau_leaping_total_variation_against_master():
     model = gj.GranularModel(gj.Topology.pair(), gj.EggersFlux())
     P, B, T, n = 600, 0.8, 2.0, 20000
     me = MasterEquation(model, P)
-    runs = simulate_runs(model, jnp.array([300, 300]), jnp.array([T]), B, key=jax.random.PRNGKey(9),
+    runs = simulate_runs(model, B, jnp.array([300, 300]), jnp.array([T]), key=jax.random.PRNGKey(9),
                          runs=n, method="tau")
     p0 = jnp.zeros(me.n_states).at[me.index([300, 300])].set(1.0)
     p_true = np.asarray(evolve(me, p0, [T], B)[0])
@@ -113,7 +113,7 @@ def test_tau_leaping_total_variation_against_master():
 def test_large_P_mean_follows_ode():
     model, P, B = ring3(), 3000, 0.5
     ts = jnp.array([0.5, 1.5, 3.0])
-    runs = simulate_runs(model, jnp.array([1500, 750, 750]), ts, B, key=jax.random.PRNGKey(3), runs=200)
+    runs = simulate_runs(model, B, jnp.array([1500, 750, 750]), ts, key=jax.random.PRNGKey(3), runs=200)
     frac = np.asarray(runs.counts) / P
     sol = diffrax.diffeqsolve(diffrax.ODETerm(lambda t, n, B: model.vector_field(n, B)), diffrax.Tsit5(),
                               0.0, 3.0, 0.01, jnp.array([0.5, 0.25, 0.25]), args=B,
@@ -126,9 +126,9 @@ def test_large_P_mean_follows_ode():
 
 def test_same_key_same_runs_different_keys_differ():
     model, m0, ts = ring3(), jnp.array([20, 20, 20]), jnp.array([1.0, 2.0])
-    a = simulate_runs(model, m0, ts, 0.9, key=jax.random.PRNGKey(1), runs=8)
-    b = simulate_runs(model, m0, ts, 0.9, key=jax.random.PRNGKey(1), runs=8)
-    c = simulate_runs(model, m0, ts, 0.9, key=jax.random.PRNGKey(2), runs=8)
+    a = simulate_runs(model, 0.9, m0, ts, key=jax.random.PRNGKey(1), runs=8)
+    b = simulate_runs(model, 0.9, m0, ts, key=jax.random.PRNGKey(1), runs=8)
+    c = simulate_runs(model, 0.9, m0, ts, key=jax.random.PRNGKey(2), runs=8)
     assert np.array_equal(a.counts, b.counts)
     assert not np.array_equal(a.counts, c.counts)
     assert len({tuple(r.ravel()) for r in np.asarray(a.counts)}) > 1  # runs differ from each other
@@ -138,19 +138,19 @@ def test_jit_and_vmap_over_B_match_loop():
     model, m0, ts = ring3(), jnp.array([10, 10, 10]), jnp.array([1.0])
     key = jax.random.PRNGKey(4)
     Bs = jnp.array([0.5, 1.3])
-    f = jax.jit(lambda B: simulate_jump(model, m0, ts, B, key=key).counts)
+    f = jax.jit(lambda B: simulate_jump(model, B, m0, ts, key=key).counts)
     batched = jax.vmap(f)(Bs)
     looped = jnp.stack([f(B) for B in Bs])
     assert np.array_equal(batched, looped)
     # jit against eager (eager still compiles the loops, but through a different path).
-    assert np.array_equal(f(1.3), simulate_jump(model, m0, ts, 1.3, key=key).counts)
+    assert np.array_equal(f(1.3), simulate_jump(model, 1.3, m0, ts, key=key).counts)
 
 
 def test_piecewise_constant_B_equals_scalar_when_constant():
     model, m0, ts = ring3(), jnp.array([10, 10, 10]), jnp.array([0.5, 1.0, 2.0])
     key = jax.random.PRNGKey(8)
-    a = simulate_jump(model, m0, ts, 0.9, key=key)
-    b = simulate_jump(model, m0, ts, jnp.full(3, 0.9), key=key)
+    a = simulate_jump(model, 0.9, m0, ts, key=key)
+    b = simulate_jump(model, jnp.full(3, 0.9), m0, ts, key=key)
     assert np.array_equal(a.counts, b.counts)
 
 
@@ -172,13 +172,13 @@ def test_bad_input_is_rejected(kwargs, error, message):
     args.update({k: v for k, v in kwargs.items() if k in args})
     extra = {k: v for k, v in kwargs.items() if k not in args}
     with pytest.raises(error, match=message.replace("(", r"\(").replace(")", r"\)")):
-        simulate_jump(ring3(), args["counts0"], args["ts"], args["B"], key=jax.random.PRNGKey(0), **extra)
+        simulate_jump(ring3(), args["B"], args["counts0"], args["ts"], key=jax.random.PRNGKey(0), **extra)
 
 
 def test_negative_rate_and_too_few_boxes_are_rejected():
     bad = gj.GranularModel(gj.Topology.cyclic(3), gj.EggersFlux(A=-1.0))
     with pytest.raises(ValueError, match="needs non-negative jump rates"):
-        simulate_jump(bad, jnp.array([2, 2, 2]), jnp.array([1.0]), 0.9, key=jax.random.PRNGKey(0))
+        simulate_jump(bad, 0.9, jnp.array([2, 2, 2]), jnp.array([1.0]), key=jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="needs N >= 2 boxes, got N=1"):
         gj.Topology.row(1)
 
@@ -192,8 +192,8 @@ def test_tau_leaping_moments_at_large_P_match_exact():
     model, P = ring3(), 6000
     ts = jnp.array([6.0])
     m0 = jnp.array([2000, 2000, 2000])
-    exact = np.asarray(simulate_runs(model, m0, ts, 0.8, key=jax.random.PRNGKey(3), runs=1000).counts) / P
-    tau = simulate_runs(model, m0, ts, 0.8, key=jax.random.PRNGKey(4), runs=1000, method="tau")
+    exact = np.asarray(simulate_runs(model, 0.8, m0, ts, key=jax.random.PRNGKey(3), runs=1000).counts) / P
+    tau = simulate_runs(model, 0.8, m0, ts, key=jax.random.PRNGKey(4), runs=1000, method="tau")
     leap = np.asarray(tau.counts) / P
     se = np.sqrt(exact.var(0) / 1000 + leap.var(0) / 1000)
     assert np.all(np.abs(exact.mean(0) - leap.mean(0)) < 5 * se)

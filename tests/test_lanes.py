@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import granjax as gj
-from granjax._lanes import _prev_ulps, _solve_small, settle_many
+from granjax._dynamics._lanes import _prev_ulps, _solve_small, settle_many
 
 
 T_MAX = 1e5  # short enough that B = 5 from the cluster hits the time limit
@@ -42,7 +42,7 @@ def mixed_batch(three_cyclic):
 def test_matches_per_element_settle_in_input_order(three_cyclic, mixed_batch):
     B, n0, out, stats, _ = mixed_batch
     assert out.steps[0] > 10 * np.max(out.steps[3:])  # element 0 really finishes last
-    assert int(out.kicks[1]) >= 1 and gj.STATUS_NAMES[int(out.status[2])] == "time limit reached"
+    assert int(out.kicks[1]) >= 1 and gj.dynamics.STATUS_NAMES[int(out.status[2])] == "time limit reached"
     settle = jax.jit(lambda b, y: gj.settle(three_cyclic, b, y, t_max=T_MAX))
     for i in range(len(B)):
         ref = settle(B[i], n0[i])
@@ -97,7 +97,7 @@ def test_vmap_over_sweeps_equals_loop(three_cyclic):
 
 @pytest.mark.slow
 def test_sweep_lanes_agree_with_vmapped_settle_on_seed_grid(three_cyclic):
-    from granjax._sweep import _settle_batch
+    from granjax._dynamics._sweep import _settle_batch
 
     B = np.linspace(0.5, 1.5, 256)
     u = np.asarray(gj.initial_state(three_cyclic, "uniform", key=jax.random.key(0)))

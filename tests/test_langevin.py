@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import granjax as gj
-from granjax._jump import simulate_runs
-from granjax._langevin import simulate_langevin
+from granjax.stochastic import simulate_runs
+from granjax.stochastic import simulate_langevin
 
 
 def ring3():
@@ -20,9 +20,9 @@ def test_first_two_moments_match_jump_process_at_P600():
     # (the standard error of a standard deviation from 1,500 runs is ~2 %).
     model, P, B = ring3(), 600, 0.5
     ts = jnp.array([0.5, 2.0, 8.0])
-    jump = np.asarray(simulate_runs(model, jnp.array([300, 150, 150]), ts, B,
+    jump = np.asarray(simulate_runs(model, B, jnp.array([300, 150, 150]), ts,
                                     key=jax.random.PRNGKey(0), runs=1500).counts) / P
-    sde = jax.jit(jax.vmap(lambda k: simulate_langevin(model, jnp.array([0.5, 0.25, 0.25]), ts, B, P,
+    sde = jax.jit(jax.vmap(lambda k: simulate_langevin(model, B, jnp.array([0.5, 0.25, 0.25]), ts, P,
                                                        key=k, dt=0.01).n))
     lang = np.asarray(sde(jax.random.split(jax.random.PRNGKey(1), 1500)))
     se = np.sqrt(jump.var(0) / 1500 + lang.var(0) / 1500)
@@ -35,9 +35,9 @@ def test_first_two_moments_match_jump_process_at_P600():
 def test_mass_is_conserved_and_key_reproducible():
     model = ring3()
     ts = jnp.array([1.0, 3.0])
-    a = simulate_langevin(model, jnp.array([0.4, 0.3, 0.3]), ts, 0.9, 200, key=jax.random.PRNGKey(3))
-    b = simulate_langevin(model, jnp.array([0.4, 0.3, 0.3]), ts, 0.9, 200, key=jax.random.PRNGKey(3))
-    c = simulate_langevin(model, jnp.array([0.4, 0.3, 0.3]), ts, 0.9, 200, key=jax.random.PRNGKey(4))
+    a = simulate_langevin(model, 0.9, jnp.array([0.4, 0.3, 0.3]), ts, 200, key=jax.random.PRNGKey(3))
+    b = simulate_langevin(model, 0.9, jnp.array([0.4, 0.3, 0.3]), ts, 200, key=jax.random.PRNGKey(3))
+    c = simulate_langevin(model, 0.9, jnp.array([0.4, 0.3, 0.3]), ts, 200, key=jax.random.PRNGKey(4))
     assert np.allclose(np.asarray(a.n).sum(-1), 1.0, atol=1e-12)
     assert np.array_equal(a.n, b.n) and not np.array_equal(a.n, c.n)
 
@@ -45,8 +45,8 @@ def test_mass_is_conserved_and_key_reproducible():
 def test_bad_input_is_rejected():
     model = ring3()
     with pytest.raises(ValueError, match="must sum to 1"):
-        simulate_langevin(model, jnp.array([0.5, 0.5, 0.5]), jnp.array([1.0]), 0.9, 100, key=jax.random.PRNGKey(0))
+        simulate_langevin(model, 0.9, jnp.array([0.5, 0.5, 0.5]), jnp.array([1.0]), 100, key=jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="needs sorted times T >= 0"):
-        simulate_langevin(model, jnp.array([0.4, 0.3, 0.3]), jnp.array([-1.0]), 0.9, 100, key=jax.random.PRNGKey(0))
+        simulate_langevin(model, 0.9, jnp.array([0.4, 0.3, 0.3]), jnp.array([-1.0]), 100, key=jax.random.PRNGKey(0))
     with pytest.raises(ValueError, match="needs a concrete P > 0"):
-        simulate_langevin(model, jnp.array([0.4, 0.3, 0.3]), jnp.array([1.0]), 0.9, 0, key=jax.random.PRNGKey(0))
+        simulate_langevin(model, 0.9, jnp.array([0.4, 0.3, 0.3]), jnp.array([1.0]), 0, key=jax.random.PRNGKey(0))

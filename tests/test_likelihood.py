@@ -10,7 +10,7 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.special import gamma as gamma_function
 
-from granjax import _likelihood as L
+from granjax._inference import _likelihood as L
 
 
 LINE3 = L.LineModel(N=3, alpha=jnp.asarray(2.0), beta=jnp.asarray(2.0))
@@ -179,8 +179,8 @@ def test_uniform_spin_down_variance_matches_the_jump_process():
     model = gj.GranularModel(gj.Topology.row(2), gj.EggersFlux())
     B0, t_off, runs = 0.8, 4.0, 2000
     kw = dict(start="uniform", time=30.0, runs=runs, B=B0)
-    before = np.asarray(gj.experiment(model, 600, key=jax.random.PRNGKey(2), **kw))[:, 0]
-    after = np.asarray(gj.experiment(model, 600, key=jax.random.PRNGKey(1), spin_down=t_off, **kw))[:, 0]
+    before = np.asarray(gj.stochastic.experiment(model, 600, key=jax.random.PRNGKey(2), **kw))[:, 0]
+    after = np.asarray(gj.stochastic.experiment(model, 600, key=jax.random.PRNGKey(1), spin_down=t_off, **kw))[:, 0]
     V0 = 1.0 / float(L.curvature(LINE2, jnp.asarray(0.5), B0))
     predicted = float(L.uniform_spin_down_variance(LINE2, V0, B0, t_off, 2.0)) / V0
     measured = after.var() / before.var()

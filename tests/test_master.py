@@ -10,15 +10,15 @@ import pytest
 import scipy.linalg
 
 import granjax as gj
-from granjax._master import (
+from granjax.stochastic import (
     MasterEquation,
     evolve,
     master_stationary,
     product_form_stationary,
     state_space,
 )
-from granjax._protocols import experiment
-from granjax._switching import (
+from granjax.stochastic import experiment
+from granjax._stochastic._switching import (
     apparent_transition,
     crossing,
     is_clustered,

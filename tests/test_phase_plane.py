@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import granjax as gj
-from granjax._basins import UNIFORM, UNSETTLED
+from granjax.phase_plane import UNIFORM, UNSETTLED
 from helpers import central_difference, eggers_np
 
 
@@ -27,25 +27,25 @@ def eq6(n, B):
 def test_line_rate_is_seed_eq6(peak):
     n = np.linspace(0.0, 0.5, 101)
     for B in B_FIG3:
-        got = np.asarray(gj.symmetry_line_rate(RING, jnp.asarray(n), B, peak=peak))
+        got = np.asarray(gj.phase_plane.symmetry_line_rate(RING, B, jnp.asarray(n), peak=peak))
         np.testing.assert_allclose(got, eq6(n, B), rtol=1e-12, atol=1e-16)
 
 
 def test_line_rate_row_middle_line_and_invariance():
     n = jnp.linspace(0.01, 0.49, 25)
     # Row 1-2-3: only swapping the end boxes is a symmetry, so only peak=1 is a line.
-    np.testing.assert_allclose(np.asarray(gj.symmetry_line_rate(ROW, n, 0.9, peak=1)),
+    np.testing.assert_allclose(np.asarray(gj.phase_plane.symmetry_line_rate(ROW, 0.9, n, peak=1)),
                                eq6(np.asarray(n), 0.9), rtol=1e-12, atol=1e-16)
-    states = gj.line_state(n, peak=1)
+    states = gj.phase_plane.line_state(n, peak=1)
     f = jax.vmap(lambda y: ROW.vector_field(y, 0.9))(states)
     np.testing.assert_allclose(f[:, 0], f[:, 2], atol=1e-16)  # the line is invariant
     with pytest.raises(ValueError, match="not invariant for the row topology"):
-        gj.symmetry_line_rate(ROW, n, 0.9, peak=0)
+        gj.phase_plane.symmetry_line_rate(ROW, 0.9, n, peak=0)
 
 
 def test_line_rate_jit_vmap_grad():
     n = jnp.linspace(0.05, 0.45, 9)
-    f = lambda B: gj.symmetry_line_rate(RING, n, B)
+    f = lambda B: gj.phase_plane.symmetry_line_rate(RING, B, n)
     np.testing.assert_allclose(jax.jit(f)(0.8), f(0.8), rtol=1e-14)
     Bs = jnp.array([0.72, 0.8, 1.3])
     np.testing.assert_allclose(jax.vmap(f)(Bs), np.stack([f(b) for b in Bs]), rtol=1e-14)
@@ -56,13 +56,13 @@ def test_line_rate_jit_vmap_grad():
 def test_line_errors():
     model4 = gj.GranularModel(gj.Topology.cyclic(4))
     with pytest.raises(ValueError, match="needs the N=3 model .* got N=4"):
-        gj.symmetry_line_rate(model4, jnp.array([0.2]), 0.8)
+        gj.phase_plane.symmetry_line_rate(model4, 0.8, jnp.array([0.2]))
     with pytest.raises(ValueError, match="needs the N=3 model .* got N=4"):
-        gj.triangle_equilibria(model4, 0.8)
+        gj.phase_plane.triangle_equilibria(model4, 0.8)
     with pytest.raises(ValueError, match="needs B > 0, got B=-0.5"):
-        gj.symmetry_line_zeros(RING, -0.5)
+        gj.phase_plane.symmetry_line_zeros(RING, -0.5)
     with pytest.raises(ValueError, match=r"peak=\.\.\.\)` must be a box 0, 1 or 2, got peak=3"):
-        gj.symmetry_line_rate(RING, jnp.array([0.2]), 0.8, peak=3)
+        gj.phase_plane.symmetry_line_rate(RING, 0.8, jnp.array([0.2]), peak=3)
 
 
 # ---- zeros on the line and the fold -----------------------------------------------------
@@ -79,14 +79,14 @@ def brute_force_zeros(B, points=200_001):
 def test_line_zeros_against_brute_force_and_eigenvalues(B):
     # 0.99897...: the saddle's zero shares a grid interval with 1/3, whose midpoint is
     # exactly 1/3 (it was lost there once); 0.9999: the saddle 3e-5 from 1/3.
-    z = gj.symmetry_line_zeros(RING, B)
+    z = gj.phase_plane.symmetry_line_zeros(RING, B)
     got = np.asarray(z.n)[np.asarray(z.valid)]
     np.testing.assert_allclose(got, brute_force_zeros(B), atol=5e-6)
     assert np.max(np.abs(eq6(got, B))) < 1e-12
     for k in np.flatnonzero(np.asarray(z.valid)):
         # Stability label against eigenvalues computed here by numpy from the full Jacobian.
         J = np.asarray(jax.jacfwd(RING.vector_field)(z.state[k], B))
-        Q = gj.tangent_basis(3)
+        Q = gj.model.tangent_basis(3)
         eig = np.linalg.eigvals(Q.T @ J @ Q).real
         assert bool(z.stable[k]) == bool(np.all(eig < 0))
         assert int(z.n_unstable[k]) == int(np.sum(eig > 1e-12))
@@ -95,18 +95,18 @@ def test_line_zeros_against_brute_force_and_eigenvalues(B):
 
 
 def test_fold_matches_zero_count_change():
-    n_sn, B_sn, ok = gj.symmetry_line_fold(RING)
+    n_sn, B_sn, ok = gj.phase_plane.symmetry_line_fold(RING)
     assert bool(ok)
     # The seed quotes B_sn = 0.73 with n = 0.1255; issue 3's continuation gives 0.728078156873723.
     assert abs(float(B_sn) - 0.728078156873723) < 1e-12
     assert abs(float(n_sn) - 0.1255) < 1e-4
-    count = lambda B: int(np.sum(np.asarray(gj.symmetry_line_zeros(RING, B).valid)))
+    count = lambda B: int(np.sum(np.asarray(gj.phase_plane.symmetry_line_zeros(RING, B).valid)))
     assert count(float(B_sn) - 1e-5) == 1
     assert count(float(B_sn) + 1e-5) == 3
 
 
 def test_line_zeros_jit_vmap():
-    f = lambda B: gj.symmetry_line_zeros(RING, B).n
+    f = lambda B: gj.phase_plane.symmetry_line_zeros(RING, B).n
     Bs = jnp.array([0.78, 0.9, 1.56])
     batched = jax.vmap(f)(Bs)
     for b, row in zip(Bs, batched):
@@ -138,7 +138,7 @@ def brute_force_equilibria(model, B, m=14):
 @pytest.mark.parametrize("B, expected", [(0.72, (1, 0, 0)), (0.78, (4, 3, 0)), (1.56, (3, 3, 1))])
 @pytest.mark.parametrize("model", [RING, pytest.param(ROW, marks=pytest.mark.slow)], ids=["ring", "row"])
 def test_triangle_equilibria(model, B, expected):
-    eq = gj.triangle_equilibria(model, B)
+    eq = gj.phase_plane.triangle_equilibria(model, B)
     valid = np.asarray(eq.valid)
     states = np.asarray(eq.n)[valid]
     residual = jax.vmap(lambda y: jnp.max(jnp.abs(model.vector_field(y, B))))(jnp.asarray(states))
@@ -152,14 +152,14 @@ def test_triangle_equilibria(model, B, expected):
     n_source = int(np.sum(np.asarray(eq.n_unstable)[valid] == 2))
     assert (n_stable, n_saddle, n_source) == expected
     for y, st, nu in zip(states, np.asarray(eq.stable)[valid], np.asarray(eq.n_unstable)[valid]):
-        s = gj.stability(model, jnp.asarray(y), B)
+        s = gj.stability(model, B, jnp.asarray(y))
         assert bool(s.stable) == bool(st) and int(s.n_unstable) == int(nu)
 
 
 def test_triangle_equilibria_unequal_walls_refused():
     topo = gj.Topology.from_walls(3, [(0, 1), (1, 2), (2, 0)], [1.0, 1.0, 2.0])
     with pytest.raises(ValueError, match="needs equal wall factors, got \\[1.0, 1.0, 2.0\\]"):
-        gj.triangle_equilibria(gj.GranularModel(topo), 0.8)
+        gj.phase_plane.triangle_equilibria(gj.GranularModel(topo), 0.8)
 
 
 # ---- basins ------------------------------------------------------------------------------
@@ -168,15 +168,15 @@ def test_classify_attractor_jit_vmap():
     final = jnp.array([[1 / 3, 1 / 3, 1 / 3], [0.9, 0.05, 0.05], [0.05, 0.05, 0.9], [0.2, 0.5, 0.3]])
     settled = jnp.array([True, True, True, False])
     expected = [UNIFORM, 1, 3, UNSETTLED]
-    assert np.asarray(gj.classify_attractor(final, settled)).tolist() == expected
-    assert np.asarray(jax.jit(gj.classify_attractor)(final, settled)).tolist() == expected
-    assert np.asarray(jax.vmap(gj.classify_attractor)(final, settled)).tolist() == expected
+    assert np.asarray(gj.phase_plane.classify_attractor(final, settled)).tolist() == expected
+    assert np.asarray(jax.jit(gj.phase_plane.classify_attractor)(final, settled)).tolist() == expected
+    assert np.asarray(jax.vmap(gj.phase_plane.classify_attractor)(final, settled)).tolist() == expected
 
 
 def test_basins_extremes():
-    whole = gj.basin_map(RING, 0.72, resolution=16, refine=1)
+    whole = gj.phase_plane.basin_map(RING, 0.72, resolution=16, refine=1)
     assert whole.fractions == pytest.approx({UNIFORM: 1.0}, abs=1e-12)
-    late = gj.basin_map(RING, 1.56, resolution=32, refine=2)
+    late = gj.phase_plane.basin_map(RING, 1.56, resolution=32, refine=2)
     assert UNIFORM not in late.fractions and late.unsettled == 0
     kites = np.array([late.fractions[k] for k in (1, 2, 3)])
     assert np.max(np.abs(kites / kites.mean() - 1)) < 0.01
@@ -187,18 +187,18 @@ def test_uniform_basin_refinement_and_row_separatrices():
     # Grid at two refinements, and (for the row, whose curved arms rays cannot follow) the
     # independent separatrix area; the ring's is checked in tests/test_basins.py.
     B = 0.85
-    coarse = gj.basin_map(ROW, B, resolution=24, refine=2)
-    fine = gj.basin_map(ROW, B, resolution=24, refine=4)
+    coarse = gj.phase_plane.basin_map(ROW, B, resolution=24, refine=2)
+    fine = gj.phase_plane.basin_map(ROW, B, resolution=24, refine=4)
     change = abs(fine.fractions[UNIFORM] - coarse.fractions[UNIFORM])
     assert change < 0.01 * fine.fractions[UNIFORM]
     assert fine.unresolved < coarse.unresolved
-    s = gj.uniform_basin_separatrices(ROW, B)
+    s = gj.phase_plane.uniform_basin_separatrices(ROW, B)
     assert bool(s.ok)
     assert abs(float(s.fraction) / fine.fractions[UNIFORM] - 1) < 0.005
 
 
 def test_uniform_basin_decreases_between_fold_and_one():
-    fractions = [gj.basin_map(RING, B, resolution=16, refine=3).fractions.get(UNIFORM, 0.0)
+    fractions = [gj.phase_plane.basin_map(RING, B, resolution=16, refine=3).fractions.get(UNIFORM, 0.0)
                  for B in (0.74, 0.8, 0.88, 0.96)]
     assert all(a > b for a, b in zip(fractions, fractions[1:]))
     assert fractions[0] < 1.0 and fractions[-1] > 0.0
@@ -206,20 +206,20 @@ def test_uniform_basin_decreases_between_fold_and_one():
 
 def test_monte_carlo_matches_grid():
     B = 0.8
-    grid = gj.basin_map(RING, B, resolution=24, refine=3).fractions[UNIFORM]
-    mc, err = gj.basin_fractions_monte_carlo(RING, B, samples=1024, key=jax.random.key(1))
+    grid = gj.phase_plane.basin_map(RING, B, resolution=24, refine=3).fractions[UNIFORM]
+    mc, err = gj.phase_plane.basin_fractions_monte_carlo(RING, B, samples=1024, key=jax.random.key(1))
     assert abs(mc[UNIFORM] - grid) < 4 * err[UNIFORM]
 
 
 def test_basin_errors():
     with pytest.raises(ValueError, match="`basin_map` needs the N=3 model"):
-        gj.basin_map(gj.GranularModel(gj.Topology.cyclic(4)), 0.8)
+        gj.phase_plane.basin_map(gj.GranularModel(gj.Topology.cyclic(4)), 0.8)
     with pytest.raises(ValueError, match="`basin_map` needs B > 0, got B=0.0"):
-        gj.basin_map(RING, 0.0)
+        gj.phase_plane.basin_map(RING, 0.0)
     with pytest.raises(ValueError, match="resolution >= 1 and refine >= 0, got resolution=0"):
-        gj.basin_map(RING, 0.8, resolution=0)
+        gj.phase_plane.basin_map(RING, 0.8, resolution=0)
     with pytest.raises(ValueError, match="samples >= 1, got samples=0"):
-        gj.basin_fractions_monte_carlo(RING, 0.8, samples=0, key=jax.random.key(0))
+        gj.phase_plane.basin_fractions_monte_carlo(RING, 0.8, samples=0, key=jax.random.key(0))
 
 
 @pytest.mark.slow
@@ -229,10 +229,10 @@ def test_kites_equal_and_basin_accuracy_fine():
     # which thin as B -> 1 (at 0.98 a cell must be 1/6144 of a side; at 0.99 such cells
     # still overestimate by 1%, see experiments/fig_basin_size.py).
     for B, refine in ((0.78, 3), (0.9, 3), (0.94, 5), (0.97, 5), (0.98, 7)):
-        s = float(gj.uniform_basin_separatrices(RING, B).fraction)
-        lattice = gj.basin_map(RING, B, resolution=48, refine=refine).fractions[UNIFORM]
+        s = float(gj.phase_plane.uniform_basin_separatrices(RING, B).fraction)
+        lattice = gj.phase_plane.basin_map(RING, B, resolution=48, refine=refine).fractions[UNIFORM]
         assert abs(lattice / s - 1) < 0.01
-    late = gj.basin_map(RING, 1.56, resolution=48, refine=5)
+    late = gj.phase_plane.basin_map(RING, 1.56, resolution=48, refine=5)
     kites = np.array([late.fractions[k] for k in (1, 2, 3)])
     assert np.max(np.abs(kites / kites.mean() - 1)) < 0.002
 
@@ -241,7 +241,7 @@ def test_fold_gradient_matches_power_law_scaling():
     # Equilibria of A n^a exp(-9 B n^2) depend on B only through B/a, so B_sn(a) = a/2 * B_sn(2):
     # dB_sn/da = B_sn/2, from implicit differentiation through the Newton solve.
     def B_sn(alpha):
-        return gj.symmetry_line_fold(gj.GranularModel(gj.Topology.cyclic(3), gj.PowerFlux(alpha=alpha)))[1]
+        return gj.phase_plane.symmetry_line_fold(gj.GranularModel(gj.Topology.cyclic(3), gj.PowerFlux(alpha=alpha)))[1]
 
     value, grad = jax.value_and_grad(B_sn)(jnp.asarray(2.0))
     np.testing.assert_allclose(value, 0.728078156873723, rtol=1e-12)
@@ -250,8 +250,8 @@ def test_fold_gradient_matches_power_law_scaling():
 
 def test_triangle_equilibria_vmap_over_B():
     Bs = jnp.array([0.78, 1.56])
-    batched = jax.vmap(lambda B: gj.triangle_equilibria(RING, B))(Bs)
+    batched = jax.vmap(lambda B: gj.phase_plane.triangle_equilibria(RING, B))(Bs)
     for i, B in enumerate(Bs):
-        single = gj.triangle_equilibria(RING, B)
+        single = gj.phase_plane.triangle_equilibria(RING, B)
         np.testing.assert_array_equal(batched.valid[i], single.valid)
         np.testing.assert_allclose(batched.n[i][single.valid], single.n[single.valid], atol=1e-14)

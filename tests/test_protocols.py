@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 import granjax as gj
-from granjax._jump import simulate_runs
-from granjax._master import product_form_stationary
-from granjax._protocols import (
+from granjax.stochastic import simulate_runs
+from granjax.stochastic import product_form_stationary
+from granjax.stochastic import (
     experiment,
     function_schedule,
     ramp_schedule,
@@ -48,7 +48,7 @@ def test_schedules():
 def test_slow_ramp_mean_follows_ode_with_time_dependent_B():
     model, P = gj.GranularModel(gj.Topology.cyclic(3), gj.EggersFlux()), 3000
     ts, B = ramp_schedule(0.3, 0.8, 4.0, 40)
-    runs = simulate_runs(model, jnp.array([1500, 750, 750]), ts, B, key=jax.random.PRNGKey(0), runs=100)
+    runs = simulate_runs(model, B, jnp.array([1500, 750, 750]), ts, key=jax.random.PRNGKey(0), runs=100)
     frac = np.asarray(runs.counts[:, -1]) / P
     sol = diffrax.diffeqsolve(diffrax.ODETerm(lambda t, n, a: model.vector_field(n, 0.3 + 0.125 * t)),
                               diffrax.Tsit5(), 0.0, 4.0, 0.01, jnp.array([0.5, 0.25, 0.25]),

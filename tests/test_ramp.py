@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import granjax as gj
-from granjax._ramp import default_direction
+from granjax.dynamics import default_direction
 
 
 RING = gj.GranularModel(gj.Topology.cyclic(3))
@@ -23,7 +23,7 @@ def ramp_jit(model, rate, sigma):
 @pytest.fixture(scope="module")
 def B_sn():
     # Independent of the ramp: the fold of seed eq. (6) by Newton in (n, B).
-    return float(gj.symmetry_line_fold(RING)[1])
+    return float(gj.phase_plane.symmetry_line_fold(RING)[1])
 
 
 RATES = (1e-3, 1e-4, 1e-5)
@@ -64,7 +64,7 @@ def test_slow_ramp_tracks_the_equilibria(slowest):
     guess = np.full(3, 0.05)
     guess[peak_box] = 0.9
     eq = gj.equilibrium(RING, out.B_down[i_down], jnp.asarray(guess))
-    assert bool(eq.converged) and bool(gj.stability(RING, eq.n, out.B_down[i_down]).stable)
+    assert bool(eq.converged) and bool(gj.stability(RING, out.B_down[i_down], eq.n).stable)
     np.testing.assert_allclose(out.n_down[i_down], eq.n, atol=2e-4)
     # Mass is conserved along the whole loop.
     assert np.max(np.abs(np.sum(out.n_up, -1) - 1)) < 1e-9
@@ -78,9 +78,9 @@ def test_without_perturbation_uniform_is_never_left():
 
 def test_first_crossing_linear():
     B = jnp.linspace(0.0, 1.0, 11)
-    np.testing.assert_allclose(gj.first_crossing(B, 2 * B, 0.73, upward=True), 0.365, rtol=1e-12)
-    np.testing.assert_allclose(gj.first_crossing(B, 1 - B, 0.25, upward=False), 0.75, rtol=1e-12)
-    assert np.isnan(float(gj.first_crossing(B, B, 2.0, upward=True)))
+    np.testing.assert_allclose(gj.dynamics.first_crossing(B, 2 * B, 0.73, upward=True), 0.365, rtol=1e-12)
+    np.testing.assert_allclose(gj.dynamics.first_crossing(B, 1 - B, 0.25, upward=False), 0.75, rtol=1e-12)
+    assert np.isnan(float(gj.dynamics.first_crossing(B, B, 2.0, upward=True)))
 
 
 def test_ramp_errors():
@@ -106,7 +106,7 @@ def test_default_direction_is_generic_and_zero_sum():
 
 # ---- transient saddle states ------------------------------------------------------------
 
-transient_jit = eqx.filter_jit(gj.saddle_transient)
+transient_jit = eqx.filter_jit(gj.phase_plane.saddle_transient)
 
 
 def near_uniform(eta):
@@ -125,7 +125,7 @@ def test_dwell_time_grows_like_log_offset_over_unstable_eigenvalue():
     assert all(bool(o.ok) for o in out)
     saddle = np.asarray(out[0].saddles)[np.asarray(out[0].saddle_valid)][0]
     J = np.asarray(jax.jacfwd(RING.vector_field)(jnp.asarray(saddle), B))
-    Q = gj.tangent_basis(3)
+    Q = gj.model.tangent_basis(3)
     lam = np.max(np.linalg.eigvals(Q.T @ J @ Q).real)
     np.testing.assert_allclose(float(out[0].unstable_eigenvalue), lam, rtol=1e-9)
     growth = float(out[1].dwell - out[0].dwell)
@@ -138,12 +138,12 @@ def test_dwell_time_grows_like_log_offset_over_unstable_eigenvalue():
 
 def test_dwell_time_analytic():
     ts = jnp.linspace(0.0, 10.0, 10001)
-    np.testing.assert_allclose(gj.dwell_time(ts, jnp.abs(ts - 5.0), 1.0), 2.0, atol=2e-3)
-    np.testing.assert_allclose(jax.jit(gj.dwell_time)(ts, jnp.abs(ts - 5.0), 1.0), 2.0, atol=2e-3)
+    np.testing.assert_allclose(gj.phase_plane.dwell_time(ts, jnp.abs(ts - 5.0), 1.0), 2.0, atol=2e-3)
+    np.testing.assert_allclose(jax.jit(gj.phase_plane.dwell_time)(ts, jnp.abs(ts - 5.0), 1.0), 2.0, atol=2e-3)
 
 
 def test_first_crossing_jit_vmap():
     B = jnp.linspace(0.0, 1.0, 11)
     thresholds = jnp.array([0.15, 0.55, 0.95])
-    f = jax.jit(jax.vmap(lambda th: gj.first_crossing(B, B, th, upward=True)))
+    f = jax.jit(jax.vmap(lambda th: gj.dynamics.first_crossing(B, B, th, upward=True)))
     np.testing.assert_allclose(f(thresholds), thresholds, rtol=1e-12)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import granjax as gj
-from granjax import _exported
-from granjax._sensitivity import power_fold_sensitivity
+from granjax._cli import _program_cache as _exported
+from granjax.bifurcation import power_fold_sensitivity
 
 
 def _power_model(topology, alpha, beta):
@@ -30,7 +30,7 @@ def test_written_out_implicit_jacobian_matches_optimistix_adjoint(topology, alph
     @jax.jit
     def through_optimistix(p):
         m = _power_model(topology, p[0], p[1])
-        B_sn = gj.locate_fold(m, fold.n, fold.B, fold.v).B
+        B_sn = gj.locate_fold(m, fold.B, fold.n, fold.v).B
         B_bif = gj.bifurcation_B(m)[0]
         return jnp.stack([B_sn, B_bif, B_sn / B_bif])
 
@@ -58,7 +58,7 @@ def test_closed_forms_at_eggers():
 def test_exported_call_inside_a_trace_runs_inline(tmp_path, monkeypatch):
     # An exported program has only a reverse-mode rule; one exported_jit function called
     # from inside another's trace (here under jacfwd) must be traced inline instead.
-    from granjax._sensitivity import _bifurcation_B
+    from granjax._bifurcation._sensitivity import _bifurcation_B
 
     model = _power_model(gj.Topology.cyclic(3), 2.0, 2.5)
     g = lambda b: _bifurcation_B(_power_model(gj.Topology.cyclic(3), 2.0, b), jnp.asarray(1.0))[0]
@@ -69,7 +69,7 @@ def test_exported_call_inside_a_trace_runs_inline(tmp_path, monkeypatch):
         exported = _bifurcation_B(model, jnp.asarray(1.0))[0]
         inline = jax.jacfwd(g)(jnp.asarray(2.5))
     finally:
-        monkeypatch.setattr(_exported, "_DIR", None)
+        _exported.disable()
     # B_bif = alpha N^(beta-2) / beta and its beta-derivative B_bif (ln N - 1/beta).
     B = 2.0 * 3**0.5 / 2.5
     np.testing.assert_allclose(exported, B, rtol=1e-13)

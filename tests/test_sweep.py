@@ -34,7 +34,7 @@ def seed_sweep(three_cyclic):
 def test_seed_hysteresis_from_both_starts(seed_sweep):
     B, r = seed_sweep
     M = len(B)
-    assert r.converged.all() and r.stable.all(), gj.STATUS_NAMES
+    assert r.converged.all() and r.stable.all(), gj.dynamics.STATUS_NAMES
     peak = r.final.max(axis=1)
     up, down = peak[:M], peak[M:]
     uniform_peak = 1 / 3
@@ -90,7 +90,7 @@ def test_unreachable_steady_state_is_reported_not_hidden(three_cyclic):
     # At B = 5 a full box leaks ~e^-45 per unit time: no rest within t_max from {1, 0, 0}.
     r = gj.sweep(three_cyclic, np.array([5.0]), three_cyclic.clustered_state(), t_max=1e4)
     assert not r.converged[0] and int(r.status[0]) == 1
-    assert gj.STATUS_NAMES[int(r.status[0])] == "time limit reached"
+    assert gj.dynamics.STATUS_NAMES[int(r.status[0])] == "time limit reached"
 
 
 def test_sharded_sweep_is_identical_to_single_device(tmp_path):

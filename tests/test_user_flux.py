@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 
 import granjax as gj
-from granjax import _likelihood as L
-from granjax._fit import build_problem, default_free, flux_parameter_names, parameter_names
-from granjax._flux import _positive_part_power
+from granjax._inference import _likelihood as L
+from granjax.inference import build_problem, default_free, flux_parameter_names, parameter_names
+from granjax._model._flux import _positive_part_power
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
 from user_flux_law import ScaledEggers, SoftWall  # noqa: E402
@@ -147,7 +147,7 @@ def test_user_law_gradient_matches_finite_differences():
         shake_time_s=np.full(5, 120.0))
     problem = build_problem(ds, flux=SoftWall(c=0.3), free=("c",), fixed={"kappa": 720.0})
     # One compiled program for the value and the gradient (compiling two doubles the cost).
-    value_and_grad = jax.jit(jax.value_and_grad(gj.negative_log_likelihood))
+    value_and_grad = jax.jit(jax.value_and_grad(gj.inference.negative_log_likelihood))
     g = float(value_and_grad(jnp.asarray([0.3]), problem)[1][0])
     h = 1e-5
     nll = lambda c: float(value_and_grad(jnp.asarray([c]), problem)[0])  # noqa: E731
@@ -288,7 +288,7 @@ def test_cli_fit_with_a_user_law(tmp_path):
 def test_fit_command_line_keeps_no_exported_programs(tmp_path):
     # `granjax fit` may run a user's law, which the exported programs' keys do not hash: it
     # enables only the XLA cache (keyed on the compiled program itself).
-    code = ("import os, granjax._exported as e\n"
+    code = ("import os, granjax._cli._program_cache as e\n"
             "from granjax._cli.bifurcation import enable_compilation_cache\n"
             "enable_compilation_cache(exported=False)\n"
             "import jax\n"

@@ -48,7 +48,7 @@ def enable_compilation_cache(*, exported: bool = True) -> None:
         pass
     if not exported:
         return
-    from granjax import _exported
+    from granjax._cli import _program_cache as _exported
 
     _exported.enable(path)
 
@@ -70,13 +70,10 @@ def diagram_payload(diagram, B_range) -> dict:
 
 def plot_diagram(diagram, path: str, *, title: str = "") -> None:
     """Every box fraction against B for each family: stable solid, unstable dashed."""
-    import matplotlib
+    import granjax.plots as gp
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4.2))
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    fig, ax = gp.figure(figsize=(6, 4.2))
+    colours = [f"C{k}" for k in range(10)]
     for i, fam in enumerate(diagram.families):
         c = colours[i % len(colours)]
         stable = fam.unstable == 0
@@ -96,9 +93,7 @@ def plot_diagram(diagram, path: str, *, title: str = "") -> None:
     ax.set_ylabel("box fractions $n_k$")
     ax.set_title(title or f"N={diagram.N} {diagram.topology}: stable solid, unstable dashed")
     ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    gp.save(fig, path)
 
 
 def run(args) -> int:

@@ -103,15 +103,15 @@ def load_flux_law(spec: str, params: list[str]):
     static = sorted(n for n in values if fields[n].metadata.get("static", False))
     if static:
         raise CLIError(f"--flux-param {static}: static field(s) of {type(target).__name__}, not parameters")
-    from granjax._fit import law_with
+    from granjax.inference import law_with
 
     return law_with(target, values)
 
 
 def run(args) -> int:
     import granjax as gj
-    from granjax._fit import default_free, fit, flux_parameter_names, parameter_names, unfittable_note
-    from granjax._likelihood import LineModel, line_equilibria
+    from granjax.inference import default_free, fit, flux_parameter_names, parameter_names, unfittable_note
+    from granjax.inference import LineModel, line_equilibria
 
     from .bifurcation import enable_compilation_cache
 
@@ -195,9 +195,8 @@ def _plot(path, dataset, p, line, B_sn, B_bif, line_equilibria):
 
     import granjax.plots as gp
 
-    plt = gp.plt
     N = dataset.n_boxes
-    fig, ax = plt.subplots(figsize=(6.6, 4.4))
+    fig, ax = gp.figure(figsize=(6.6, 4.4))
     f = np.asarray(dataset.frequency_hz)
     peak = np.asarray(dataset.largest_fraction)
     clustered = np.asarray(dataset.start_clustered, dtype=bool)
@@ -221,7 +220,7 @@ def _plot(path, dataset, p, line, B_sn, B_bif, line_equilibria):
         ax.axvspan(min(f_sn, f_bif), max(f_sn, f_bif), color="0.9", zorder=0, label="hysteresis band (fit)")
     ax.set_xlabel("shaking frequency f (Hz)")
     ax.set_ylabel("largest box fraction")
-    from granjax._fit import DRIVE_PARAMETERS, TIME_PARAMETERS
+    from granjax.inference import DRIVE_PARAMETERS, TIME_PARAMETERS
 
     shape = ", ".join(f"{k}={p[k]:.3g}" for k in p if k not in DRIVE_PARAMETERS + TIME_PARAMETERS)
     ax.set_title(f"{dataset.source}: N={N}, kappa={p['kappa']:.4g}" + (f", {shape}" if shape else ""))

@@ -35,9 +35,9 @@ def run(args) -> int:
     import jax.numpy as jnp
 
     import granjax as gj
-    from granjax._basins import basin_map
-    from granjax._phase_plane import symmetry_line_zeros, triangle_equilibria
-    from granjax._separatrix import uniform_basin_separatrices
+    from granjax.phase_plane import basin_map
+    from granjax.phase_plane import symmetry_line_zeros, triangle_equilibria
+    from granjax.phase_plane import uniform_basin_separatrices
 
     B = parse_number(args.B, "--B")
     if not B > 0:
@@ -55,7 +55,7 @@ def run(args) -> int:
         eig = np.asarray(eq.eigenvalues[k])
         equilibria.append({
             "n": np.asarray(eq.n[k]),
-            "stability": gj.stability_label(int(eq.n_unstable[k]), bool(eq.stable[k]), 3),
+            "stability": gj.dynamics.stability_label(int(eq.n_unstable[k]), bool(eq.stable[k]), 3),
             "stable": bool(eq.stable[k]),
             "n_unstable": int(eq.n_unstable[k]),
             "eigenvalues": eig.real,
@@ -66,13 +66,13 @@ def run(args) -> int:
     separatrices = uniform_basin_separatrices(model, B)
     uniform_by_separatrices = float(separatrices.fraction) if bool(separatrices.ok) else None
     if args.plot:
-        from granjax import _plots_phase as pp
+        import granjax.plots as pp
 
-        fig, (a1, a2) = pp.plt.subplots(1, 2, figsize=(9.0, 3.8))
+        fig, (a1, a2) = pp.figure(1, 2, figsize=(9.0, 3.8))
         line_model = model if model.topology.name == "cyclic" else gj.GranularModel(
             gj.Topology.cyclic(3), model.flux)
         n = np.linspace(0.0, 0.5, 400)
-        rates = np.asarray(gj.symmetry_line_rate(line_model, jnp.asarray(n), B))
+        rates = np.asarray(gj.phase_plane.symmetry_line_rate(line_model, B, jnp.asarray(n)))
         z = symmetry_line_zeros(line_model, B)
         ok = np.asarray(z.valid)
         pp.plot_line_rate(a1, n, rates, np.asarray(z.n)[ok], np.asarray(z.stable)[ok],

@@ -49,9 +49,9 @@ def run(args) -> int:
     if not bool(result.ok):
         raise CLIError("the ODE solve did not finish; raise --max-steps for this slow a --rate")
     if args.plot:
-        from granjax import _plots_phase as pp
+        import granjax.plots as pp
 
-        fig, ax = pp.plt.subplots(figsize=(6.0, 4.0))
+        fig, ax = pp.figure(figsize=(6.0, 4.0))
         pp.plot_ramp_loop(ax, [result], [f"rate {rate:g}"])
         ax.set_title(f"N={model.n_boxes} {model.topology.name}: up switch {up:.4f}, down switch {down:.4f}",
                      fontsize=9)

@@ -24,7 +24,7 @@ def register(subparsers) -> None:
 def sensitivity_values(model):
     """(payload dict, fold) for a model with a PowerFlux or EggersFlux law."""
     import granjax as gj
-    from granjax._sensitivity import power_fold_sensitivity
+    from granjax.bifurcation import power_fold_sensitivity
 
     flux = model.flux
     if isinstance(flux, gj.EggersFlux):
@@ -76,21 +76,18 @@ def run(args) -> int:
 def _plot_ratio(model, payload, fold, path):
     import jax
     import jax.numpy as jnp
-    import matplotlib
-
     import granjax as gj
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import granjax.plots as gp
 
     alpha, beta, A = payload["flux"]["alpha"], payload["flux"]["beta"], payload["flux"]["A"]
     top = model.topology
     build = lambda b: gj.GranularModel(top, gj.PowerFlux(A=A, alpha=alpha, beta=b))
     betas = jnp.linspace(max(0.5, beta - 1.0), beta + 1.0, 201)
-    folds = jax.jit(lambda v: gj.fold_curve(build, v, fold, beta))(betas)
+    folds = jax.jit(lambda v: gj.bifurcation.fold_curve(build, v, fold, beta))(betas)
     B_bif = jax.vmap(lambda b: gj.bifurcation_B(build(b))[0])(betas)
     ratio = np.where(np.asarray(folds.converged), np.asarray(folds.B / B_bif), np.nan)
-    fig, ax = plt.subplots(figsize=(5.5, 4))
+    fig, ax = gp.figure(figsize=(5.5, 4))
     ax.plot(betas, ratio, "-", label="$B_{sn}/B_{bif}$")
     g = payload["gradient"]["ratio"]["beta"]
     ax.plot([beta - 0.3, beta + 0.3], [payload["ratio"] - 0.3 * g, payload["ratio"] + 0.3 * g], "--",
@@ -99,6 +96,4 @@ def _plot_ratio(model, payload, fold, path):
     ax.set_ylabel(r"$B_{sn}/B_{bif}$")
     ax.set_title(f"N={model.n_boxes}, alpha={alpha:g}")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    gp.save(fig, path)

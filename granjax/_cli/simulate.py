@@ -65,9 +65,9 @@ def run(args) -> int:
     import jax
     import jax.numpy as jnp
 
-    from granjax._jump import simulate_runs
-    from granjax._protocols import STARTS, experiment, start_counts
-    from granjax._switching import is_clustered
+    from granjax.stochastic import simulate_runs
+    from granjax.stochastic import STARTS, experiment, start_counts
+    from granjax.stochastic import is_clustered
 
     if args.beads < 1:
         raise CLIError(f"--beads must be >= 1, got {args.beads}")
@@ -96,7 +96,7 @@ def run(args) -> int:
     if args.record:
         ts = np.linspace(args.time / args.record, args.time, args.record)
         c0 = jnp.asarray(start_counts(args.start, model.n_boxes, args.beads))
-        path = simulate_runs(model, c0, jnp.asarray(ts), B, key=key, runs=args.runs, method=args.method)
+        path = simulate_runs(model, B, c0, jnp.asarray(ts), key=key, runs=args.runs, method=args.method)
         traj = np.asarray(path.counts)
     P = args.beads
     clustered = np.asarray(is_clustered(counts))
@@ -124,12 +124,9 @@ def run(args) -> int:
 
 
 def _plot(path, counts, traj, ts, N, P, B):
-    import matplotlib
+    import granjax.plots as gp
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    fig, ax = gp.figure(figsize=(6.0, 4.0))
     if traj is None:
         bins = np.linspace(0, 1, min(P, 60) + 1)
         for k in range(N):
@@ -144,6 +141,4 @@ def _plot(path, counts, traj, ts, N, P, B):
         ax.set_ylabel("fraction n_k")
     ax.set_title(f"N={N}, P={P}, B={B:.4g}: {len(counts)} runs", fontsize=9)
     ax.legend(fontsize=8) if traj is None else None
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    gp.save(fig, path)

@@ -41,8 +41,8 @@ def run(args) -> int:
         raise CLIError(f"--B values must be > 0, got min {float(B.min())!r} from {args.B!r}")
     starts = [s.strip() for s in args.start.split(",") if s.strip()]
     for s in starts:
-        if s not in gj.STARTS:
-            raise CLIError(f"--start {s!r} is unknown; choose from {', '.join(gj.STARTS)}")
+        if s not in gj.dynamics.STARTS:
+            raise CLIError(f"--start {s!r} is unknown; choose from {', '.join(gj.dynamics.STARTS)}")
     if args.chunk_size is not None and args.chunk_size < 1:
         raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
     model = model_from_arguments(args)
@@ -52,7 +52,7 @@ def run(args) -> int:
         np.repeat(np.asarray(gj.initial_state(model, s, key=key))[None], len(B), axis=0) for s in starts
     ])
     start_of = sum(([s] * len(B) for s in starts), [])
-    show = (not args.quiet) and len(all_B) > (args.chunk_size or gj.default_chunk_size())
+    show = (not args.quiet) and len(all_B) > (args.chunk_size or gj.dynamics.default_chunk_size())
     progress = Progress("granjax sweep", len(all_B), enabled=show)
     result = gj.sweep(model, all_B, n0, chunk_size=args.chunk_size, progress=progress,
                       rtol=args.rtol, atol=args.atol, t_max=args.t_max)
@@ -76,7 +76,7 @@ def run(args) -> int:
             "final": result.final,
             "stable": result.stable,
             "converged": result.converged,
-            "status": [gj.STATUS_NAMES[int(s)] for s in result.status],
+            "status": [gj.dynamics.STATUS_NAMES[int(s)] for s in result.status],
             "time": result.time,
             "kicks": result.kicks,
         })

@@ -1,0 +1,185 @@
+r"""B_sn, B_bif and their ratio as differentiable functions of the flux parameters.
+
+* $B_{bif}$: the uniform state $n = 1/N$ loses stability where $F'(1/N; B) = 0$ (equal
+  walls: $J = -F'(1/N)\,L$ there). It is found as the root in B of the elasticity
+  $e(B) = n F'(n; B)/F(n; B)$ at $n = 1/N$, which is linear in B for the power family
+  ($e = \alpha - N^2 B \beta N^{-\beta}$, so $B_{bif} = \alpha N^{\beta-2}/\beta$).
+* $B_{sn}$: the fold of the single-peak family (one box high), where the clustered
+  state is born; `locate_fold` refines it and differentiates it implicitly. (For
+  N = 3 it is the only fold; for larger N other families have folds too, reported by
+  `bifurcation_diagram`.)
+
+`fold_curve` solves the fold for many parameter values in one compiled call: a scan
+over a few anchor values (each warm-started from the last) and then one vmapped
+Newton solve per value from its nearest anchor.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from ._detection import Fold, _fold_residual, _locate_fold, detect_special_points, locate_fold
+from .._core import require_x64
+from .._core import compiled
+from ._continuation import ContinuationSettings, _continuation, correct
+from .._model import GranularModel
+from .._model import equal_walls
+
+
+def _elasticity(B, model):
+    N = model.n_boxes
+    x = jnp.asarray(1.0 / N)
+    F, dF = jax.jvp(lambda t: model.flux(t, B, N), (x,), (jnp.ones_like(x),))
+    return x * dF / F
+
+
+def bifurcation_B(model: GranularModel, *, B_guess=1.0):
+    r"""$B_{bif}$, where the uniform state loses stability: the root of $F'(1/N; B) = 0$.
+
+    **Returns:** `(B_bif, converged)`. Differentiable in the flux parameters (implicit
+    adjoint); jit/vmap safe. **Raises:** `ValueError` for unequal walls (the uniform
+    state then destabilises through one wall first; not covered here).
+    """
+    require_x64("bifurcation_B")
+    f = model.topology.wall_factors
+    if not isinstance(f, jax.core.Tracer) and not equal_walls(model.topology):
+        raise ValueError(
+            f"`bifurcation_B` needs equal wall factors, got {np.asarray(f).tolist()}."
+        )
+    return _bifurcation_B(model, jnp.asarray(B_guess, float))
+
+
+@compiled
+def _bifurcation_B(model, B_guess):
+    # Compiled (and, on the command line, exported): run eagerly, the optimistix Newton
+    # loop dispatches op by op and takes about a second.
+    sol = optx.root_find(_elasticity, optx.Newton(rtol=1e-14, atol=1e-15), B_guess,
+                         args=model, max_steps=50, adjoint=optx.ImplicitAdjoint(), throw=False)
+    B = sol.value * 1.0
+    converged = (sol.result == optx.RESULTS.successful) & (jnp.abs(_elasticity(B, model)) < 1e-12)
+    # Per-wall factors multiply B, so with equal factors c the root is B/c.
+    return B / model.topology.wall_factors[0], converged
+
+
+def single_peak_fold(model: GranularModel, *, settings: ContinuationSettings | None = None,
+                     eps: float = 1e-3) -> Fold:
+    """Find the fold of the single-peak family (box 1 high) from scratch (host-side).
+
+    Switches branch at the uniform branch point $B_{bif}$ onto the two-level direction
+    with box 1 high, continues that branch (it runs down in B to the fold, then turns
+    towards the clustered state) and refines the first fold with `locate_fold`.
+    Starting at the branch point, not at a clustered state, keeps every N well scaled
+    (deep in the clustered regime the low fractions are ~exp(-N^2 B/2)).
+    **Raises:** `RuntimeError` if no fold is found.
+    """
+    require_x64("single_peak_fold")
+    N = model.n_boxes
+    B_bif, ok = bifurcation_B(model)
+    if not bool(ok):
+        raise RuntimeError(f"`single_peak_fold`: no B_bif found (F'(1/N; B) = 0 did not converge).")
+    B_bif = float(B_bif)
+    if settings is None:
+        settings = ContinuationSettings(B_min=B_bif / 60, B_max=1.5 * B_bif, ds_max=B_bif / 30)
+    fold = _first_fold(model, jnp.asarray(B_bif, dtype=jnp.float64), settings, eps)
+    if not bool(fold.converged):
+        raise RuntimeError(
+            f"`single_peak_fold` found no fold on the single-peak branch for B in "
+            f"[{settings.B_min:g}, {settings.B_max:g}]."
+        )
+    return fold
+
+
+@compiled
+def _first_fold(model, B_bif, settings, eps):
+    N = model.n_boxes
+    v = jnp.full(N, -1.0 / (N - 1)).at[0].set(1.0)
+    v = v / jnp.linalg.norm(v)
+    normal = jnp.concatenate([v, jnp.zeros(1)])
+    z_bp = jnp.concatenate([jnp.full(N, 1.0 / N), B_bif[None]])
+    z, ok0, _ = correct(model, z_bp + eps * normal, normal, tol=1e-13, max_steps=30)
+    branch = _continuation(model, z[:-1], z[-1], settings, normal)
+    sp = detect_special_points(model, branch)
+    k = jnp.argmax(sp.kind == 1)
+    fold = _locate_fold(model, sp.n[k], sp.B[k], jnp.where(sp.kind[k] == 1, sp.v[k], 1.0))
+    ok = fold.converged & (sp.kind[k] == 1) & branch.converged & ok0
+    return Fold(B=fold.B, n=fold.n, v=fold.v, converged=ok, residual=fold.residual)
+
+
+def fold_curve(build, values, start: Fold, value_start, *, n_anchors: int = 32) -> Fold:
+    r"""Folds for every parameter value in `values`, in one traceable computation.
+
+    **Arguments:** `build(value) -> GranularModel` (pure, e.g.
+    `lambda b: GranularModel(top, PowerFlux(beta=b))`); `values` (M,); `start` — a
+    converged fold at `value_start` (e.g. from `single_peak_fold`); `n_anchors` — anchors
+    per side, continued from `value_start` to min(values) and to max(values).
+
+    **Returns:** a batched `Fold` (leading axis M), with `converged` per value.
+    Differentiable in `values` (each element by implicit differentiation).
+    """
+    values = jnp.asarray(values, float)
+    value_start = jnp.asarray(value_start, float)
+
+    def chain(end):
+        anchors = jnp.linspace(value_start, end, n_anchors)
+
+        def step(carry, a):
+            n, B, v = carry
+            f = locate_fold(build(a), B, n, v)
+            keep = f.converged
+            new = (jnp.where(keep, f.n, n), jnp.where(keep, f.B, B), jnp.where(keep, f.v, v))
+            return new, (anchors, new)
+
+        _, (_, (n, B, v)) = jax.lax.scan(step, (start.n, start.B, start.v), anchors)
+        return anchors, n, B, v
+
+    lo = chain(jnp.min(values))
+    hi = chain(jnp.max(values))
+    anchors = jnp.concatenate([lo[0], hi[0]])
+    n_a, B_a, v_a = (jnp.concatenate([lo[i], hi[i]]) for i in (1, 2, 3))
+    nearest = jnp.argmin(jnp.abs(values[:, None] - jax.lax.stop_gradient(anchors)[None, :]), axis=1)
+    guess = jax.lax.stop_gradient((n_a[nearest], B_a[nearest], v_a[nearest]))
+    return jax.vmap(lambda val, n, B, v: locate_fold(build(val), B, n, v))(values, *guess)
+
+
+@compiled
+def power_fold_sensitivity(model: GranularModel, fold: Fold):
+    r"""$(B_{sn}, B_{bif}, B_{sn}/B_{bif})$ and their Jacobian in the power-flux exponents.
+
+    For a `PowerFlux` model ($F = A n^\alpha e^{-N^2 B n^\beta}$) and a fold of it
+    (e.g. from `single_peak_fold`, used as the Newton guess): returns
+    `(values[3], jacobian[3, 2], fold, B_bif_converged)`, the Jacobian columns being
+    d/d alpha and d/d beta.
+
+    The Jacobian is the implicit-function theorem written out, $dy/d\theta =
+    -(\partial_y G)^{-1}\partial_\theta G$, for the Moore–Spence system G at the fold
+    and for $F'(1/N; B) = 0$ at B_bif: the same numbers as differentiating
+    `locate_fold` and `bifurcation_B` (optimistix's implicit adjoint), but with no host
+    callback in the program (lineax's error checks), so that the command line can store
+    it as an exported program that a repeat call neither traces nor compiles.
+    """
+    N = model.n_boxes
+    f = _locate_fold(model, fold.n, fold.B, fold.v)
+    B_bif, ok = _bifurcation_B(model, jnp.asarray(1.0))
+    p = jnp.stack([model.flux.alpha, model.flux.beta])
+    with_p = lambda q: eqx.tree_at(lambda m: (m.flux.alpha, m.flux.beta), model, (q[0], q[1]))
+
+    # Fold: any normalisation row with ell . v = 1 gives the same dB/dtheta and dn/dtheta.
+    ell = f.v / jnp.dot(f.v, f.v)
+    y = jnp.concatenate([f.n, f.B[None], f.v])
+    G = lambda y, q: _fold_residual(y, (with_p(q), ell))
+    dy = -jnp.linalg.solve(jax.jacfwd(G, 0)(y, p), jax.jacfwd(G, 1)(y, p))
+    dB_sn = dy[N]
+
+    # B_bif: the root B* of the elasticity, divided by the (equal) wall factor c.
+    c = model.topology.wall_factors[0]
+    E = lambda B, q: _elasticity(B, with_p(q))
+    B_root = B_bif * c
+    dB_bif = -jax.grad(E, 1)(B_root, p) / jax.grad(E, 0)(B_root, p) / c
+
+    values = jnp.stack([f.B, B_bif, f.B / B_bif])
+    d_ratio = (dB_sn * B_bif - f.B * dB_bif) / B_bif**2
+    return values, jnp.stack([dB_sn, dB_bif, d_ratio]), f, ok

@@ -1,0 +1,48 @@
+"""Dynamics layer: equilibria and their stability, integration to the attractor, sweeps, ramps."""
+
+from typing import TYPE_CHECKING
+
+from .._core import lazy_exports
+
+
+_EXPORTS = {
+    "._equilibria": ("Equilibrium", "equilibrium", "Stability", "stability", "stability_label",),
+    "._integrate": ("STATUS_NAMES", "Settled", "settle", "trajectory",),
+    "._lanes": ("default_lanes", "settle_many",),
+    "._ramp": ("Ramp", "first_crossing", "ramp", "default_direction",),
+    "._sweep": ("STARTS", "initial_state", "default_chunk_size", "sweep", "largest_fraction",),
+}
+
+if TYPE_CHECKING:
+    from ._equilibria import (
+        Equilibrium as Equilibrium,
+        equilibrium as equilibrium,
+        Stability as Stability,
+        stability as stability,
+        stability_label as stability_label,
+    )
+    from ._integrate import (
+        STATUS_NAMES as STATUS_NAMES,
+        Settled as Settled,
+        settle as settle,
+        trajectory as trajectory,
+    )
+    from ._lanes import (
+        default_lanes as default_lanes,
+        settle_many as settle_many,
+    )
+    from ._ramp import (
+        Ramp as Ramp,
+        first_crossing as first_crossing,
+        ramp as ramp,
+        default_direction as default_direction,
+    )
+    from ._sweep import (
+        STARTS as STARTS,
+        initial_state as initial_state,
+        default_chunk_size as default_chunk_size,
+        sweep as sweep,
+        largest_fraction as largest_fraction,
+    )
+else:  # a module __getattr__ seen by a type checker would accept any name
+    __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, _EXPORTS)

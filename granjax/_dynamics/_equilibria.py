@@ -1,0 +1,114 @@
+"""Equilibria by Newton's method (optimistix) with implicit gradients, and their stability."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from .._core import eigvals
+from .._core import as_float64, check_positive_B, require_x64
+from .._model import GranularModel, mass_residual, tangent_jacobian
+
+
+class Equilibrium(eqx.Module):
+    """Result of `equilibrium`. Under vmap every field gains a leading batch axis.
+
+    **Fields:** `n` — the state; `converged` — Newton succeeded, the residual is below
+    `residual_tol` and the state is on the simplex (never hidden: check it); `residual`
+    — max |dn/dt| at `n`; `steps` — Newton iterations taken.
+    """
+
+    n: jax.Array
+    converged: jax.Array
+    residual: jax.Array
+    steps: jax.Array
+
+
+def equilibrium(
+    model: GranularModel,
+    B,
+    n_guess,
+    *,
+    rtol: float = 1e-13,
+    atol: float = 1e-15,
+    max_steps: int = 100,
+    residual_tol: float = 1e-12,
+) -> Equilibrium:
+    r"""Solve $dn/dt = 0$ on $\sum n = 1$ by Newton's method, from `n_guess`.
+
+    Differentiable in `B` and in every array leaf of `model` (flux parameters, wall
+    factors) by implicit differentiation (`optimistix.ImplicitAdjoint`): at a regular
+    root, $dn^*/d\theta = -(\partial_n r)^{-1}\partial_\theta r$. Pure; jit and vmap safe;
+    never raises on solver failure — failures show as `converged=False` per element.
+
+    **Arguments:** `model`; `B` (scalar > 0); `n_guess` (N,) float64 state to start from
+    (need not sum to 1); `rtol`, `atol` — Newton's step tolerances; `max_steps`;
+    `residual_tol` — largest max|dn/dt| accepted as converged.
+    """
+    require_x64("equilibrium")
+    B = check_positive_B("equilibrium", B)
+    n_guess = as_float64("equilibrium", "n_guess", n_guess)
+    N = model.n_boxes
+    if n_guess.shape != (N,):
+        raise ValueError(f"`equilibrium(n_guess=...)` must have shape ({N},), got {n_guess.shape}.")
+    solver = optx.Newton(rtol=rtol, atol=atol)
+    sol = optx.root_find(
+        mass_residual,
+        solver,
+        n_guess,
+        args=(model, B),
+        max_steps=max_steps,
+        adjoint=optx.ImplicitAdjoint(),
+        throw=False,
+    )
+    n = sol.value
+    residual = jnp.max(jnp.abs(model.vector_field(n, B)))
+    on_simplex = (jnp.min(n) >= -1e-12) & (jnp.abs(jnp.sum(n) - 1.0) < 1e-12)
+    converged = (sol.result == optx.RESULTS.successful) & (residual < residual_tol) & on_simplex
+    return Equilibrium(n=n, converged=converged, residual=residual, steps=sol.stats["num_steps"])
+
+
+class Stability(eqx.Module):
+    """Linear stability of a state on the simplex.
+
+    **Fields:** `eigenvalues` — the N-1 eigenvalues of the Jacobian restricted to the
+    tangent space sum(dn) = 0 (the structural zero of mass conservation is removed),
+    sorted by decreasing real part; `n_unstable` — how many have real part > `tol`;
+    `stable` — all have real part < -`tol`.
+    """
+
+    eigenvalues: jax.Array
+    n_unstable: jax.Array
+    stable: jax.Array
+
+
+def stability(model: GranularModel, B, n, *, tol: float = 1e-12) -> Stability:
+    """Eigenvalues of the tangent-space Jacobian at `n`; see `Stability`. jit/vmap safe.
+
+    A marginal eigenvalue (|Re| <= tol, e.g. the uniform state at exactly B = 1) makes
+    the state neither `stable` nor counted as unstable.
+    """
+    require_x64("stability")
+    n = as_float64("stability", "n", n)
+    Jt = tangent_jacobian(model, B, n)
+    eig = eigvals(Jt)
+    eig = eig[jnp.argsort(-eig.real)]
+    n_unstable = jnp.sum(eig.real > tol)
+    stable = jnp.all(eig.real < -tol)
+    return Stability(eigenvalues=eig, n_unstable=n_unstable, stable=stable)
+
+
+def stability_label(n_unstable: int, stable: bool, N: int) -> str:
+    """'stable', 'saddle (k unstable)', 'unstable' (all N-1 directions) or 'marginal'."""
+    n_unstable = int(n_unstable)
+    if bool(stable):
+        return "stable"
+    if n_unstable == 0:
+        return "marginal"
+    if n_unstable == N - 1 and N > 2:
+        return "unstable"
+    if N == 2:
+        return "unstable"
+    return f"saddle ({n_unstable} unstable)"

@@ -1,0 +1,265 @@
+r"""The N = 3 phase plane: dn/dt on the symmetry lines (seed eq. 6), its zeros, the fold
+on the line, and every equilibrium of the triangle.
+
+On the line where the two boxes other than `peak` hold $n$ each and `peak` holds $1-2n$,
+the cyclic 3-box model reduces to (seed eq. 6)
+
+$$\frac{dn}{dt} = F(1-2n) - F(n).$$
+
+The line is invariant exactly when swapping those two boxes maps the wall graph to itself
+(any `peak` on the ring; only the middle box of a row). Because a steady state needs the
+same flux out of every box, every equilibrium of the triangle has two equal boxes, so the
+zeros of eq. (6) on $0 < n < 1/2$, permuted over the three boxes, are *all* equilibria
+(for equal wall factors).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from .._core import as_float64, check_positive_B, is_concrete, require_x64
+from .._dynamics import equilibrium, stability
+from .._model import GranularModel
+
+
+def _require_three_boxes(where: str, model: GranularModel) -> None:
+    if model.n_boxes != 3:
+        raise ValueError(f"`{where}` needs the N=3 model (the triangle), got N={model.n_boxes}.")
+
+
+def _others(peak: int) -> tuple[int, int]:
+    return tuple(k for k in range(3) if k != peak)  # type: ignore[return-value]
+
+
+def _check_invariant_line(where: str, model: GranularModel, peak: int) -> None:
+    if peak not in (0, 1, 2):
+        raise ValueError(f"`{where}(peak=...)` must be a box 0, 1 or 2, got peak={peak!r}.")
+    i, j = _others(peak)
+    swap = {i: j, j: i, peak: peak}
+    topo = model.topology
+    factors = np.asarray(topo.wall_factors) if is_concrete(topo.wall_factors) else None
+    walls = {frozenset(w): (None if factors is None else factors[k]) for k, w in enumerate(topo.walls)}
+    for w, c in walls.items():
+        image = frozenset(swap[b] for b in w)
+        if image not in walls or (c is not None and walls[image] != c):
+            raise ValueError(
+                f"`{where}(peak={peak})`: the line n_{i + 1} = n_{j + 1} is not invariant for the "
+                f"{topo.name} topology (swapping boxes {i + 1} and {j + 1} changes its walls); "
+                "choose another `peak` (for a row, the middle box peak=1)."
+            )
+
+
+def line_state(n, *, peak: int = 0):
+    """The state on the symmetry line: `peak` holds 1 - 2n, the other two boxes n each."""
+    n = jnp.asarray(n)
+    i, j = _others(peak)
+    state = jnp.zeros(n.shape + (3,), dtype=n.dtype)
+    return state.at[..., peak].set(1.0 - 2.0 * n).at[..., i].set(n).at[..., j].set(n)
+
+
+def symmetry_line_rate(model: GranularModel, B, n, *, peak: int = 0):
+    r"""dn/dt along the symmetry line (seed eq. 6): $F(1-2n) - F(n)$ for the ring.
+
+    **Arguments:** `model` (N = 3); `n` — array of positions $0 \le n \le 1/2$ (any shape);
+    `B` — scalar > 0; `peak` — the box holding $1-2n$.
+
+    **Returns:** dn/dt, the shape of `n`. Pure; jit/vmap/grad safe.
+
+    **Raises:** `ValueError` if N != 3, if the line is not invariant, or B <= 0.
+    """
+    require_x64("symmetry_line_rate")
+    _require_three_boxes("symmetry_line_rate", model)
+    _check_invariant_line("symmetry_line_rate", model, peak)
+    B = check_positive_B("symmetry_line_rate", B)
+    n = as_float64("symmetry_line_rate", "n", n)
+    i = _others(peak)[0]
+    flat = line_state(n.reshape(-1), peak=peak)
+    rates = jax.vmap(lambda y: model.vector_field(y, B)[i])(flat)
+    return rates.reshape(n.shape)
+
+
+class LineZeros(eqx.Module):
+    """Zeros of dn/dt on one symmetry line, in a fixed buffer (see `symmetry_line_zeros`).
+
+    **Fields:** `n` (K,) sorted positions, NaN where not `valid`; `valid`; `slope` —
+    d(dn/dt)/dn, negative where the zero is stable *along the line*; `state` (K, 3);
+    `eigenvalues` (K, 2) of the full 2-D flow; `stable` — stable in the full triangle;
+    `n_unstable` — unstable directions in the full triangle.
+    """
+
+    n: jax.Array
+    valid: jax.Array
+    slope: jax.Array
+    state: jax.Array
+    eigenvalues: jax.Array
+    stable: jax.Array
+    n_unstable: jax.Array
+
+
+def symmetry_line_zeros(model: GranularModel, B, *, peak: int = 0, points: int = 400,
+                        max_zeros: int = 6, bisections: int = 80) -> LineZeros:
+    r"""All zeros of seed eq. (6) on $0 < n < 1/2$, with their stability.
+
+    The uniform zero $n = 1/3$ is always present (symmetry), so it is divided out,
+    $g(n) = (dn/dt)/(n - 1/3)$, before bracketing sign changes of $g$ on `points` + 1
+    grid intervals: the zeros that cross $n = 1/3$ at $B = 1$ stay bracketed however close
+    they come. Each bracket is bisected `bisections` times (reaching ~1e-20 even for the
+    peaked state's tiny n at large B), then $n = 1/3$ is added. A double zero (the fold
+    itself) has no sign change and is not reported; a zero within 1e-8 of 1/3 is merged
+    with the uniform one. Pure; jit/vmap safe.
+    """
+    require_x64("symmetry_line_zeros")
+    _require_three_boxes("symmetry_line_zeros", model)
+    _check_invariant_line("symmetry_line_zeros", model, peak)
+    B = check_positive_B("symmetry_line_zeros", B)
+    # Compiled once per model structure and settings; B stays a traced array.
+    return _line_zeros(model, B, peak, points, max_zeros, bisections)
+
+
+@eqx.filter_jit
+def _line_zeros(model, B, peak, points, max_zeros, bisections):
+    third = 1.0 / 3.0
+    rate = lambda x: symmetry_line_rate(model, B, x, peak=peak)
+
+    def g(x):
+        # The secant slope from the uniform zero. Within 1e-6 of 1/3 the quotient is
+        # rounding noise (0/0 at 1/3 itself, which for points = 400 is exactly the first
+        # bisection midpoint of its grid interval), so there use the derivative at the
+        # secant's midpoint: the same slope up to O(δ²).
+        near = jnp.abs(x - third) < 1e-6
+        safe = jnp.where(near, x + 1.0, x)
+        slope = jax.vmap(jax.grad(rate))(jnp.ravel(0.5 * (x + third))).reshape(jnp.shape(x))
+        return jnp.where(near, slope, rate(safe) / (safe - third))
+
+    # Grid with both ends (rate(0) = F(1) > 0, rate(1/2) = -F(1/2) < 0) and no point at 1/3.
+    grid = jnp.concatenate([jnp.zeros(1), (jnp.arange(points - 1) + 0.5) * 0.5 / (points - 1),
+                            jnp.full(1, 0.5)])
+    values = g(grid)
+    change = jnp.sign(values[:-1]) * jnp.sign(values[1:]) <= 0
+    (index,) = jnp.nonzero(change, size=max_zeros - 1, fill_value=-1)
+    found = index >= 0
+    lo, hi = grid[jnp.maximum(index, 0)], grid[jnp.maximum(index, 0) + 1]
+
+    def bisect(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        left = jnp.sign(g(mid)) == jnp.sign(g(lo))
+        return jnp.where(left, mid, lo), jnp.where(left, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, bisections, bisect, (lo, hi))
+    roots = 0.5 * (lo + hi)
+    # At B = 1 the crossing zero sits on n = 1/3 itself: merge zeros that close with it.
+    found = found & (jnp.abs(roots - third) > 1e-8)
+    roots = jnp.where(found, roots, jnp.nan)
+    n_all = jnp.concatenate([roots, jnp.full(1, third)])
+    valid = jnp.concatenate([found, jnp.ones(1, bool)])
+    order = jnp.argsort(jnp.where(valid, n_all, jnp.inf))
+    n_all, valid = n_all[order], valid[order]
+    safe = jnp.where(valid, n_all, third)
+    slope = jax.vmap(jax.grad(rate))(safe)
+    state = line_state(safe, peak=peak)
+    stab = jax.vmap(lambda y: stability(model, B, y))(state)
+    return LineZeros(n=n_all, valid=valid, slope=jnp.where(valid, slope, jnp.nan), state=state,
+                     eigenvalues=stab.eigenvalues, stable=valid & stab.stable,
+                     n_unstable=jnp.where(valid, stab.n_unstable, 0))
+
+
+def _fold_residual(y, args):
+    model, peak = args
+    n, B = y[0], y[1]
+    rate = lambda x: symmetry_line_rate(model, B, x, peak=peak)
+    return jnp.stack([rate(n), jax.grad(rate)(n)])
+
+
+def symmetry_line_fold(model: GranularModel, *, n_guess=0.13, B_guess=0.73, peak: int = 0):
+    r"""The saddle-node on the symmetry line: $dn/dt = 0$ and $\partial_n(dn/dt) = 0$.
+
+    Newton on the 2-vector residual in $(n, B)$ (for the Eggers flux this is the seed's
+    $B_{sn} \approx 0.728$, $n \approx 0.1255$). Returns `(n, B, converged)`. jit safe.
+    """
+    require_x64("symmetry_line_fold")
+    _require_three_boxes("symmetry_line_fold", model)
+    _check_invariant_line("symmetry_line_fold", model, peak)
+    y0 = jnp.stack([as_float64("symmetry_line_fold", "n_guess", n_guess),
+                    as_float64("symmetry_line_fold", "B_guess", B_guess)])
+    return _fold(model, y0, peak)
+
+
+@eqx.filter_jit
+def _fold(model, y0, peak):
+    sol = optx.root_find(_fold_residual, optx.Newton(rtol=1e-14, atol=1e-15), y0,
+                         args=(model, peak), max_steps=100, throw=False)
+    ok = (sol.result == optx.RESULTS.successful) & jnp.all(
+        jnp.abs(_fold_residual(sol.value, (model, peak))) < 1e-12)
+    return sol.value[0], sol.value[1], ok
+
+
+class TriangleEquilibria(eqx.Module):
+    """Every equilibrium of the N = 3 triangle (fixed buffer of 1 + 3·(K-1) slots).
+
+    **Fields:** `n` (M, 3) Newton-polished states; `valid`; `residual` max|dn/dt|;
+    `eigenvalues` (M, 2); `stable`; `n_unstable` (0 stable, 1 saddle, 2 unstable node).
+    """
+
+    n: jax.Array
+    valid: jax.Array
+    residual: jax.Array
+    eigenvalues: jax.Array
+    stable: jax.Array
+    n_unstable: jax.Array
+
+
+def triangle_equilibria(model: GranularModel, B, *, points: int = 400,
+                        max_zeros: int = 6) -> TriangleEquilibria:
+    """All equilibria of the N = 3 model at `B`: the uniform state plus the non-uniform
+    zeros of seed eq. (6) placed on each of the three symmetry lines, Newton-polished with
+    `equilibrium` in the model itself and classified by `stability`. Pure; jit/vmap safe.
+
+    Needs equal wall factors (then the equilibrium set is the same for ring and row).
+    """
+    require_x64("triangle_equilibria")
+    _require_three_boxes("triangle_equilibria", model)
+    factors = model.topology.wall_factors
+    if is_concrete(factors) and not np.allclose(np.asarray(factors), np.asarray(factors)[0]):
+        raise ValueError("`triangle_equilibria` needs equal wall factors, got "
+                         f"{np.asarray(factors).tolist()}.")
+    B = check_positive_B("triangle_equilibria", B)
+    return _triangle_equilibria(model, B, points, max_zeros)
+
+
+@eqx.filter_jit
+def _triangle_equilibria(model, B, points, max_zeros):
+    # Zeros of eq. (6) do not depend on the topology; compute them on the ring, whose
+    # lines are all invariant (a row has only one).
+    from .._model import Topology
+
+    ring = GranularModel(Topology.cyclic(3), model.flux)
+    zeros = symmetry_line_zeros(ring, B, points=points, max_zeros=max_zeros)
+    non_uniform = zeros.valid & (jnp.abs(zeros.n - 1.0 / 3.0) > 1e-9)
+    guesses = jnp.concatenate([line_state(jnp.where(non_uniform, zeros.n, 0.2), peak=p) for p in range(3)])
+    valid = jnp.concatenate([jnp.ones(1, bool), jnp.tile(non_uniform, 3)])
+    guesses = jnp.concatenate([model.uniform_state()[None], guesses])
+    eq = jax.vmap(lambda y: equilibrium(model, B, y))(guesses)
+    stab = jax.vmap(lambda y: stability(model, B, y))(eq.n)
+    valid = valid & eq.converged
+    return TriangleEquilibria(n=eq.n, valid=valid, residual=eq.residual, eigenvalues=stab.eigenvalues,
+                              stable=valid & stab.stable, n_unstable=jnp.where(valid, stab.n_unstable, 0))
+
+
+def to_cartesian(n):
+    """Barycentric (n1, n2, n3) to the plane of the seed's triangles: box 1's corner
+    (1, 0, 0) at the lower left (0, 0), box 2's at (1, 0), box 3's at the top."""
+    n = np.asarray(n)
+    return np.stack([n[..., 1] + 0.5 * n[..., 2], (np.sqrt(3.0) / 2.0) * n[..., 2]], axis=-1)
+
+
+def from_cartesian(xy):
+    """Inverse of `to_cartesian` (the result sums to 1; it may leave the triangle)."""
+    xy = np.asarray(xy)
+    n3 = xy[..., 1] * 2.0 / np.sqrt(3.0)
+    n2 = xy[..., 0] - 0.5 * n3
+    return np.stack([1.0 - n2 - n3, n2, n3], axis=-1)

@@ -1,0 +1,98 @@
+r"""The chemical Langevin equation: the large-P diffusion approximation of the jump process.
+
+Each directed hop h (bead from `src[h]` to `dst[h]` at rate $u_h = P F_h$) becomes drift plus
+independent Gaussian noise in the fractions $n = m/P$ (Itô):
+
+$$dn = f(n, B)\,dt + \frac{1}{\sqrt{P}}\sum_h (e_{dst(h)} - e_{src(h)})\sqrt{F_h(n)}\,dW_h ,$$
+
+with $f$ the core ODE. The noise is tangent to the simplex, so $\sum n = 1$ holds exactly;
+fluxes vanish for $n \le 0$ so the noise switches off at an empty box (the SDE can still
+step slightly below 0 in one Euler step; that is the approximation's, not a bug). Solved
+with diffrax's Euler–Maruyama at a fixed step.
+"""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._core import as_float64, check_fractions, is_concrete, require_x64
+from ._jump import hop_tables
+
+
+class LangevinPath(eqx.Module):
+    """Output of `simulate_langevin`: `ts` (K,), fractions `n` (K, N)."""
+
+    ts: jax.Array
+    n: jax.Array
+
+
+def _terms(model, P):
+    src, dst, wall = hop_tables(model)
+    E = np.zeros((model.n_boxes, len(src)))
+    E[dst, np.arange(len(src))] += 1.0
+    E[src, np.arange(len(src))] -= 1.0
+    E = jnp.asarray(E)
+
+    def drift(t, n, B):
+        return model.vector_field(n, B)
+
+    def diffusion(t, n, B):
+        B_hop = B * model.topology.wall_factors[wall]
+        F = model.flux(n[src], B_hop, model.n_boxes)
+        return E * jnp.sqrt(jnp.maximum(F, 0.0) / P)[None, :]
+
+    return drift, diffusion, len(src)
+
+
+def simulate_langevin(model, B, n0, ts, P, *, key, dt: float = 0.01):
+    r"""One run of the chemical Langevin SDE from fractions `n0`, saved at the times `ts`.
+
+    **Arguments:** `model`; `n0` (N,) fractions on the simplex; `ts` (K,) sorted times
+    >= 0; `B` scalar > 0 (may be traced); `P` beads (> 0; sets the noise $1/\sqrt{P}$);
+    `key`; `dt` — the fixed Euler–Maruyama step (strong order 1/2, weak order 1).
+
+    Pure; jit and vmap safe (vmap over `key` for many runs).
+    """
+    require_x64("simulate_langevin")
+    N = model.n_boxes
+    n0 = check_fractions("simulate_langevin", "n0", n0, N)
+    ts = as_float64("simulate_langevin", "ts", ts)
+    if is_concrete(ts) and (np.any(np.asarray(ts) < 0) or np.any(np.diff(np.asarray(ts)) < 0)):
+        raise ValueError(f"`simulate_langevin(ts=...)` needs sorted times T >= 0, got {np.asarray(ts).tolist()}.")
+    if not is_concrete(P) or not P > 0:
+        raise ValueError(f"`simulate_langevin` needs a concrete P > 0 beads, got P={P!r}.")
+    if not dt > 0:
+        raise ValueError(f"`simulate_langevin(dt=...)` must be > 0, got dt={dt!r}.")
+    B = as_float64("simulate_langevin", "B", B)
+    ts_max = float(np.max(np.asarray(ts))) if is_concrete(ts) else None
+    if ts_max is None:
+        raise ValueError("`simulate_langevin(ts=...)` must be concrete (it fixes the step count).")
+    n_steps = int(np.ceil(ts_max / dt)) + 16
+    return _solve(model, n0, ts, B, float(P), key, float(dt), n_steps)
+
+
+@eqx.filter_jit
+def _solve(model, n0, ts, B, P, key, dt, n_steps):
+    drift, diffusion, H = _terms(model, P)
+    # Fixed steps with no adjoint: the unsafe (non-resumable) Brownian path is exact here
+    # and much cheaper than a virtual Brownian tree.
+    bm = diffrax.UnsafeBrownianPath(shape=(H,), key=key)
+    terms = diffrax.MultiTerm(diffrax.ODETerm(drift), diffrax.ControlTerm(diffusion, bm))
+    sol = diffrax.diffeqsolve(
+        terms,
+        diffrax.Euler(),
+        t0=0.0,
+        t1=ts[-1],
+        dt0=dt,
+        y0=n0,
+        args=B,
+        saveat=diffrax.SaveAt(ts=ts),
+        max_steps=n_steps,
+        adjoint=diffrax.ForwardMode(),  # the unsafe path cannot be replayed backwards
+        throw=False,
+    )
+    return LangevinPath(ts=ts, n=sol.ys)
