@@ -129,7 +129,9 @@ def main():
     count = jnp.asarray(chunk)
     t0 = time.perf_counter()
     # Compile once, ahead of time, for the chunk shape every call of the sweep uses.
-    compiled = _settle_chunk.lower(model, all_B[:chunk], n0[:chunk], count, options, lanes).compile()
+    # (`_settle_chunk` is a granjax `compiled` program: its plain function under jax.jit.)
+    chunk_program = jax.jit(_settle_chunk.__wrapped__, static_argnames=("options", "lanes", "n_devices"))
+    compiled = chunk_program.lower(model, all_B[:chunk], n0[:chunk], count, options, lanes).compile()
     compile_s = time.perf_counter() - t0
     # The engine's counters, summed over the sweep's chunks (same compiled call).
     stats = {}

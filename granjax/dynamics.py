@@ -8,7 +8,7 @@ from ._core import lazy_exports
 
 
 _EXPORTS = {
-    "._dynamics": ("Equilibrium", "equilibrium", "Stability", "stability", "stability_label", "STATUS_NAMES", "Settled", "settle", "trajectory", "default_lanes", "settle_many", "Ramp", "first_crossing", "ramp", "default_direction", "STARTS", "initial_state", "default_chunk_size", "sweep", "largest_fraction",),
+    "._dynamics": ("Equilibrium", "equilibrium", "Stability", "stability", "stability_label", "STATUS_NAMES", "Settled", "settle", "trajectory", "default_lanes", "settle_many", "Ramp", "first_crossing", "ramp", "default_direction", "default_ramp_threshold", "STARTS", "initial_state", "default_chunk_size", "sweep", "largest_fraction",),
 }
 
 if TYPE_CHECKING:
@@ -28,6 +28,7 @@ if TYPE_CHECKING:
         first_crossing as first_crossing,
         ramp as ramp,
         default_direction as default_direction,
+        default_ramp_threshold as default_ramp_threshold,
         STARTS as STARTS,
         initial_state as initial_state,
         default_chunk_size as default_chunk_size,

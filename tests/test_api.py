@@ -24,7 +24,7 @@ NAMESPACES = {
               "STANDARD_GRAVITY", "TOPOLOGIES", "Topology", "automorphisms", "equal_walls", "flux_derivative",
               "mass_residual", "orbit_states", "subset_orbits", "tangent_basis", "tangent_jacobian"},
     "dynamics": {"Equilibrium", "Ramp", "STARTS", "STATUS_NAMES", "Settled", "Stability", "default_chunk_size",
-                 "default_direction", "default_lanes", "equilibrium", "first_crossing", "initial_state",
+                 "default_direction", "default_lanes", "default_ramp_threshold", "equilibrium", "first_crossing", "initial_state",
                  "largest_fraction", "ramp", "settle", "settle_many", "stability", "stability_label", "sweep",
                  "trajectory"},
     "bifurcation": {"Branch", "ContinuationSettings", "Diagram", "Family", "Fold", "SpecialPoints",

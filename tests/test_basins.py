@@ -208,6 +208,7 @@ def sobol_simplex(samples, seed):
     return np.diff(np.concatenate([np.zeros((samples, 1)), u, np.ones((samples, 1))], axis=1), axis=1)
 
 
+@pytest.mark.slow
 def test_n4_monte_carlo_error_is_honest_and_matches_sobol():
     model = gj.GranularModel(gj.Topology.cyclic(4))
     B, batches, size = 0.8, 8, 256
@@ -230,6 +231,7 @@ def test_n4_monte_carlo_error_is_honest_and_matches_sobol():
     assert abs(np.mean(qmc) - p) < 4 * np.hypot(pooled_err, qmc_err)
 
 
+@pytest.mark.slow
 def test_n4_basin_limits():
     # Independent anchors: below the N = 4 fold the uniform state is the only attractor;
     # above B = 1 it is unstable.

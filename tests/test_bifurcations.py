@@ -223,6 +223,7 @@ def mp_symmetry_breaking_points(guesses):
     return [mp.findroot(eqs, (mp.mpf(x), mp.mpf(B))) for x, B in guesses]
 
 
+@pytest.mark.slow
 def test_branch_points_off_the_uniform_state_to_1e12():
     # One continuation run down the mirror-symmetric branch from B = 1.03 (it passes both
     # points and the uniform state at B = 1) and detection on it. Steps are kept below the

@@ -69,11 +69,11 @@ def test_ramp_json_and_plot(capsys, tmp_path):
 
 @pytest.mark.parametrize("argv, message", [
     (["flow", "--boxes", "4", "--B", "0.8"], "flow diagrams need --boxes 3 (the triangle), got --boxes 4"),
-    (["flow", "--B", "-0.2"], "--B must be > 0, got '-0.2'"),
-    (["flow", "--B", "0.8", "--resolution", "0"], "--resolution must be >= 1"),
+    (["flow", "--B", "-0.2"], "--B needs B > 0, got B=-0.2."),
+    (["flow", "--B", "0.8", "--resolution", "0"], "argument --resolution: must be >= 1, got 0"),
     (["ramp", "--B", "0.5:1.5", "--rate", "0"], "--rate must be > 0, got '0'"),
     (["ramp", "--B", "1.5", "--rate", "1e-3"], "--B expects START:STOP, got '1.5'"),
-    (["ramp", "--B", "0:1.5", "--rate", "1e-3"], "--B START must be > 0"),
+    (["ramp", "--B", "0:1.5", "--rate", "1e-3"], "--B needs B > 0, got B=0.0."),
     (["ramp", "--B", "1.5:0.5", "--rate", "1e-3"], "--B needs STOP > START"),
 ])
 def test_cli_errors(capsys, argv, message):

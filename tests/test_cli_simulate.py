@@ -53,15 +53,15 @@ def test_frequency_with_kappa_equals_B_and_spin_down_and_record(tmp_path, capsys
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--beads", "0", "--B", "1", "--time", "1"], "--beads must be >= 1, got 0"),
-    (["--boxes", "1", "--beads", "5", "--B", "1", "--time", "1"], "needs N >= 2 boxes, got N=1"),
-    (["--beads", "5", "--B", "1", "--time", "-1"], "--time must be a finite time >= 0"),
-    (["--beads", "5", "--B", "1", "--time", "1", "--rate", "-2"], "--rate must be > 0"),
+    (["--beads", "0", "--B", "1", "--time", "1"], "argument --beads: must be >= 1, got 0"),
+    (["--boxes", "1", "--beads", "5", "--B", "1", "--time", "1"], "argument --boxes: must be >= 2, got 1"),
+    (["--beads", "5", "--B", "1", "--time", "-1"], "argument --time: must be >= 0, got '-1'"),
+    (["--beads", "5", "--B", "1", "--time", "1", "--rate", "-2"], "argument --rate: must be > 0, got '-2'"),
     (["--beads", "5", "--B", "1", "--time", "1", "--start", "peaked"], "--start 'peaked' is unknown"),
-    (["--beads", "5", "--B", "-1", "--time", "1"], "--B must be > 0"),
+    (["--beads", "5", "--B", "-1", "--time", "1"], "argument --B: must be > 0"),
     (["--beads", "5", "--time", "1"], "give exactly one of --B or --frequency"),
     (["--beads", "5", "--frequency", "20", "--time", "1"], "--frequency needs --kappa"),
-    (["--beads", "5", "--B", "1", "--time", "1", "--runs", "0"], "--runs must be >= 1"),
+    (["--beads", "5", "--B", "1", "--time", "1", "--runs", "0"], "argument --runs: must be >= 1, got 0"),
 ])
 def test_bad_arguments_are_named(args, message, capsys):
     code, _, err = in_process(capsys, *args)

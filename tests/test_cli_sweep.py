@@ -29,6 +29,7 @@ def test_sweep_json_keys_and_physics(tmp_path):
     assert plot.stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_single_B_value_and_power_flux():
     data = json.loads(granjax("sweep", "--boxes", "2", "--B", "1.5", "--start", "clustered",
                               "--flux", "power", "--alpha", "2", "--beta", "2", "--json").stdout)
@@ -44,8 +45,8 @@ def test_single_B_value_and_power_flux():
         (["--B", "0.5:1.5:0"], "--B COUNT must be >= 1"),
         (["--B", "a"], "--B expects a number, got 'a'"),
         (["--B", "0.5:1:2:3"], "--B expects a number or START:STOP:COUNT"),
-        (["--B", "-1"], "--B values must be > 0"),
-        (["--B", "1", "--boxes", "1"], "needs N >= 2 boxes, got N=1"),
+        (["--B", "-1"], "--B needs B > 0, got B=-1.0."),
+        (["--B", "1", "--boxes", "1"], "argument --boxes: must be >= 2, got 1"),
         (["--B", "1", "--topology", "star"], "unknown topology 'star'"),
         (["--B", "1", "--start", "peaked"], "--start 'peaked' is unknown"),
         (["--B", "1", "--alpha", "2"], "--alpha/--beta need --flux power"),

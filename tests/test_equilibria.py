@@ -14,7 +14,7 @@ def depleted_fraction_on_symmetry_line(B, lo, hi):
 
 
 @pytest.mark.parametrize("name", ["cyclic", "row"])
-@pytest.mark.parametrize("N", range(2, 9))
+@pytest.mark.parametrize("N", [2, 3, 4, 5] + [pytest.param(N, marks=pytest.mark.slow) for N in (6, 7, 8)])
 def test_uniform_state_loses_stability_at_B_equal_1(name, N):
     model = gj.GranularModel(gj.Topology.from_name(name, N))
     uniform = model.uniform_state()
@@ -85,8 +85,12 @@ def test_vmap_and_jit_match_loop_and_failures_are_flagged():
         single = gj.equilibrium(model, b, guess)
         np.testing.assert_allclose(batched.n[i], single.n, rtol=1e-14)
         assert bool(batched.converged[i])
-    # A guess on the sterile corner (F' = 0 in two boxes) is a singular start: flagged, not hidden.
-    bad = gj.equilibrium(model, 5.0, jnp.array([1.0, 0.0, 0.0]), max_steps=5)
+    # A guess on the sterile corner (F' = 0 in two boxes) is a singular start: refused on the
+    # host with a message that says where to start instead ...
+    with pytest.raises(ValueError, match=r"needs every fraction > 0, got \[1.0, 0.0, 0.0\]"):
+        gj.equilibrium(model, 5.0, jnp.array([1.0, 0.0, 0.0]), max_steps=5)
+    # ... and inside a traced program (no host check) it is flagged, not hidden.
+    bad = jax.jit(lambda g: gj.equilibrium(model, 5.0, g, max_steps=5))(jnp.array([1.0, 0.0, 0.0]))
     assert not bool(bad.converged)
 
 
@@ -98,6 +102,14 @@ def test_bad_inputs_are_named():
         gj.sweep(model, jnp.array([0.5, -2.0]), model.uniform_state())
     with pytest.raises(ValueError, match=r"must have shape \(3,\), got \(4,\)"):
         gj.equilibrium(model, 0.8, jnp.array([0.25, 0.25, 0.25, 0.25]))
+    # equilibrium refuses what sweep refuses (issue 14): off the simplex, or not finite.
+    for bad in ([0.9, 0.5, 0.5], [float("nan"), 0.5, 0.5]):
+        with pytest.raises(ValueError, match="n_guess=...\\)` (fractions must sum to 1|has non-finite)"):
+            gj.equilibrium(model, 0.9, jnp.array(bad))
+        with pytest.raises(ValueError, match="n0=...\\)` (fractions must sum to 1|has non-finite)"):
+            gj.sweep(model, 0.9, jnp.array(bad))
+        with pytest.raises(ValueError, match="stability\\(n=...\\)` (fractions must sum to 1|has non-finite)"):
+            gj.stability(model, 0.9, jnp.array(bad))
     with pytest.raises(TypeError, match=r"n_guess=...\)` has dtype float32"):
         gj.equilibrium(model, 0.8, np.array([0.4, 0.3, 0.3], dtype=np.float32))
     with pytest.raises(ValueError, match=r"fractions must sum to 1 .* got sum 1.1"):

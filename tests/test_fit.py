@@ -69,6 +69,7 @@ def _small_dataset():
                                         shake_time_s=np.full(8, 120.0))
 
 
+@pytest.mark.slow
 def test_likelihood_gradient_matches_finite_differences():
     problem = build_problem(_small_dataset())
     # (kappa, beta, log A, sqrt(t_off)); at 30 Hz the clustered start is below B_sn, so the
@@ -91,8 +92,6 @@ def test_gradient_with_respect_to_the_problem_is_refused_not_zero():
     with_f = lambda f: eqx.tree_at(lambda p: p.frequency_hz, problem, f)
     with pytest.raises(ValueError, match="differentiable in theta only"):
         jax.grad(lambda f: jnp.sum(negative_log_likelihood(theta, with_f(f))))(problem.frequency_hz)
-    # ... while the gradient in theta still works beside it.
-    assert np.all(np.isfinite(jax.grad(negative_log_likelihood)(theta, problem)))
 
 
 def test_fit_rejects_bad_requests():

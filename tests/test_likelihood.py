@@ -135,7 +135,8 @@ def test_pair_uniform_spread_matches_the_exact_product_form(B, P):
         assert ours == pytest.approx(P / (2 * g), rel=0.3 if B > 0.9 else 0.02)
 
 
-@pytest.mark.parametrize("B", [1.03, 1.085, 1.3])
+@pytest.mark.parametrize("B", [pytest.param(1.03, marks=pytest.mark.slow), 1.085,
+                               pytest.param(1.3, marks=pytest.mark.slow)])
 def test_pair_run_likelihood_at_equilibrium_is_the_exact_law(B):
     # A pair shaken long from uniform (A T = 3000 flux times), counted without spin-down:
     # the run likelihood over all m_1 = 0..P must be the zero-range stationary law,
@@ -156,6 +157,7 @@ def test_pair_run_likelihood_at_equilibrium_is_the_exact_law(B):
     assert 0.5 * np.abs(model - exact).sum() < 0.01  # total variation distance (measured 0.0014-0.0023)
 
 
+@pytest.mark.slow
 def test_pair_run_likelihood_is_continuous_through_the_pitchfork():
     # At B_bif the pair's uniform and clustered readings are one state: no jump in the
     # run likelihood (a jump would pin a fitted kappa to kappa = B_bif f^2 at a data
@@ -170,6 +172,7 @@ def test_pair_run_likelihood_is_continuous_through_the_pitchfork():
         assert across < 3 * beside + 1.0, (m, at)
 
 
+@pytest.mark.slow
 def test_uniform_spin_down_variance_matches_the_jump_process():
     # Exact P = 600 jump process, N = 2 from uniform at B0 = 0.8 (stationary after 30 flux
     # times), then a 4-flux-time stop: the count variance grows by the predicted factor
@@ -238,6 +241,7 @@ def test_uniform_exit_is_smooth_through_B_bif_and_vmaps():
     assert float(jax.jit(exit_point)(1.2)) == pytest.approx(1 / 3 - delta, abs=0.02 * delta)
 
 
+@pytest.mark.slow
 def test_run_likelihood_gradient_through_B_bif():
     # The shipped data has runs at exactly B = 1 for kappa = 625 (25 Hz): forward-mode
     # derivatives there against central differences, for uniform and clustered starts.

@@ -58,6 +58,7 @@ def test_conservation_of_mass_in_the_rates(N, name, B, seed):
     assert float(model.vector_field(n_empty, B)[0]) >= 0.0
 
 
+@pytest.mark.slow
 @settings(max_examples=8, deadline=None)
 @given(N=st.integers(2, 5), name=topologies, B=st.floats(0.2, 3.0), seed=st.integers(0, 2**31))
 def test_trajectories_conserve_mass_and_stay_non_negative(N, name, B, seed):

@@ -173,6 +173,7 @@ def test_classify_attractor_jit_vmap():
     assert np.asarray(jax.vmap(gj.phase_plane.classify_attractor)(final, settled)).tolist() == expected
 
 
+@pytest.mark.slow
 def test_basins_extremes():
     whole = gj.phase_plane.basin_map(RING, 0.72, resolution=16, refine=1)
     assert whole.fractions == pytest.approx({UNIFORM: 1.0}, abs=1e-12)
@@ -183,6 +184,7 @@ def test_basins_extremes():
     assert kites.sum() == pytest.approx(1.0, abs=1e-12)
 
 
+@pytest.mark.slow
 def test_uniform_basin_refinement_and_row_separatrices():
     # Grid at two refinements, and (for the row, whose curved arms rays cannot follow) the
     # independent separatrix area; the ring's is checked in tests/test_basins.py.
@@ -197,6 +199,7 @@ def test_uniform_basin_refinement_and_row_separatrices():
     assert abs(float(s.fraction) / fine.fractions[UNIFORM] - 1) < 0.005
 
 
+@pytest.mark.slow
 def test_uniform_basin_decreases_between_fold_and_one():
     fractions = [gj.phase_plane.basin_map(RING, B, resolution=16, refine=3).fractions.get(UNIFORM, 0.0)
                  for B in (0.74, 0.8, 0.88, 0.96)]

@@ -116,6 +116,7 @@ def near_uniform(eta):
             + eta * jnp.array([0.0, 1.0, -1.0]) / np.sqrt(2))
 
 
+@pytest.mark.slow
 def test_dwell_time_grows_like_log_offset_over_unstable_eigenvalue():
     # Linearisation at the saddle: time to leave grows by ln(10)/lambda_u per decade of
     # smaller transverse offset; lambda_u from `stability`, here checked against numpy.

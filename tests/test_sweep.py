@@ -61,6 +61,7 @@ def test_long_integration_agrees_with_newton(three_cyclic):
     np.testing.assert_allclose(ys[-1], eq.n, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_vmap_equals_loop_and_jit_equals_eager(three_cyclic):
     Bs = np.array([0.7, 0.85, 1.1])
     n0 = jnp.array([0.6, 0.25, 0.15])
@@ -73,6 +74,7 @@ def test_vmap_equals_loop_and_jit_equals_eager(three_cyclic):
     np.testing.assert_allclose(jitted.final, batched.final[1], rtol=1e-13, atol=1e-15)
 
 
+@pytest.mark.slow
 def test_row_topology_and_N2_pitchfork():
     pair = gj.GranularModel(gj.Topology.pair())
     r = gj.sweep(pair, np.array([0.9, 1.1, 2.0]), gj.initial_state(pair, "uniform", key=jax.random.key(1)))
@@ -93,6 +95,7 @@ def test_unreachable_steady_state_is_reported_not_hidden(three_cyclic):
     assert gj.dynamics.STATUS_NAMES[int(r.status[0])] == "time limit reached"
 
 
+@pytest.mark.slow
 def test_sharded_sweep_is_identical_to_single_device(tmp_path):
     script = textwrap.dedent(
         """

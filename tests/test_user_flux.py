@@ -92,7 +92,8 @@ def test_law_with_negative_flux_is_refused():
 
 
 @pytest.mark.parametrize("N,counts,clustered", [
-    (3, [12, 580, 8], False), (3, [12, 580, 8], True), (2, [250, 350], False)])
+    (3, [12, 580, 8], False), pytest.param(3, [12, 580, 8], True, marks=pytest.mark.slow),
+    pytest.param(2, [250, 350], False, marks=pytest.mark.slow)])
 def test_likelihood_through_the_generic_path_equals_the_closed_forms(N, counts, clustered):
     generic = L.LineModel(N, flux=GenericPower(jnp.asarray(2.0), jnp.asarray(2.1)))
     closed = L.LineModel(N, 2.0, 2.1)
@@ -139,6 +140,7 @@ def test_parameters_of_a_user_law():
     assert isinstance(line.flux, SoftWall) and float(line.flux.c) == 0.6
 
 
+@pytest.mark.slow
 def test_user_law_gradient_matches_finite_differences():
     # d(-log L)/dc through the generic path against central differences.
     ds = gj.CountsDataset.from_arrays(
@@ -287,17 +289,17 @@ def test_cli_fit_with_a_user_law(tmp_path):
 
 def test_fit_command_line_keeps_no_exported_programs(tmp_path):
     # `granjax fit` may run a user's law, which the exported programs' keys do not hash: it
-    # enables only the XLA cache (keyed on the compiled program itself).
-    code = ("import os, granjax._cli._program_cache as e\n"
-            "from granjax._cli.bifurcation import enable_compilation_cache\n"
-            "enable_compilation_cache(exported=False)\n"
-            "import jax\n"
+    # enables only the XLA cache (keyed on the compiled program itself); other actions both.
+    # A fit that fails on its data (after the cache is set up) shows which it enabled.
+    bad = tmp_path / "one.csv"
+    bad.write_text("frequency_hz,start,count_1,count_2,count_3\n25,uniform,200,200,200\n")
+    code = ("import os, sys, jax\n"
+            "from granjax._cli import main, _program_cache as e\n"
+            f"assert main(['fit', {str(bad)!r}, '--quiet']) == 2\n"
             "assert e._DIR is None, e._DIR\n"
             "assert jax.config.jax_compilation_cache_dir == os.environ['GRANJAX_CACHE_DIR']\n"
-            "enable_compilation_cache()\n"
+            "main(['bifurcation', '--B-range', '0:1'])\n"  # refused, after the cache is set up
             "assert e._DIR is not None\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                           env={**os.environ, "GRANJAX_CACHE_DIR": str(tmp_path)})
     assert done.returncode == 0, done.stderr
-    src = pathlib.Path("granjax/_cli/fit.py").read_text()
-    assert "enable_compilation_cache(exported=False)" in src and "enable_compilation_cache()" not in src

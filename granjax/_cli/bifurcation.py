@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._common import CLIError, add_model_arguments, emit_json, model_from_arguments, parse_range
+from ._common import CLIError, check_B, add_model_arguments, emit_json, integer, model_from_arguments, parse_range, positive
 
 
 def register(subparsers) -> None:
@@ -18,39 +18,11 @@ def register(subparsers) -> None:
     )
     add_model_arguments(p)
     p.add_argument("--B-range", default="0.05:2.0", help="START:STOP of the continuation in B")
-    p.add_argument("--max-points", type=int, default=400, help="buffer length per continuation run")
-    p.add_argument("--ds-max", type=float, default=0.05, help="largest arclength step")
+    p.add_argument("--max-points", type=integer(low=8, high=100_000), default=400, help="buffer length per continuation run")
+    p.add_argument("--ds-max", type=positive, default=0.05, help="largest arclength step")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", metavar="FILE", help="draw the diagram (stable solid, unstable dashed) to FILE")
     p.set_defaults(func=run)
-
-
-def enable_compilation_cache(*, exported: bool = True) -> None:
-    # The command line runs the same few programs again and again: a persistent XLA cache
-    # turns their compile time (seconds) into a load on every call after the first.
-    # `exported=False`: the XLA cache only (keyed on the compiled program itself, so always
-    # safe), not the `jax.export` artifacts, whose keys hash granjax's source but not a
-    # user's flux law (an edited law would load the program of its old formula).
-    import os
-
-    import jax
-
-    path = os.environ.get("GRANJAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "granjax-xla"))
-    if not path:  # GRANJAX_CACHE_DIR="" switches the cache off
-        return
-    try:
-        jax.config.update("jax_compilation_cache_dir", path)
-        # Every program, however quick to compile: the command line runs few, and a load
-        # from disk beats even a 0.1 s compile.
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    except Exception:  # an old jax without the option: just compile
-        pass
-    if not exported:
-        return
-    from granjax._cli import _program_cache as _exported
-
-    _exported.enable(path)
 
 
 def diagram_payload(diagram, B_range) -> dict:
@@ -99,13 +71,11 @@ def plot_diagram(diagram, path: str, *, title: str = "") -> None:
 def run(args) -> int:
     import granjax as gj
 
-    enable_compilation_cache()
     B = parse_range(args.B_range, "--B-range", default_count=2)
     if len(B) < 2:
         raise CLIError(f"--B-range expects START:STOP, got {args.B_range!r}")
     B_min, B_max = float(B[0]), float(B[-1])
-    if not B_min > 0:
-        raise CLIError(f"--B-range START must be > 0, got {B_min!r}")
+    check_B(B, "--B-range")
     if args.max_points < 10:
         raise CLIError(f"--max-points must be >= 10, got {args.max_points}")
     if not args.ds_max > 0:
@@ -113,8 +83,6 @@ def run(args) -> int:
     model = model_from_arguments(args)
     settings = gj.ContinuationSettings(max_points=args.max_points, ds_max=args.ds_max, B_min=B_min, B_max=B_max)
     diagram = gj.bifurcation_diagram(model, B_min, B_max, settings=settings)
-    if args.plot:
-        plot_diagram(diagram, args.plot)
     if args.json:
         emit_json(diagram_payload(diagram, (B_min, B_max)))
     else:
@@ -128,4 +96,6 @@ def run(args) -> int:
         for fam in diagram.families:
             print(f"branch {fam.label:<14} x{fam.multiplicity:<3} {len(fam.B)} points, "
                   f"B in [{fam.B.min():.4g}, {fam.B.max():.4g}], unstable directions {sorted(set(fam.unstable.tolist()))}")
+    if args.plot:
+        plot_diagram(diagram, args.plot)
     return 0 if diagram.converged else 1

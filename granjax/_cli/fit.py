@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-from ._common import CLIError, emit_json, parse_number
+from ._common import CLIError, emit_json, integer, parse_number, positive, seed
 
 
 def register(subparsers) -> None:
@@ -29,9 +29,9 @@ def register(subparsers) -> None:
                    "for power), rate, spin_down; default kappa, the law's shape parameters (beta only for power: "
                    "alpha is tied to kappa), rate, spin_down")
     p.add_argument("--no-spin-down", action="store_true", help="model counting without the spin-down bias")
-    p.add_argument("--starts", type=int, default=6, help="optimiser starts (run side by side)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the random starts")
-    p.add_argument("--shake-time", type=float, default=60.0,
+    p.add_argument("--starts", type=integer(low=1, high=64), default=6, help="optimiser starts (run side by side)")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the random starts")
+    p.add_argument("--shake-time", type=positive, default=60.0,
                    help="shaking time (s) for rows without shake_time_s")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", metavar="FILE", help="data over the fitted diagram, to FILE (PNG)")
@@ -113,12 +113,10 @@ def run(args) -> int:
     from granjax.inference import default_free, fit, flux_parameter_names, parameter_names, unfittable_note
     from granjax.inference import LineModel, line_equilibria
 
-    from .bifurcation import enable_compilation_cache
 
     law = load_flux_law(args.flux, args.flux_param)
     # The likelihood's compile (~20 s) is saved to disk (the XLA cache, keyed on the program,
     # so also safe for a user's law): a second fit of data of the same shape loads it.
-    enable_compilation_cache(exported=False)
     try:
         names = parameter_names(law)
     except (TypeError, ValueError) as error:
@@ -147,9 +145,12 @@ def run(args) -> int:
     bif_ok = bool(bif_ok)
     B_bif = float(B_bif) if bif_ok else float("nan")
     if dataset.n_boxes >= 3:
-        fold = gj.single_peak_fold(model)
-        sn_ok = bool(fold.converged)
-        B_sn = float(fold.B) if sn_ok else float("nan")
+        try:
+            fold = gj.single_peak_fold(model)
+            sn_ok = bool(fold.converged)
+            B_sn = float(fold.B) if sn_ok else float("nan")
+        except RuntimeError:  # no fold at the fitted law: reported null with the flag
+            sn_ok, B_sn = False, float("nan")
     else:  # N = 2 has a pitchfork (no fold): the two transitions coincide.
         sn_ok, B_sn = bif_ok, B_bif
     if not (bif_ok and sn_ok):
@@ -173,13 +174,14 @@ def run(args) -> int:
         "converged": result.converged,
         "non_identifiable": list(result.non_identifiable),
         "profile_intervals_95": {k: list(v) for k, v in result.profile_intervals.items()},
+        # Why an interval end is null (open) or an interval missing; empty when all closed.
+        "profile_interval_notes": dict(result.interval_notes),
+        "notes": list(result.notes),
         "start_losses": list(result.starts_losses),
         "starts_at_optimum": result.starts_at_optimum,
         "gradient_norm": result.gradient_norm,
         "spin_down_model": not args.no_spin_down,
     }
-    if args.plot:
-        _plot(args.plot, dataset, p, line, B_sn, B_bif, line_equilibria)
     if args.json:
         emit_json(payload)
     else:
@@ -187,6 +189,8 @@ def run(args) -> int:
             print(f"{name:>10} = {entry['value']:.6g} ± {entry['stderr']:.2g}")
         print(f"B_sn = {B_sn:.6g} (f = {payload['f_sn_hz']:.4g} Hz), B_bif = {B_bif:.6g} "
               f"(f = {payload['f_bif_hz']:.4g} Hz), loss = {result.loss:.6g}, converged = {result.converged}")
+    if args.plot:
+        _plot(args.plot, dataset, p, line, B_sn, B_bif, line_equilibria)
     return 0
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._common import CLIError, add_model_arguments, emit_json, model_from_arguments, parse_number
+from ._common import CLIError, check_B, add_model_arguments, emit_json, integer, model_from_arguments, parse_number
 
 
 def register(subparsers) -> None:
@@ -19,8 +19,12 @@ def register(subparsers) -> None:
     )
     add_model_arguments(p)
     p.add_argument("--B", required=True, help="the shaking parameter B (> 0)")
-    p.add_argument("--resolution", type=int, default=48, help="lattice cells per side")
-    p.add_argument("--refine", type=int, default=3, help="refinement levels at basin boundaries")
+    p.add_argument("--resolution", type=integer(low=1), default=48, help="lattice cells per side")
+    p.add_argument("--refine", type=integer(low=0, high=40), default=3, help="refinement levels at basin boundaries")
+    p.add_argument("--max-lattice", type=integer(low=1), default=None,
+                   help="largest finest lattice, in label entries (default 2^26); raise it to allow a finer map")
+    p.add_argument("--max-starts", type=integer(low=1), default=None,
+                   help="most starts settled at the base level (default 1,000,000)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", metavar="FILE", help="draw dn/dt on the line and the triangle to FILE (PNG)")
     p.set_defaults(func=run)
@@ -39,14 +43,19 @@ def run(args) -> int:
     from granjax.phase_plane import symmetry_line_zeros, triangle_equilibria
     from granjax.phase_plane import uniform_basin_separatrices
 
-    B = parse_number(args.B, "--B")
-    if not B > 0:
-        raise CLIError(f"--B must be > 0, got {args.B!r}")
+    B = float(check_B(parse_number(args.B, "--B"), "--B")[0])
     if args.boxes != 3:
         raise CLIError(f"flow diagrams need --boxes 3 (the triangle), got --boxes {args.boxes}")
     if args.resolution < 1 or args.refine < 0:
         raise CLIError(f"--resolution must be >= 1 and --refine >= 0, got {args.resolution}, {args.refine}")
     model = model_from_arguments(args)
+    # The basin map first: its size limits are checked before any other work.
+    limits = {k: v for k, v in (("max_lattice", args.max_lattice), ("max_starts", args.max_starts)) if v}
+    try:
+        basins = basin_map(model, B, resolution=args.resolution, refine=args.refine, **limits)
+    except ValueError as err:
+        raise CLIError(str(err).replace("raise max_lattice", "raise --max-lattice")
+                       .replace("raise max_starts", "raise --max-starts")) from None
     eq = triangle_equilibria(model, B)
     valid = np.asarray(eq.valid)
     residual = np.asarray(jax.vmap(lambda y: jnp.max(jnp.abs(model.vector_field(y, B))))(eq.n))
@@ -62,30 +71,8 @@ def run(args) -> int:
             "eigenvalues_imag_max": float(np.max(np.abs(eig.imag))),
             "residual": float(residual[k]),
         })
-    basins = basin_map(model, B, resolution=args.resolution, refine=args.refine)
     separatrices = uniform_basin_separatrices(model, B)
     uniform_by_separatrices = float(separatrices.fraction) if bool(separatrices.ok) else None
-    if args.plot:
-        import granjax.plots as pp
-
-        fig, (a1, a2) = pp.figure(1, 2, figsize=(9.0, 3.8))
-        line_model = model if model.topology.name == "cyclic" else gj.GranularModel(
-            gj.Topology.cyclic(3), model.flux)
-        n = np.linspace(0.0, 0.5, 400)
-        rates = np.asarray(gj.phase_plane.symmetry_line_rate(line_model, B, jnp.asarray(n)))
-        z = symmetry_line_zeros(line_model, B)
-        ok = np.asarray(z.valid)
-        pp.plot_line_rate(a1, n, rates, np.asarray(z.n)[ok], np.asarray(z.stable)[ok],
-                          np.asarray(z.n_unstable)[ok])
-        a1.set_title(f"seed eq. (6), B = {B:g}", fontsize=9)
-        field = jax.jit(jax.vmap(lambda y: model.vector_field(y, B)))
-        pp.plot_flow_triangle(a2, field, (np.asarray(eq.n)[valid], np.asarray(eq.stable)[valid],
-                                          np.asarray(eq.n_unstable)[valid]), basin=basins,
-                              title=f"{model.topology.name}, uniform basin "
-                                    f"{basins.fractions.get(0, 0.0):.4f}")
-        if uniform_by_separatrices is not None and 0.0 < uniform_by_separatrices < 1.0:
-            pp.plot_separatrices(a2, separatrices)
-        pp.save(fig, args.plot)
     if args.json:
         emit_json({
             "boxes": 3,
@@ -107,4 +94,25 @@ def run(args) -> int:
         print(f"(cells still mixed at the finest level: {basins.unresolved:.2e} of the area)")
         if uniform_by_separatrices is not None:
             print(f"basin uniform from the separatrices: {uniform_by_separatrices:.7f}")
+    if args.plot:
+        import granjax.plots as pp
+
+        fig, (a1, a2) = pp.figure(1, 2, figsize=(9.0, 3.8))
+        line_model = model if model.topology.name == "cyclic" else gj.GranularModel(
+            gj.Topology.cyclic(3), model.flux)
+        n = np.linspace(0.0, 0.5, 400)
+        rates = np.asarray(gj.phase_plane.symmetry_line_rate(line_model, B, jnp.asarray(n)))
+        z = symmetry_line_zeros(line_model, B)
+        ok = np.asarray(z.valid)
+        pp.plot_line_rate(a1, n, rates, np.asarray(z.n)[ok], np.asarray(z.stable)[ok],
+                          np.asarray(z.n_unstable)[ok])
+        a1.set_title(f"seed eq. (6), B = {B:g}", fontsize=9)
+        field = jax.jit(jax.vmap(lambda y: model.vector_field(y, B)))
+        pp.plot_flow_triangle(a2, field, (np.asarray(eq.n)[valid], np.asarray(eq.stable)[valid],
+                                          np.asarray(eq.n_unstable)[valid]), basin=basins,
+                              title=f"{model.topology.name}, uniform basin "
+                                    f"{basins.fractions.get(0, 0.0):.4f}")
+        if uniform_by_separatrices is not None and 0.0 < uniform_by_separatrices < 1.0:
+            pp.plot_separatrices(a2, separatrices)
+        pp.save(fig, args.plot)
     return 0

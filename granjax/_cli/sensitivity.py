@@ -35,9 +35,27 @@ def sensitivity_values(model):
         raise CLIError(f"sensitivity needs the eggers or power flux, got {type(flux).__name__}")
     topology = model.topology
     power = gj.GranularModel(topology, gj.PowerFlux(A=A, alpha=alpha, beta=beta))
-    fold = gj.single_peak_fold(power)
-    vals, jac, f, ok = power_fold_sensitivity(power, fold)
     names = ("B_sn", "B_bif", "ratio")
+    try:
+        fold = gj.single_peak_fold(power)
+    except RuntimeError as err:
+        # No fold (the pair's pitchfork is supercritical; some power laws have none) or no
+        # B_bif: reported as nulls with the reason, never as numbers.
+        B_bif, ok = gj.bifurcation_B(power)
+        payload = {
+            "boxes": model.n_boxes,
+            "topology": topology.name,
+            "flux": {"alpha": float(alpha), "beta": float(beta), "A": float(A)},
+            "B_sn": None, "n_sn": None,
+            "B_bif": float(B_bif) if bool(ok) else None,
+            "ratio": None,
+            "gradient": {k: {"alpha": None, "beta": None} for k in names},
+            "converged": {"B_sn": False, "B_bif": bool(ok)},
+            "fold_residual": None,
+            "note": str(err).replace("`single_peak_fold` ", "").replace("`single_peak_fold`: ", ""),
+        }
+        return payload, None
+    vals, jac, f, ok = power_fold_sensitivity(power, fold)
     payload = {
         "boxes": model.n_boxes,
         "topology": topology.name,
@@ -54,21 +72,25 @@ def sensitivity_values(model):
 
 
 def run(args) -> int:
-    from .bifurcation import enable_compilation_cache
-
-    enable_compilation_cache()
     model = model_from_arguments(args)
     payload, fold = sensitivity_values(model)
-    if args.plot:
-        _plot_ratio(model, payload, fold, args.plot)
     if args.json:
         emit_json(payload)
+    elif payload["B_sn"] is None:
+        print(f"no fold: {payload['note']}")
+        print(f"B_bif = {payload['B_bif']}")
     else:
         print(f"B_sn  = {payload['B_sn']:.15g}   n_sn = {np.round(payload['n_sn'], 15).tolist()}")
         print(f"B_bif = {payload['B_bif']:.15g}")
         print(f"ratio = {payload['ratio']:.15g}")
         for k, g in payload["gradient"].items():
             print(f"d{k}/dalpha = {g['alpha']:.15g}   d{k}/dbeta = {g['beta']:.15g}")
+    if args.plot and fold is None:
+        raise CLIError(f"no plot: {payload['note']}")
+    if args.plot:
+        _plot_ratio(model, payload, fold, args.plot)
+    if fold is None:  # a model without a fold is an answer, not a failure
+        return 0 if payload["converged"]["B_bif"] else 1
     ok = all(payload["converged"].values())
     return 0 if ok else 1
 

@@ -6,7 +6,10 @@ import sys
 
 import numpy as np
 
-from ._common import Progress, add_model_arguments, emit_json, model_from_arguments, parse_range, CLIError
+from ._common import CLIError, check_B, Progress, add_model_arguments, emit_json, integer, model_from_arguments, parse_range, positive, seed
+
+
+MAX_ELEMENTS = 4_000_000
 
 
 def register(subparsers) -> None:
@@ -20,13 +23,15 @@ def register(subparsers) -> None:
     p.add_argument("--B", required=True, help="B values: a number or START:STOP:COUNT (both ends included)")
     p.add_argument("--start", default="uniform",
                    help="uniform, clustered, or both comma-separated (uniform,clustered)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the uniform start's 1e-6 perturbation")
-    p.add_argument("--rtol", type=float, default=1e-8, help="ODE relative tolerance")
-    p.add_argument("--atol", type=float, default=1e-10, help="ODE absolute tolerance")
-    p.add_argument("--t-max", type=float, default=1e7, help="longest integration time (model units)")
-    p.add_argument("--chunk-size", type=int, default=None, help="elements per compiled call (default: 32 x lanes: 4096 on CPU, 524288 on GPU)")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the uniform start's 1e-6 perturbation")
+    p.add_argument("--rtol", type=positive, default=1e-8, help="ODE relative tolerance")
+    p.add_argument("--atol", type=positive, default=1e-10, help="ODE absolute tolerance")
+    p.add_argument("--t-max", type=positive, default=1e7, help="longest integration time (model units)")
+    p.add_argument("--chunk-size", type=integer(low=1), default=None, help="elements per compiled call (default: 32 x lanes: 4096 on CPU, 524288 on GPU)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", metavar="FILE", help="draw the largest fraction against B to FILE (PNG)")
+    p.add_argument("--max-elements", type=integer(low=1), default=None,
+                   help="refuse sweeps of more (B, start) elements than this (default 4,000,000)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=run)
 
@@ -36,15 +41,22 @@ def run(args) -> int:
 
     import granjax as gj
 
-    B = parse_range(args.B, "--B")
-    if np.any(B <= 0):
-        raise CLIError(f"--B values must be > 0, got min {float(B.min())!r} from {args.B!r}")
+    limit = args.max_elements or MAX_ELEMENTS
+    B = parse_range(args.B, "--B", max_count=limit, limit_option="--max-elements")
+    B = check_B(B, "--B")
     starts = [s.strip() for s in args.start.split(",") if s.strip()]
+    if not starts:
+        raise CLIError(f"--start needs at least one of {', '.join(gj.dynamics.STARTS)}, got {args.start!r}")
     for s in starts:
         if s not in gj.dynamics.STARTS:
             raise CLIError(f"--start {s!r} is unknown; choose from {', '.join(gj.dynamics.STARTS)}")
     if args.chunk_size is not None and args.chunk_size < 1:
         raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    elements = len(B) * len(starts)
+    if elements > limit:
+        raise CLIError(f"{len(B):,} B values x {len(starts)} start(s) = {elements:,} elements, more than "
+                       f"--max-elements {limit:,} (about a minute per million on 2 cores); ask for fewer "
+                       "or raise --max-elements")
     model = model_from_arguments(args)
     key = jax.random.key(args.seed)
     all_B = np.concatenate([B] * len(starts))
@@ -57,12 +69,6 @@ def run(args) -> int:
     result = gj.sweep(model, all_B, n0, chunk_size=args.chunk_size, progress=progress,
                       rtol=args.rtol, atol=args.atol, t_max=args.t_max)
     converged = result.converged & result.stable
-    if args.plot:
-        import granjax.plots as gp
-
-        ax = gp.plot_sweep(all_B, result.final, start_of, converged,
-                           title=f"N={model.n_boxes} {model.topology.name}")
-        gp.save(ax, args.plot)
     n_bad = int((~converged).sum())
     if n_bad:
         print(f"granjax sweep: {n_bad} of {len(all_B)} elements did not reach a stable equilibrium "
@@ -84,4 +90,10 @@ def run(args) -> int:
         peak = result.final.max(axis=-1)
         for b, s, p, ok in zip(all_B, start_of, peak, converged):
             print(f"B={b:.6g} start={s} largest_fraction={p:.10f} {'ok' if ok else 'NOT CONVERGED'}")
+    if args.plot:
+        import granjax.plots as gp
+
+        ax = gp.plot_sweep(all_B, result.final, start_of, converged,
+                           title=f"N={model.n_boxes} {model.topology.name}")
+        gp.save(ax, args.plot)
     return 0

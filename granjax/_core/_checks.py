@@ -57,22 +57,55 @@ def check_n_boxes(where: str, N) -> int:
     return int(N)
 
 
-def check_positive_B(where: str, B):
-    """B must be > 0: checked on the host when concrete, with `eqx.error_if` when traced."""
+TINY_B = float(np.finfo(np.float64).tiny)  # below it B is subnormal, flushed to 0 by XLA
+
+
+def check_positive_B(where: str, B, *, traced: bool = True):
+    """B must be finite and > 0 (a normal float64, >= 2.2e-308, since XLA flushes subnormal
+    numbers to zero): checked on the host when concrete, with `eqx.error_if` when traced
+    (unless `traced=False`: a traced check is a host callback, which also keeps XLA's
+    persistent cache from storing the program)."""
     B = as_float64(where, "B", B)
     if is_concrete(B):
-        bad = np.asarray(B)
-        if np.any(~(bad > 0)):
-            first = bad.reshape(-1)[np.argmax(~(bad.reshape(-1) > 0))]
-            raise ValueError(f"`{where}` needs B > 0, got B={float(first)!r}.")
+        flat = np.asarray(B).reshape(-1)
+        bad = ~(flat >= TINY_B) | ~np.isfinite(flat)
+        if np.any(bad):
+            first = float(flat[np.argmax(bad)])
+            rule = "finite" if np.isinf(first) else f"at least {TINY_B:.3g}" if 0 < first < TINY_B else ""
+            raise ValueError(f"`{where}` needs B > 0{f' ({rule})' if rule else ''}, got B={first!r}.")
         return B
-    return eqx.error_if(B, ~(B > 0), f"`{where}` needs B > 0 (a traced B was <= 0 or NaN).")
+    if not traced:
+        return B
+    return eqx.error_if(B, ~(B >= TINY_B) | ~jnp.isfinite(B),
+                        f"`{where}` needs B > 0 (a traced B was <= 0, subnormal, inf or NaN).")
 
 
-def check_fractions(where: str, name: str, n, N: int, *, atol: float = 1e-12):
-    """Check a state of N box fractions: right length, non-negative, summing to 1.
+def check_tolerance(where: str, name: str, value) -> float:
+    """A solver tolerance or time limit: a finite number > 0 (host-side)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"`{where}({name}=...)` must be a number, got {value!r}.") from None
+    if not (np.isfinite(v) and v > 0):
+        raise ValueError(f"`{where}({name}=...)` must be finite and > 0, got {value!r}.")
+    return v
 
-    Nothing is renormalised: a state that does not satisfy the rules is refused.
+
+def check_count(where: str, name: str, value, *, minimum: int = 1) -> int:
+    """An integer setting (steps, points, runs) >= `minimum` (host-side)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"`{where}({name}=...)` must be an integer, got {value!r}.")
+    if value < minimum:
+        raise ValueError(f"`{where}({name}=...)` must be >= {minimum}, got {value}.")
+    return int(value)
+
+
+def check_fractions(where: str, name: str, n, N: int, *, atol: float = 1e-12, traced: bool = True):
+    """Check a state of N box fractions: right length, finite, non-negative, summing to 1.
+
+    Nothing is renormalised: a state that does not satisfy the rules is refused. A traced
+    state is checked with `eqx.error_if` unless `traced=False` (for functions that solvers
+    call inside their own programs on states that are not the user's).
     """
     n = as_float64(where, name, n)
     if n.shape[-1:] != (N,):
@@ -94,6 +127,8 @@ def check_fractions(where: str, name: str, n, N: int, *, atol: float = 1e-12):
                 f"`{where}({name}=...)` fractions must sum to 1 (to {atol:g}), got sum {float(worst)!r}; "
                 "granjax does not renormalise."
             )
+        return n
+    if not traced:
         return n
     bad = jnp.any(n < 0) | jnp.any(jnp.abs(jnp.sum(n, axis=-1) - 1.0) > atol)
     return eqx.error_if(n, bad, f"`{where}({name}=...)` must be non-negative and sum to 1.")

@@ -9,7 +9,7 @@ _EXPORTS = {
     "._equilibria": ("Equilibrium", "equilibrium", "Stability", "stability", "stability_label",),
     "._integrate": ("STATUS_NAMES", "Settled", "settle", "trajectory",),
     "._lanes": ("default_lanes", "settle_many",),
-    "._ramp": ("Ramp", "first_crossing", "ramp", "default_direction",),
+    "._ramp": ("Ramp", "first_crossing", "ramp", "default_direction", "default_ramp_threshold",),
     "._sweep": ("STARTS", "initial_state", "default_chunk_size", "sweep", "largest_fraction",),
 }
 
@@ -36,6 +36,7 @@ if TYPE_CHECKING:
         first_crossing as first_crossing,
         ramp as ramp,
         default_direction as default_direction,
+        default_ramp_threshold as default_ramp_threshold,
     )
     from ._sweep import (
         STARTS as STARTS,

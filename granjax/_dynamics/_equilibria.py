@@ -5,10 +5,11 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 
 from .._core import eigvals
-from .._core import as_float64, check_positive_B, require_x64
+from .._core import as_float64, check_fractions, check_positive_B, is_concrete, require_x64
 from .._model import GranularModel, mass_residual, tangent_jacobian
 
 
@@ -44,15 +45,26 @@ def equilibrium(
     never raises on solver failure — failures show as `converged=False` per element.
 
     **Arguments:** `model`; `B` (scalar > 0); `n_guess` (N,) float64 state to start from
-    (need not sum to 1); `rtol`, `atol` — Newton's step tolerances; `max_steps`;
+    (on the simplex: finite, every fraction > 0, summing to 1 within 1e-9; a concrete guess that is not is refused); `rtol`, `atol` — Newton's step tolerances; `max_steps`;
     `residual_tol` — largest max|dn/dt| accepted as converged.
     """
     require_x64("equilibrium")
-    B = check_positive_B("equilibrium", B)
+    # Traced B is not checked here: `settle` polishes with this function inside its own
+    # programs (a B <= 0 there gives converged=False, never a number).
+    B = check_positive_B("equilibrium", B, traced=False)
     n_guess = as_float64("equilibrium", "n_guess", n_guess)
     N = model.n_boxes
     if n_guess.shape != (N,):
         raise ValueError(f"`equilibrium(n_guess=...)` must have shape ({N},), got {n_guess.shape}.")
+    # The same rule as `settle` and `sweep`: a guess is a state on the simplex.
+    n_guess = check_fractions("equilibrium", "n_guess", n_guess, N, atol=1e-9, traced=False)
+    if is_concrete(n_guess) and np.any(np.asarray(n_guess) <= 0):
+        # An empty box is a boundary point where F = F' = 0: Newton's matrix is singular
+        # there (and so is the implicit gradient's solve), and no equilibrium lies on it.
+        raise ValueError(
+            f"`equilibrium(n_guess=...)` needs every fraction > 0, got {np.asarray(n_guess).tolist()}: "
+            "an empty box is a singular point of Newton's method; start inside the simplex "
+            "(e.g. from `settle(...).final`, or a guess such as [0.9, 0.05, 0.05]).")
     solver = optx.Newton(rtol=rtol, atol=atol)
     sol = optx.root_find(
         mass_residual,
@@ -91,7 +103,7 @@ def stability(model: GranularModel, B, n, *, tol: float = 1e-12) -> Stability:
     the state neither `stable` nor counted as unstable.
     """
     require_x64("stability")
-    n = as_float64("stability", "n", n)
+    n = check_fractions("stability", "n", n, model.n_boxes, atol=1e-9, traced=False)
     Jt = tangent_jacobian(model, B, n)
     eig = eigvals(Jt)
     eig = eig[jnp.argsort(-eig.real)]

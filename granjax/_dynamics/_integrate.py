@@ -16,8 +16,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._core import eig
-from .._core import as_float64, check_fractions, check_positive_B, require_x64
+from .._core import (as_float64, check_count, check_fractions, check_positive_B, check_tolerance, eig,
+                     refuse_derivatives, require_x64)
 from ._equilibria import equilibrium, stability
 from .._model import GranularModel, mass_residual, tangent_basis, tangent_jacobian
 
@@ -129,6 +129,32 @@ def _conclude_round(model, B, y_end, t_end, t_used, at_rest, time_limit, max_ste
     )
 
 
+_POSITIVE_OPTIONS = ("t_max", "rtol", "atol", "steady_tol", "kick_min", "kick_max")
+_COUNT_OPTIONS = {"max_steps": 1, "max_kicks": 0, "service": 1, "patience": 1}
+
+
+NOT_DIFFERENTIABLE = (
+    "{where} is not differentiable (its end state comes from integration, kicks and a "
+    "nonsymmetric eigen-decomposition); differentiate `equilibrium(model, B, final)` at the "
+    "settled state instead, which has implicit gradients")
+
+
+def check_settle_options(where: str, options: dict) -> None:
+    """Refuse, on the host, settings of `settle` that no solve can honour: tolerances and
+    times that are not finite and > 0, step and kick counts below their minimum, and names
+    `settle` does not know. Traced values (a vmapped tolerance) are left to the solver."""
+    for name, value in options.items():
+        if isinstance(value, jax.core.Tracer) or value is None:
+            continue
+        if name in _POSITIVE_OPTIONS:
+            check_tolerance(where, name, value)
+        elif name in _COUNT_OPTIONS:
+            check_count(where, name, value, minimum=_COUNT_OPTIONS[name])
+        else:
+            known = ", ".join(_POSITIVE_OPTIONS + tuple(_COUNT_OPTIONS))
+            raise TypeError(f"`{where}` got an unknown option {name}={value!r}; settle's options are {known}.")
+
+
 def settle(
     model: GranularModel,
     B,
@@ -158,9 +184,13 @@ def settle(
     loop's wait for its slowest element.
     """
     require_x64("settle")
+    check_settle_options("settle", dict(t_max=t_max, rtol=rtol, atol=atol, steady_tol=steady_tol,
+                                        max_steps=max_steps, max_kicks=max_kicks, kick_min=kick_min,
+                                        kick_max=kick_max))
     B = check_positive_B("settle", B)
     N = model.n_boxes
     n0 = check_fractions("settle", "n0", n0, N, atol=1e-9)
+    model, B, n0 = refuse_derivatives((model, B, n0), NOT_DIFFERENTIABLE.format(where="settle"))
     max_kicks = N if max_kicks is None else max_kicks
     term = diffrax.ODETerm(_field)
     solver = diffrax.Tsit5()

@@ -46,8 +46,8 @@ import diffrax
 import jax
 import jax.numpy as jnp
 
-from .._core import check_fractions, check_positive_B, require_x64
-from ._integrate import STATUS_SOLVER_FAILED, Settled, _conclude_round, _field
+from .._core import check_fractions, check_positive_B, refuse_derivatives, require_x64
+from ._integrate import NOT_DIFFERENTIABLE, STATUS_SOLVER_FAILED, Settled, _conclude_round, _field, check_settle_options
 from .._model import GranularModel, mass_residual
 
 
@@ -213,9 +213,13 @@ def settle_many(
     Pure; jit/vmap safe; failures are per-element `status` codes, never exceptions.
     """
     require_x64("settle_many")
+    check_settle_options("settle_many", dict(t_max=t_max, rtol=rtol, atol=atol, steady_tol=steady_tol,
+                                             max_steps=max_steps, max_kicks=max_kicks, kick_min=kick_min,
+                                             kick_max=kick_max))
     N = model.n_boxes
     B = check_positive_B("settle_many", jnp.asarray(B))
     n0 = check_fractions("settle_many", "n0", n0, N, atol=1e-9)
+    model, B, n0 = refuse_derivatives((model, B, n0), NOT_DIFFERENTIABLE.format(where="settle_many"))
     M = B.shape[0]
     if B.ndim != 1 or n0.shape != (M, N):
         raise ValueError(f"`settle_many` needs B of shape (M,) and n0 of shape (M, {N}), got {B.shape} and {n0.shape}.")

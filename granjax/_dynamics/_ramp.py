@@ -3,10 +3,13 @@ r"""Quasi-static ramps of B: the hysteresis loop of the seed's Fig. 2, traced in
 B is raised linearly from `B_low` to `B_high` at `rate` and lowered back at the same rate,
 while the state follows
 
-$$\frac{dn}{dt} = f(n, B(t)) + \sigma v ,$$
+$$\frac{dn_k}{dt} = f_k(n, B(t)) + \sigma N n_k \Big(v_k - \sum_j n_j v_j\Big) ,$$
 
-with $f$ the model's vector field and $\sigma v$ a small constant imperfection along a
-fixed zero-sum unit vector $v$ (mass is conserved). Without it the exactly uniform state
+with $f$ the model's vector field and a small imperfection along a fixed zero-sum unit
+vector $v$. The imperfection sums to zero (mass is conserved), equals $\sigma v$ at the
+uniform state, and vanishes in an empty box, so no setting of σ can push a fraction
+below 0 (a plain constant $\sigma v$ does, in the clustered regime where the empty boxes'
+inflow is tiny). Without it the exactly uniform state
 is an equilibrium for every B and is never left; a *constant* forcing (rather than a
 one-off kick) keeps the distance from the uniform state at ~σ/|λ| during the stable part
 of the ramp, so the memory of the stable phase (the slow-passage delay, which does not
@@ -39,6 +42,11 @@ def default_direction(N: int) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+def default_ramp_threshold(N: int) -> float:
+    """The default switching threshold on max n: a quarter of the way from 1/N to 1."""
+    return 1.0 / N + (1.0 - 1.0 / N) / 4.0
+
+
 class Ramp(eqx.Module):
     """Result of `ramp`; under vmap each field gains a leading axis.
 
@@ -59,7 +67,10 @@ class Ramp(eqx.Module):
 
 def _ramp_field(t, y, args):
     model, B_start, slope, forcing = args
-    return model.vector_field(y, B_start + slope * t) + forcing
+    # The replicator form of the constant imperfection (module docstring): zero-sum, equal
+    # to `forcing` at n = 1/N, zero for an empty box.
+    imperfection = y.shape[-1] * y * (forcing - jnp.dot(y, forcing))
+    return model.vector_field(y, B_start + slope * t) + imperfection
 
 
 def first_crossing(B, order, threshold, *, upward: bool):
@@ -84,11 +95,14 @@ def ramp(model: GranularModel, B_low, B_high, rate, *, perturbation=1e-10, direc
     switching values are interpolated between them: ΔB = (B_high - B_low)/(points - 1));
     `threshold` on max n (default $1/N + (1 - 1/N)/4$, 0.5 for N = 3); ODE `rtol`, `atol`,
     `max_steps` (each leg takes ~ (B_high - B_low)/rate / 10 steps: raise it for slow ramps).
+    A leg on which max n never crosses `threshold` (too fast a ramp, too narrow a range)
+    gives NaN for its switching value, never a number.
 
     **Returns:** `Ramp`. Pure; jit/vmap safe (e.g. vmap over `rate`).
 
     **Raises:** `ValueError` naming the value for B_low <= 0, B_high <= B_low, rate <= 0,
-    σ < 0, or a direction of the wrong length or with non-zero sum.
+    σ < 0, a threshold outside (1/N, 1), or a direction of the wrong length or with
+    non-zero sum.
     """
     require_x64("ramp")
     N = model.n_boxes
@@ -110,7 +124,12 @@ def ramp(model: GranularModel, B_low, B_high, rate, *, perturbation=1e-10, direc
         raise ValueError(f"`ramp(direction=...)` must sum to 0 (mass conservation), got sum {float(jnp.sum(v))!r}.")
     v = v / jnp.linalg.norm(v)
     y0 = model.uniform_state() if n0 is None else check_fractions("ramp", "n0", n0, N, atol=1e-9)
-    threshold = 1.0 / N + (1.0 - 1.0 / N) / 4.0 if threshold is None else threshold
+    threshold = default_ramp_threshold(N) if threshold is None else threshold
+    if is_concrete(threshold) and not (1.0 / N < float(threshold) < 1.0):
+        # max n is >= 1/N on the simplex and reaches 1 only in the limit: outside (1/N, 1)
+        # the crossing could never be found.
+        raise ValueError(f"`ramp(threshold=...)` must lie strictly between 1/N = {1.0 / N:.4g} and 1, "
+                         f"got {float(threshold)!r}.")
     duration = (B_high - B_low) / rate
     ts = jnp.linspace(0.0, 1.0, points) * duration
 

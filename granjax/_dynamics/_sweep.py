@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .._core import as_float64, check_fractions, check_positive_B, require_x64
-from ._integrate import Settled, settle
+from .._core import as_float64, check_fractions, check_positive_B, compiled, require_x64
+from ._integrate import Settled, check_settle_options, settle
 from ._lanes import _settle_groups, default_lanes
 from .._model import GranularModel
 
@@ -77,7 +77,7 @@ def _shard(batch_arrays, n_devices):
     return [jax.device_put(x, sharding) for x in batch_arrays]
 
 
-@functools.partial(jax.jit, static_argnames=("options", "lanes", "n_devices"))
+@compiled  # options, lanes and n_devices are static (not arrays)
 def _settle_chunk(model, B, n0, count, options, lanes, n_devices=1):
     """`settle_many` on one chunk of fixed shape, its first `count` elements real, and the
     engine's counters (see `settle_many(with_stats=True)`). With
@@ -123,6 +123,11 @@ def sweep(
     Errors for one element never stop the others: read `status`.
     """
     require_x64("sweep")
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves((model, B, n0))):
+        raise TypeError("`sweep` is a host-side driver (chunks, progress, numpy results) and cannot "
+                        "be traced by jit, vmap or grad; inside traced code use `settle_many` (or "
+                        "`settle`), and for gradients `equilibrium` at the settled states.")
+    check_settle_options("sweep", settle_options)
     N = model.n_boxes
     B = check_positive_B("sweep", jnp.atleast_1d(as_float64("sweep", "B", B)))
     n0 = as_float64("sweep", "n0", n0)

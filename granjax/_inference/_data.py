@@ -80,6 +80,8 @@ def _as_decimal(value):
     if isinstance(value, (bool, np.bool_)):
         return None
     if isinstance(value, str):
+        if "_" in value:  # Decimal (like int and float) reads "2_1" as 21; a CSV number has no "_"
+            return None
         try:
             d = Decimal(value.strip())
         except InvalidOperation:
@@ -438,7 +440,10 @@ def _build(table, columns, N, locate: Callable[[int, str], str], *, source, line
             if c is None:
                 fail(i, col, f"counts must be non-negative integers, got {_show(cell)}.")
             counts[i, k] = c
-        row_total = int(counts[i].sum())
+        row_total = sum(int(c) for c in counts[i])  # Python ints: an int64 sum could wrap
+        if row_total > _INT64_MAX:
+            fail(i, span, f"the counts sum to {row_total}, beyond the largest 64-bit integer "
+                          f"({_INT64_MAX}); no shaker holds that many beads, so check the file.")
         if row_total == 0:
             fail(i, span, "the counts sum to 0; a run needs at least one bead.")
         # n_boxes

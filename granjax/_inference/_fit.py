@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._core import require_x64
+from .._core import check_tolerance, refuse_derivatives, require_x64
 from .._model import AbstractFlux, PowerFlux
 from ._likelihood import LineModel, run_log_likelihood
 
@@ -202,27 +202,14 @@ def negative_log_likelihood(theta, problem: Problem):
     frequencies or a flux law's fields) is refused with a `ValueError`: to vary a law's
     field, free it (`fit(..., free=...)`) so that it becomes a coordinate of `theta`.
     """
-    problem = jax.tree_util.tree_map(
-        lambda x: _not_differentiated(x) if eqx.is_inexact_array(x) else x, problem)
+    problem = refuse_derivatives(problem, PROBLEM_NOT_DIFFERENTIABLE)
     return _negative_log_likelihood_theta(theta, problem)
 
 
-@jax.custom_jvp
-def _not_differentiated(x):
-    return x
-
-
-def _refuse_problem_tangent(primals, tangents):
-    (x,), (t,) = primals, tangents
-    if not isinstance(t, jax.custom_derivatives.SymbolicZero):
-        raise ValueError(
-            "negative_log_likelihood is differentiable in theta only; a derivative with "
-            "respect to the problem (data or flux-law fields) was asked for: free the "
-            "parameter in the fit instead (fit(..., free=...)).")
-    return x, t
-
-
-_not_differentiated.defjvp(_refuse_problem_tangent, symbolic_zeros=True)
+PROBLEM_NOT_DIFFERENTIABLE = (
+    "negative_log_likelihood is differentiable in theta only; a derivative with respect to "
+    "the problem (data or flux-law fields) was asked for: free the parameter in the fit "
+    "instead (fit(..., free=...)).")
 
 
 @jax.custom_vjp
@@ -265,6 +252,8 @@ class FitResult(eqx.Module):
     starts_losses: tuple
     starts_at_optimum: int  # starts that ended within STARTS_AGREE of the best loss
     profile_intervals: dict
+    interval_notes: dict  # name -> why an interval is open or missing
+    notes: tuple  # what else the fit found worth saying (non-finite curvature, ...)
     iterations: int
     gradient_norm: float
     starts_parameters: tuple  # each start's end point (internal coordinates of `free`)
@@ -304,6 +293,7 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
     """The data of `dataset` as arrays, with the flux law `flux` (default `PowerFlux()`;
     any `AbstractFlux`, whose scalar float fields become parameters, their values the
     start point) and the free parameters (default `default_free(flux)`)."""
+    default_shake_time_s = check_tolerance("build_problem", "default_shake_time_s", default_shake_time_s)
     require_x64("fit")
     law = _shape_law(PowerFlux() if flux is None else flux)
     shape_names = flux_parameter_names(law)
@@ -319,7 +309,8 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
         free = tuple(f for f in free if f != "spin_down")
     if dataset.n_boxes not in (2, 3):
         raise ValueError(f"`fit` supports N = 2 (pair) and N = 3 (ring) datasets; got N={dataset.n_boxes}.")
-    if dataset.topology not in (None, "cyclic", "pair"):
+    # For two boxes the ring, the row and the pair are one wall (data/README.md).
+    if dataset.topology not in (None, "cyclic", "pair") and not (dataset.n_boxes == 2 and dataset.topology == "row"):
         raise ValueError(f"`fit` needs the pair or the 3-ring; the dataset has topology {dataset.topology!r}.")
     values = dict(DEFAULTS)
     values.update({n: float(getattr(law, n)) for n in shape_names})
@@ -551,6 +542,9 @@ def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
     problem = build_problem(dataset, free=free, fixed=fixed, use_spin_down=use_spin_down,
                             default_shake_time_s=default_shake_time_s, flux=flux)
     free = problem.free
+    if len(dataset) < len(free):
+        raise ValueError(f"`fit` has {len(dataset)} run(s) for {len(free)} free parameters {list(free)}: "
+                         "measure more runs, or fix some parameters (free=...)")
     if profile is None:
         profile = ("kappa",) + problem.flux_names
     rng = np.random.default_rng(seed)
@@ -587,9 +581,16 @@ def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
     best = int(np.nanargmin(np.where(finite, values, np.inf)))
     theta, value, gnorm = thetas[best], float(values[best]), float(gnorms[best])
     H = hessian_by_differences(evaluate, theta)[0]
-    if not np.all(np.isfinite(H)):
-        raise RuntimeError(f"the difference Hessian at the optimum is not finite (loss {value}, parameters "
-                           f"{dict(zip(free, theta.tolist()))}); the likelihood is not finite around it")
+    notes = []
+    not_finite = ~np.all(np.isfinite(H), axis=1)
+    if not_finite.any():
+        # The likelihood is not finite a step away from the optimum along these coordinates
+        # (the data leave them free, e.g. a direction that only rescales B): they get no
+        # curvature, so they are reported as what the data cannot pin down, not as a crash.
+        names = [free[i] for i in np.flatnonzero(not_finite)]
+        notes.append(f"the likelihood is not finite a small step from the optimum along {names}; "
+                     "they are reported as non-identifiable")
+        H = np.where(not_finite[:, None] | not_finite[None, :], 0.0, H)
     eigenvalues, eigenvectors = np.linalg.eigh(H)
     scale = max(abs(eigenvalues).max(), 1e-300)
     weak = eigenvalues < 1e-9 * scale
@@ -609,6 +610,15 @@ def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
     wanted = [free.index(n) for n in profile
               if n in free and n not in non_identifiable and np.isfinite(stderr[n])]
     intervals = profile_intervals(evaluate, free, theta, value, wanted, H, covariance) if wanted else {}
+    interval_notes = {}
+    for name, (lo, hi) in intervals.items():
+        open_sides = [side for side, end in (("lower", lo), ("upper", hi)) if not np.isfinite(end)]
+        if open_sides:
+            interval_notes[name] = (
+                f"open {' and '.join(open_sides)} end: the profile stayed below the 95% level out to "
+                f"{PROFILE_OFFSETS[-1]:g} standard errors (the likelihood is flat there); reported null")
+    for name in non_identifiable:
+        interval_notes.setdefault(name, "no interval: the data do not pin this parameter down")
     say(f"granjax fit: done ({time.perf_counter() - t_start:.1f} s, {evaluate.calls} batched evaluations "
         f"of {starts})")
     converged = bool(gnorm < 1e-3 * max(1.0, abs(value)))
@@ -627,7 +637,7 @@ def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
     return FitResult(parameters=parameters, stderr=stderr, covariance=covariance, free=free, flux=law,
                      loss=value, converged=converged, non_identifiable=tuple(non_identifiable),
                      starts_losses=tuple(float(v) for v in values), starts_at_optimum=at_optimum,
-                     profile_intervals=intervals,
+                     profile_intervals=intervals, interval_notes=interval_notes, notes=tuple(notes),
                      iterations=adam_steps + used, gradient_norm=gnorm,
                      starts_parameters=tuple(tuple(float(x) for x in t) for t in thetas))
 

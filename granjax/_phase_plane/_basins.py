@@ -109,8 +109,13 @@ class BasinMap:
     unsettled: int
 
 
+MAX_LATTICE = 2**26  # label entries of the finest lattice (int64: 512 MiB)
+MAX_STARTS = 1_000_000  # starts settled at the base level
+
+
 def basin_map(model: GranularModel, B, *, resolution: int = 48, refine: int = 3, tol: float = 1e-3,
-              chunk_size: int | None = None, **settle_options) -> BasinMap:
+              chunk_size: int | None = None, max_lattice: int = MAX_LATTICE, max_starts: int = MAX_STARTS,
+              **settle_options) -> BasinMap:
     r"""Basins of the N = 3 triangle at `B` on an adaptively refined triangular lattice.
 
     A lattice of `resolution` cells per side is settled; each cell whose three corners
@@ -119,7 +124,12 @@ def basin_map(model: GranularModel, B, *, resolution: int = 48, refine: int = 3,
     is then resolved to 1/(resolution·2^refine) of a side. The area of the cells still
     mixed at the finest level is `unresolved`.
 
-    **Raises:** `ValueError` for N != 3 or B <= 0, or resolution < 1, refine < 0.
+    Bounded work: the finest lattice has (resolution·2^refine + 1)^2 label entries, at
+    most `max_lattice`, and the base level settles (resolution + 1)(resolution + 2)/2
+    starts, at most `max_starts`; both are refused before anything is allocated.
+
+    **Raises:** `ValueError` for N != 3 or B <= 0, or resolution < 1, refine < 0, or a
+    lattice beyond `max_lattice` / `max_starts`.
     """
     B = _check("basin_map", model, B)
     if resolution < 1 or refine < 0:
@@ -127,6 +137,16 @@ def basin_map(model: GranularModel, B, *, resolution: int = 48, refine: int = 3,
                          f"resolution={resolution}, refine={refine}.")
     h = 2**refine
     S = resolution * h
+    if (S + 1) ** 2 > max_lattice:
+        raise ValueError(
+            f"`basin_map(resolution={resolution}, refine={refine})` needs a finest lattice of "
+            f"{(S + 1) ** 2:,} entries ({8 * (S + 1) ** 2 / 2**30:.3g} GiB), more than "
+            f"max_lattice={max_lattice:,}; lower resolution or refine, or raise max_lattice.")
+    base = (resolution + 1) * (resolution + 2) // 2
+    if base > max_starts:
+        raise ValueError(
+            f"`basin_map(resolution={resolution})` would settle {base:,} starts at its base level, "
+            f"more than max_starts={max_starts:,}; lower resolution, or raise max_starts.")
     labels = np.full((S + 1) * (S + 1), -2, dtype=np.int64)  # -2: not yet settled
 
     def key(ab):
