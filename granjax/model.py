@@ -8,7 +8,7 @@ from ._core import lazy_exports
 
 
 _EXPORTS = {
-    "._model": ("STANDARD_GRAVITY", "B_from_experiment", "FrequencyMap", "AbstractFlux", "EggersFlux", "PowerFlux", "flux_derivative", "GranularModel", "mass_residual", "tangent_basis", "tangent_jacobian", "automorphisms", "subset_orbits", "orbit_states", "equal_walls", "TOPOLOGIES", "Topology",),
+    "._model": ("STANDARD_GRAVITY", "B_from_experiment", "FrequencyMap", "AbstractFlux", "EggersFlux", "PowerFlux", "flux_derivative", "GranularModel", "STARTS", "mass_residual", "tangent_basis", "tangent_jacobian", "automorphisms", "subset_orbits", "orbit_states", "equal_walls", "TOPOLOGIES", "Topology",),
 }
 
 if TYPE_CHECKING:
@@ -21,6 +21,7 @@ if TYPE_CHECKING:
         PowerFlux as PowerFlux,
         flux_derivative as flux_derivative,
         GranularModel as GranularModel,
+        STARTS as STARTS,
         mass_residual as mass_residual,
         tangent_basis as tangent_basis,
         tangent_jacobian as tangent_jacobian,

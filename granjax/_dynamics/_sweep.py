@@ -23,9 +23,9 @@ from .._core import as_float64, check_fractions, check_positive_B, compiled, req
 from ._integrate import Settled, check_settle_options, settle
 from ._lanes import _settle_groups, default_lanes
 from .._model import GranularModel
+from .._model import STARTS
 
 
-STARTS = ("uniform", "clustered")
 UNIFORM_PERTURBATION = 1e-6
 
 

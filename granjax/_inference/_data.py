@@ -34,9 +34,9 @@ import numpy as np
 
 from .._core import require_x64
 from .._model import Topology
+from .._model import STARTS
 
 
-STARTS = ("uniform", "clustered")
 """Allowed `start` values; code 0 is ``uniform`` (the seed's dots), 1 ``clustered`` (crosses)."""
 
 REQUIRED_COLUMNS = ("frequency_hz", "start")

@@ -9,6 +9,7 @@ _EXPORTS = {
     "._drive": ("STANDARD_GRAVITY", "B_from_experiment", "FrequencyMap",),
     "._flux": ("AbstractFlux", "EggersFlux", "PowerFlux", "flux_derivative",),
     "._model": ("GranularModel", "mass_residual", "tangent_basis", "tangent_jacobian",),
+    "._starts": ("STARTS",),
     "._symmetry": ("automorphisms", "subset_orbits", "orbit_states", "equal_walls",),
     "._topology": ("TOPOLOGIES", "Topology",),
 }
@@ -30,6 +31,9 @@ if TYPE_CHECKING:
         mass_residual as mass_residual,
         tangent_basis as tangent_basis,
         tangent_jacobian as tangent_jacobian,
+    )
+    from ._starts import (
+        STARTS as STARTS,
     )
     from ._symmetry import (
         automorphisms as automorphisms,

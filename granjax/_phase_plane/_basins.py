@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._core import check_positive_B, require_x64
+from .._core import check_positive_B, compiled, require_x64
 from .._model import GranularModel
 from ._lines import from_cartesian, to_cartesian
 from .._dynamics import sweep
@@ -72,8 +72,13 @@ def settle_labels(model: GranularModel, B, starts, *, chunk_size: int | None = N
     padded = np.concatenate([starts, np.repeat(starts[-1:], pad, axis=0)]) if pad else starts
     out = sweep(model, np.full(padded.shape[0], float(B)), padded, chunk_size=chunk_size,
                 **settle_options)
-    labels = classify_attractor(out.final, out.converged & out.stable, tol=tol)
+    labels = _classify(out.final, out.converged & out.stable, tol)
     return np.asarray(labels)[:M]
+
+
+@compiled  # one small program instead of a dozen eager operations per call
+def _classify(final, settled, tol):
+    return classify_attractor(final, settled, tol=tol)
 
 
 def _check(where: str, model: GranularModel, B) -> float:

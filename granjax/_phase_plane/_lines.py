@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from .._core import as_float64, check_positive_B, is_concrete, require_x64
+from .._core import as_float64, check_positive_B, compiled, is_concrete, require_x64
 from .._dynamics import equilibrium, stability
 from .._model import GranularModel
 
@@ -76,6 +76,13 @@ def symmetry_line_rate(model: GranularModel, B, n, *, peak: int = 0):
     _check_invariant_line("symmetry_line_rate", model, peak)
     B = check_positive_B("symmetry_line_rate", B)
     n = as_float64("symmetry_line_rate", "n", n)
+    return _line_rate(model, B, n, peak)
+
+
+def _line_rate(model, B, n, peak):
+    # The unchecked core of `symmetry_line_rate`, for this module's programs (their B is
+    # checked on entry): a traced check would be a host callback, which neither XLA's
+    # persistent cache nor an exported program can store.
     i = _others(peak)[0]
     flat = line_state(n.reshape(-1), peak=peak)
     rates = jax.vmap(lambda y: model.vector_field(y, B)[i])(flat)
@@ -120,10 +127,10 @@ def symmetry_line_zeros(model: GranularModel, B, *, peak: int = 0, points: int =
     return _line_zeros(model, B, peak, points, max_zeros, bisections)
 
 
-@eqx.filter_jit
+@compiled
 def _line_zeros(model, B, peak, points, max_zeros, bisections):
     third = 1.0 / 3.0
-    rate = lambda x: symmetry_line_rate(model, B, x, peak=peak)
+    rate = lambda x: _line_rate(model, B, x, peak)
 
     def g(x):
         # The secant slope from the uniform zero. Within 1e-6 of 1/3 the quotient is
@@ -171,7 +178,7 @@ def _line_zeros(model, B, peak, points, max_zeros, bisections):
 def _fold_residual(y, args):
     model, peak = args
     n, B = y[0], y[1]
-    rate = lambda x: symmetry_line_rate(model, B, x, peak=peak)
+    rate = lambda x: _line_rate(model, B, x, peak)
     return jnp.stack([rate(n), jax.grad(rate)(n)])
 
 
@@ -189,7 +196,7 @@ def symmetry_line_fold(model: GranularModel, *, n_guess=0.13, B_guess=0.73, peak
     return _fold(model, y0, peak)
 
 
-@eqx.filter_jit
+@compiled
 def _fold(model, y0, peak):
     sol = optx.root_find(_fold_residual, optx.Newton(rtol=1e-14, atol=1e-15), y0,
                          args=(model, peak), max_steps=100, throw=False)
@@ -231,14 +238,16 @@ def triangle_equilibria(model: GranularModel, B, *, points: int = 400,
     return _triangle_equilibria(model, B, points, max_zeros)
 
 
-@eqx.filter_jit
+@compiled
 def _triangle_equilibria(model, B, points, max_zeros):
     # Zeros of eq. (6) do not depend on the topology; compute them on the ring, whose
     # lines are all invariant (a row has only one).
     from .._model import Topology
 
     ring = GranularModel(Topology.cyclic(3), model.flux)
-    zeros = symmetry_line_zeros(ring, B, points=points, max_zeros=max_zeros)
+    # The unchecked core (B was checked by the caller): a traced check would be a host
+    # callback, which neither XLA's cache nor an exported program can store.
+    zeros = _line_zeros(ring, B, 0, points, max_zeros, 80)
     non_uniform = zeros.valid & (jnp.abs(zeros.n - 1.0 / 3.0) > 1e-9)
     guesses = jnp.concatenate([line_state(jnp.where(non_uniform, zeros.n, 0.2), peak=p) for p in range(3)])
     valid = jnp.concatenate([jnp.ones(1, bool), jnp.tile(non_uniform, 3)])

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from .._core import check_positive_B, require_x64
+from .._core import check_positive_B, compiled, require_x64
 from .._model import GranularModel, tangent_basis, tangent_jacobian
 from ._lines import triangle_equilibria
 
@@ -127,7 +127,7 @@ def uniform_basin_separatrices(model: GranularModel, B, *, eps: float = 1e-6, rt
     return _separatrices(model, B, eq, eps, rtol, atol, max_steps)
 
 
-@eqx.filter_jit
+@compiled
 def _separatrices(model, B, eq, eps, rtol, atol, max_steps):
     centre = jnp.full(3, 1.0 / 3.0)
     centre_xy = _cartesian(centre)

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._core import as_float64, is_concrete, require_x64
+from .._core import as_float64, compiled, is_concrete, require_x64
 
 
 def hop_tables(model):
@@ -303,6 +303,6 @@ def simulate_runs(model, B, counts0, ts, *, key, runs: int, method: str = "exact
     return _runs_kernel(model, m0, ts, B, keys, method, float(epsilon))
 
 
-@eqx.filter_jit
+@compiled
 def _runs_kernel(model, counts0, ts, B, keys, method, epsilon):
     return jax.vmap(lambda k: simulate_jump(model, B, counts0, ts, key=k, method=method, epsilon=epsilon))(keys)

@@ -16,16 +16,15 @@ factor per segment); the rest is frozen ($B \ge 10^{8} B_0$ for γ = 2).
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._core import as_float64, check_n_boxes, is_concrete, require_x64
+from .._core import as_float64, check_n_boxes, compiled, is_concrete, require_x64
 from ._jump import simulate_jump
+from .._model import STARTS
 
 
-STARTS = ("uniform", "clustered")
 
 
 def start_counts(start: str, N: int, P: int) -> np.ndarray:
@@ -149,7 +148,7 @@ def _one_drive(model, counts0, B0, keys, gamma, T, spin_down, segments, method):
 
 
 # Module-level compiled kernels: repeated experiments with the same structure reuse them.
-_experiment_kernel = eqx.filter_jit(_one_drive)
-_experiment_batch = eqx.filter_jit(
+_experiment_kernel = compiled(_one_drive)
+_experiment_batch = compiled(
     jax.vmap(_one_drive, in_axes=(None, None, 0, 0, None, None, None, None, None))
 )

@@ -433,7 +433,7 @@ def test_file_level_problems(tmp_path):
 def test_readme_example_loads(tmp_path):
     from pathlib import Path
 
-    readme = (Path(__file__).resolve().parents[1] / "data" / "README.md").read_text()
+    readme = (Path(__file__).resolve().parents[2] / "data" / "README.md").read_text()
     block = re.search(r"```csv\n(.*?)```", readme, re.S).group(1)
     ds = load_counts(write(tmp_path, block, "example.csv"))
     assert ds.n_boxes == 3 and ds.n_runs == 4 and ds.topology == "cyclic"

@@ -1,7 +1,7 @@
 """Malformed command lines, 20 per action: each must end in one line on stderr naming the
 bad value, exit status 2, no traceback and nothing on stdout.
 
-Run as a script (`python tests/hostile_cli.py`) it prints the table; tests/test_cli_hostile.py
+Run as a script (`python tests/cli/hostile_cli.py`) it prints the table; tests/cli/test_cli_hostile.py
 asserts every row. Each case fails before any numerical work, so the whole table runs in
 seconds in-process.
 """
@@ -151,7 +151,7 @@ def main():
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -187,7 +187,7 @@ def test_basins_extremes():
 @pytest.mark.slow
 def test_uniform_basin_refinement_and_row_separatrices():
     # Grid at two refinements, and (for the row, whose curved arms rays cannot follow) the
-    # independent separatrix area; the ring's is checked in tests/test_basins.py.
+    # independent separatrix area; the ring's is checked in tests/phase_plane/test_basins.py.
     B = 0.85
     coarse = gj.phase_plane.basin_map(ROW, B, resolution=24, refine=2)
     fine = gj.phase_plane.basin_map(ROW, B, resolution=24, refine=4)
@@ -228,7 +228,7 @@ def test_basin_errors():
 @pytest.mark.slow
 def test_kites_equal_and_basin_accuracy_fine():
     # The lattice against the separatrix area (its own refinement changes it by < 1e-5,
-    # tests/test_basins.py): relative 1% along the curve, given cells finer than the arms,
+    # tests/phase_plane/test_basins.py): relative 1% along the curve, given cells finer than the arms,
     # which thin as B -> 1 (at 0.98 a cell must be 1/6144 of a side; at 0.99 such cells
     # still overestimate by 1%, see experiments/fig_basin_size.py).
     for B, refine in ((0.78, 3), (0.9, 3), (0.94, 5), (0.97, 5), (0.98, 7)):

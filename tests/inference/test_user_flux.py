@@ -20,7 +20,7 @@ from granjax._inference import _likelihood as L
 from granjax.inference import build_problem, default_free, flux_parameter_names, parameter_names
 from granjax._model._flux import _positive_part_power
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "experiments"))
 from user_flux_law import ScaledEggers, SoftWall  # noqa: E402
 
 
