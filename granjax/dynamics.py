@@ -5,35 +5,12 @@ A public namespace: every name here is part of granjax's API. Imported lazily.""
 from typing import TYPE_CHECKING
 
 from ._core import lazy_exports
+from ._dynamics import EXPORTS as _LAYER
 
 
-_EXPORTS = {
-    "._dynamics": ("Equilibrium", "equilibrium", "Stability", "stability", "stability_label", "STATUS_NAMES", "Settled", "settle", "trajectory", "default_lanes", "settle_many", "Ramp", "first_crossing", "ramp", "default_direction", "default_ramp_threshold", "STARTS", "initial_state", "default_chunk_size", "sweep", "largest_fraction",),
-}
+_EXPORTS = {"._dynamics": tuple(name for names in _LAYER.values() for name in names)}
 
 if TYPE_CHECKING:
-    from ._dynamics import (
-        Equilibrium as Equilibrium,
-        equilibrium as equilibrium,
-        Stability as Stability,
-        stability as stability,
-        stability_label as stability_label,
-        STATUS_NAMES as STATUS_NAMES,
-        Settled as Settled,
-        settle as settle,
-        trajectory as trajectory,
-        default_lanes as default_lanes,
-        settle_many as settle_many,
-        Ramp as Ramp,
-        first_crossing as first_crossing,
-        ramp as ramp,
-        default_direction as default_direction,
-        default_ramp_threshold as default_ramp_threshold,
-        STARTS as STARTS,
-        initial_state as initial_state,
-        default_chunk_size as default_chunk_size,
-        sweep as sweep,
-        largest_fraction as largest_fraction,
-    )
+    from ._dynamics import *  # noqa: F403 - the layer's front door lists every name explicitly
 else:  # a module __getattr__ seen by a type checker would accept any name
     __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, _EXPORTS)

@@ -5,34 +5,12 @@ A public namespace: every name here is part of granjax's API. Imported lazily.""
 from typing import TYPE_CHECKING
 
 from ._core import lazy_exports
+from ._inference import EXPORTS as _LAYER
 
 
-_EXPORTS = {
-    "._inference": ("STARTS", "REQUIRED_COLUMNS", "OPTIONAL_COLUMNS", "DataError", "CountsDataset", "load_counts", "write_counts", "DRIVE_PARAMETERS", "TIME_PARAMETERS", "flux_parameter_names", "unfittable_note", "parameter_names", "law_with", "negative_log_likelihood", "FitResult", "default_free", "build_problem", "fit", "LineModel", "line_equilibria",),
-}
+_EXPORTS = {"._inference": tuple(name for names in _LAYER.values() for name in names)}
 
 if TYPE_CHECKING:
-    from ._inference import (
-        STARTS as STARTS,
-        REQUIRED_COLUMNS as REQUIRED_COLUMNS,
-        OPTIONAL_COLUMNS as OPTIONAL_COLUMNS,
-        DataError as DataError,
-        CountsDataset as CountsDataset,
-        load_counts as load_counts,
-        write_counts as write_counts,
-        DRIVE_PARAMETERS as DRIVE_PARAMETERS,
-        TIME_PARAMETERS as TIME_PARAMETERS,
-        flux_parameter_names as flux_parameter_names,
-        unfittable_note as unfittable_note,
-        parameter_names as parameter_names,
-        law_with as law_with,
-        negative_log_likelihood as negative_log_likelihood,
-        FitResult as FitResult,
-        default_free as default_free,
-        build_problem as build_problem,
-        fit as fit,
-        LineModel as LineModel,
-        line_equilibria as line_equilibria,
-    )
+    from ._inference import *  # noqa: F403 - the layer's front door lists every name explicitly
 else:  # a module __getattr__ seen by a type checker would accept any name
     __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, _EXPORTS)

@@ -5,37 +5,12 @@ A public namespace: every name here is part of granjax's API. Imported lazily.""
 from typing import TYPE_CHECKING
 
 from ._core import lazy_exports
+from ._phase_plane import EXPORTS as _LAYER
 
 
-_EXPORTS = {
-    "._phase_plane": ("UNIFORM", "UNSETTLED", "classify_attractor", "settle_labels", "BasinMap", "basin_map", "RayBasin", "uniform_basin_rays", "basin_fractions_monte_carlo", "line_state", "symmetry_line_rate", "LineZeros", "symmetry_line_zeros", "symmetry_line_fold", "TriangleEquilibria", "triangle_equilibria", "to_cartesian", "from_cartesian", "SeparatrixBasin", "uniform_basin_separatrices", "dwell_time", "SaddleTransient", "saddle_transient",),
-}
+_EXPORTS = {"._phase_plane": tuple(name for names in _LAYER.values() for name in names)}
 
 if TYPE_CHECKING:
-    from ._phase_plane import (
-        UNIFORM as UNIFORM,
-        UNSETTLED as UNSETTLED,
-        classify_attractor as classify_attractor,
-        settle_labels as settle_labels,
-        BasinMap as BasinMap,
-        basin_map as basin_map,
-        RayBasin as RayBasin,
-        uniform_basin_rays as uniform_basin_rays,
-        basin_fractions_monte_carlo as basin_fractions_monte_carlo,
-        line_state as line_state,
-        symmetry_line_rate as symmetry_line_rate,
-        LineZeros as LineZeros,
-        symmetry_line_zeros as symmetry_line_zeros,
-        symmetry_line_fold as symmetry_line_fold,
-        TriangleEquilibria as TriangleEquilibria,
-        triangle_equilibria as triangle_equilibria,
-        to_cartesian as to_cartesian,
-        from_cartesian as from_cartesian,
-        SeparatrixBasin as SeparatrixBasin,
-        uniform_basin_separatrices as uniform_basin_separatrices,
-        dwell_time as dwell_time,
-        SaddleTransient as SaddleTransient,
-        saddle_transient as saddle_transient,
-    )
+    from ._phase_plane import *  # noqa: F403 - the layer's front door lists every name explicitly
 else:  # a module __getattr__ seen by a type checker would accept any name
     __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, _EXPORTS)

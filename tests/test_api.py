@@ -112,18 +112,25 @@ def _lazy_table_and_typing_block(path):
     tree = ast.parse(path.read_text())
     table, typed = {}, {}
     for node in tree.body:
-        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "_EXPORTS" for t in node.targets):
-            table = {k.value: {e.value for e in v.elts} for k, v in zip(node.value.keys, node.value.values)}
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) in ("_EXPORTS", "EXPORTS")
+                                                for t in node.targets):
+            if isinstance(node.value, ast.Dict) and all(isinstance(v, ast.Tuple) for v in node.value.values):
+                table = {k.value: {e.value for e in v.elts} for k, v in zip(node.value.keys, node.value.values)}
+            else:  # a public namespace: every name of its layer's front door
+                table = {k.value: "all of the layer" for k in node.value.keys}
         if isinstance(node, ast.If) and getattr(node.test, "id", None) == "TYPE_CHECKING":
             for imp in node.body:
                 key = "." * imp.level + (imp.module or "")
                 for alias in imp.names:
+                    if alias.name == "*":
+                        typed[key] = "all of the layer"
+                        continue
                     assert alias.asname == alias.name, f"{path}: {alias.name} needs `as {alias.name}`"
                     typed.setdefault(key if imp.module else "." + alias.name, set()).add(alias.name)
     return table, typed
 
 
-@pytest.mark.parametrize("path", sorted(p for p in PACKAGE.rglob("*.py") if "_EXPORTS" in p.read_text()
+@pytest.mark.parametrize("path", sorted(p for p in PACKAGE.rglob("*.py") if "EXPORTS" in p.read_text()
                                          and p.name in ("__init__.py",) + tuple(f"{s}.py" for s in NAMESPACES)),
                          ids=lambda p: str(p.relative_to(PACKAGE)))
 def test_lazy_table_mirrored_for_type_checkers(path):

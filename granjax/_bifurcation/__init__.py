@@ -5,7 +5,7 @@ from typing import TYPE_CHECKING
 from .._core import lazy_exports
 
 
-_EXPORTS = {
+EXPORTS = {  # module -> names; granjax.bifurcation re-exports them all
     "._continuation": ("ContinuationSettings", "Branch", "continuation", "correct",),
     "._detection": ("Fold", "locate_fold", "sigma_min", "SpecialPoints", "detect_special_points",),
     "._diagram": ("Family", "Diagram", "bifurcation_diagram",),
@@ -38,4 +38,4 @@ if TYPE_CHECKING:
         power_fold_sensitivity as power_fold_sensitivity,
     )
 else:  # a module __getattr__ seen by a type checker would accept any name
-    __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, _EXPORTS)
+    __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, EXPORTS)

@@ -5,7 +5,7 @@ from typing import TYPE_CHECKING
 from .._core import lazy_exports
 
 
-_EXPORTS = {
+EXPORTS = {  # module -> names; granjax.dynamics re-exports them all
     "._equilibria": ("Equilibrium", "equilibrium", "Stability", "stability", "stability_label",),
     "._integrate": ("STATUS_NAMES", "Settled", "settle", "trajectory",),
     "._lanes": ("default_lanes", "settle_many",),
@@ -46,4 +46,4 @@ if TYPE_CHECKING:
         largest_fraction as largest_fraction,
     )
 else:  # a module __getattr__ seen by a type checker would accept any name
-    __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, _EXPORTS)
+    __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, EXPORTS)

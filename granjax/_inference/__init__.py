@@ -5,7 +5,7 @@ from typing import TYPE_CHECKING
 from .._core import lazy_exports
 
 
-_EXPORTS = {
+EXPORTS = {  # module -> names; granjax.inference re-exports them all
     "._data": ("STARTS", "REQUIRED_COLUMNS", "OPTIONAL_COLUMNS", "DataError", "CountsDataset", "load_counts", "write_counts",),
     "._fit": ("DRIVE_PARAMETERS", "TIME_PARAMETERS", "flux_parameter_names", "unfittable_note", "parameter_names", "law_with", "negative_log_likelihood", "FitResult", "default_free", "build_problem", "fit",),
     "._likelihood": ("LineModel", "line_equilibria",),
@@ -39,4 +39,4 @@ if TYPE_CHECKING:
         line_equilibria as line_equilibria,
     )
 else:  # a module __getattr__ seen by a type checker would accept any name
-    __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, _EXPORTS)
+    __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, EXPORTS)

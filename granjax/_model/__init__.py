@@ -5,7 +5,7 @@ from typing import TYPE_CHECKING
 from .._core import lazy_exports
 
 
-_EXPORTS = {
+EXPORTS = {  # module -> names; granjax.model re-exports them all
     "._drive": ("STANDARD_GRAVITY", "B_from_experiment", "FrequencyMap",),
     "._flux": ("AbstractFlux", "EggersFlux", "PowerFlux", "flux_derivative",),
     "._model": ("GranularModel", "mass_residual", "tangent_basis", "tangent_jacobian",),
@@ -46,4 +46,4 @@ if TYPE_CHECKING:
         Topology as Topology,
     )
 else:  # a module __getattr__ seen by a type checker would accept any name
-    __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, _EXPORTS)
+    __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, EXPORTS)

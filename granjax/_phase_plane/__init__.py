@@ -5,7 +5,7 @@ from typing import TYPE_CHECKING
 from .._core import lazy_exports
 
 
-_EXPORTS = {
+EXPORTS = {  # module -> names; granjax.phase_plane re-exports them all
     "._basins": ("UNIFORM", "UNSETTLED", "classify_attractor", "settle_labels", "BasinMap", "basin_map", "RayBasin", "uniform_basin_rays", "basin_fractions_monte_carlo",),
     "._lines": ("line_state", "symmetry_line_rate", "LineZeros", "symmetry_line_zeros", "symmetry_line_fold", "TriangleEquilibria", "triangle_equilibria", "to_cartesian", "from_cartesian",),
     "._separatrix": ("SeparatrixBasin", "uniform_basin_separatrices",),
@@ -45,4 +45,4 @@ if TYPE_CHECKING:
         saddle_transient as saddle_transient,
     )
 else:  # a module __getattr__ seen by a type checker would accept any name
-    __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, _EXPORTS)
+    __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, EXPORTS)

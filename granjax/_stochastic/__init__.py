@@ -5,7 +5,7 @@ from typing import TYPE_CHECKING
 from .._core import lazy_exports
 
 
-_EXPORTS = {
+EXPORTS = {  # module -> names; granjax.stochastic re-exports them all
     "._jump": ("hop_rates", "JumpPath", "simulate_jump", "simulate_runs",),
     "._langevin": ("LangevinPath", "simulate_langevin",),
     "._master": ("MAX_STATES", "state_space", "MasterEquation", "evolve", "product_form_stationary", "master_stationary",),
@@ -51,4 +51,4 @@ if TYPE_CHECKING:
         switched_fraction as switched_fraction,
     )
 else:  # a module __getattr__ seen by a type checker would accept any name
-    __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, _EXPORTS)
+    __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, EXPORTS)

@@ -24,10 +24,19 @@ from ._jump import hop_tables
 
 
 class LangevinPath(eqx.Module):
-    """Output of `simulate_langevin`: `ts` (K,), fractions `n` (K, N)."""
+    """Output of `simulate_langevin`: `ts` (K,), fractions `n` (K, N), and `on_simplex`
+    (K,): whether each saved state has every fraction in [0, 1].
+
+    The chemical Langevin equation is the many-beads approximation of the jump process: a
+    box holding only a few beads can be carried below 0 by one Euler–Maruyama step (its
+    noise does not vanish fast enough there). Such states are flagged, never hidden or
+    clipped; use the exact jump process (`simulate_jump`) where boxes are nearly empty.
+    Mass is conserved exactly on every path.
+    """
 
     ts: jax.Array
     n: jax.Array
+    on_simplex: jax.Array
 
 
 def _terms(model, P):
@@ -95,4 +104,5 @@ def _solve(model, n0, ts, B, P, key, dt, n_steps):
         adjoint=diffrax.ForwardMode(),  # the unsafe path cannot be replayed backwards
         throw=False,
     )
-    return LangevinPath(ts=ts, n=sol.ys)
+    on_simplex = jnp.all((sol.ys >= 0.0) & (sol.ys <= 1.0), axis=-1)
+    return LangevinPath(ts=ts, n=sol.ys, on_simplex=on_simplex)

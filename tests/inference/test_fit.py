@@ -177,3 +177,43 @@ def test_newton_survives_a_non_finite_difference_hessian():
     theta, values, gnorm, _ = _newton(evaluate, np.array([[4.9999, -2.0], [0.0, 0.0]]), iterations=60)
     np.testing.assert_allclose(theta, np.ones((2, 2)), atol=1e-6)
     assert np.all(values < 1e-10)
+
+
+def _subset(tmp_path, name, keep):
+    import csv
+
+    rows = list(csv.DictReader(open("data/seed_N3_simulated.csv")))
+    chosen = [r for r in rows if keep(r)]
+    path = tmp_path / name
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(chosen)
+    return str(path)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, keep", [
+    ("one_frequency.csv", lambda r: r["frequency_hz"] == "25.0"),
+    ("clustered_only.csv", lambda r: r["start"] == "clustered"),
+])
+def test_fit_on_small_valid_files_reports_instead_of_crashing(tmp_path, name, keep):
+    # Issue 14: valid but uninformative files end in a result that says what the data cannot
+    # pin down (non_identifiable, NaN standard errors, notes), never in an exception.
+    fit = gj.fit(gj.load_counts(_subset(tmp_path, name, keep)), progress=False)
+    assert np.isfinite(fit.loss)
+    for parameter in fit.free:  # a number or flagged, never both, never garbage
+        se = fit.stderr[parameter]
+        if parameter in fit.non_identifiable:
+            assert not np.isfinite(se)
+        else:
+            assert np.isfinite(se) and se > 0, (parameter, se)
+        assert np.isfinite(fit.parameters[parameter])
+    assert set(fit.interval_notes) >= set(fit.non_identifiable)
+
+
+def test_fit_refuses_fewer_runs_than_parameters():
+    one = gj.CountsDataset.from_arrays(frequency_hz=np.array([25.0]), start=["uniform"],
+                                       counts=np.array([[200, 200, 200]]))
+    with pytest.raises(ValueError, match=r"`fit` has 1 run\(s\) for 4 free parameters"):
+        gj.fit(one, progress=False)
