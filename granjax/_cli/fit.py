@@ -29,6 +29,8 @@ def register(subparsers) -> None:
                    "for power), rate, spin_down; default kappa, the law's shape parameters (beta only for power: "
                    "alpha is tied to kappa), rate, spin_down")
     p.add_argument("--no-spin-down", action="store_true", help="model counting without the spin-down bias")
+    p.add_argument("--max-memory-gb", type=positive, default=None,
+                   help="refuse fits that would need more memory than this (default 8 GiB, ~150 kB per run and start)")
     p.add_argument("--starts", type=integer(low=1, high=64), default=6, help="optimiser starts (run side by side)")
     p.add_argument("--seed", type=seed, default=0, help="seed of the random starts")
     p.add_argument("--shake-time", type=positive, default=60.0,
@@ -132,8 +134,14 @@ def run(args) -> int:
     if args.starts < 1:
         raise CLIError(f"--starts must be >= 1, got {args.starts}")
     dataset = gj.load_counts(args.file)
-    result = fit(dataset, flux=law, free=free, use_spin_down=not args.no_spin_down, starts=args.starts,
-                 seed=args.seed, progress=not args.quiet, default_shake_time_s=args.shake_time)
+    limits = {} if args.max_memory_gb is None else {"max_bytes": int(args.max_memory_gb * 2**30)}
+    try:
+        result = fit(dataset, flux=law, free=free, use_spin_down=not args.no_spin_down, starts=args.starts,
+                     seed=args.seed, progress=not args.quiet, default_shake_time_s=args.shake_time, **limits)
+    except ValueError as err:
+        if "max_bytes" in str(err):
+            raise CLIError(str(err).replace("raise max_bytes", "raise --max-memory-gb")) from None
+        raise
     p = result.parameters
     line = LineModel(N=dataset.n_boxes, flux=result.flux)
     topology = gj.Topology.from_name(dataset.topology or "cyclic", dataset.n_boxes)

@@ -71,8 +71,14 @@ def run(args) -> int:
     converged = result.converged & result.stable
     n_bad = int((~converged).sum())
     if n_bad:
-        print(f"granjax sweep: {n_bad} of {len(all_B)} elements did not reach a stable equilibrium "
-              "(see 'status' in --json)", file=sys.stderr)
+        names = [gj.dynamics.STATUS_NAMES[int(s)] for s in np.asarray(result.status)[~converged]]
+        counts = {n: names.count(n) for n in dict.fromkeys(names)}
+        hint = {"time limit reached": "the flow is slow there (deep in the clustered regime, the fluxes "
+                                      "fall like exp(-N^2 B n^2)): raise --t-max",
+                "max ODE steps reached": "raise the step limit or loosen --rtol/--atol"}
+        detail = "; ".join(f"{k}: {v}" + (f" ({hint[k]})" if k in hint else "") for k, v in counts.items())
+        print(f"granjax sweep: {n_bad} of {len(all_B)} elements did not reach a stable equilibrium: "
+              f"{detail} (see 'status' in --json)", file=sys.stderr)
     if args.json:
         emit_json({
             "boxes": model.n_boxes,

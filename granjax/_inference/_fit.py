@@ -524,9 +524,16 @@ def _newton(evaluate, thetas, *, hessians=None, iterations=40, tol=1e-9, progres
     return theta, value, np.max(np.abs(grad), axis=1), used
 
 
+# Memory of the batched likelihood and its forward-mode gradient, per run and per start
+# (measured: 100,000 runs x 6 starts asked XLA for 89 GB).
+BYTES_PER_RUN_AND_START = 150_000
+MAX_FIT_BYTES = 8 * 2**30
+
+
 def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
         starts=6, adam_steps=40, learning_rate=0.05, seed=0, profile=None,
-        progress=True, default_shake_time_s=60.0, initial=None) -> FitResult:
+        progress=True, default_shake_time_s=60.0, initial=None,
+        max_bytes: int = MAX_FIT_BYTES) -> FitResult:
     """Maximum-likelihood calibration of a `CountsDataset`; see the module docstring.
 
     `flux`: the flux law, `PowerFlux()` by default, or a user's `AbstractFlux` whose
@@ -538,10 +545,18 @@ def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
     Starts: the defaults (κ guessed from where uniform starts begin to cluster) and
     `starts - 1` random points around them, or the rows of `initial` (internal
     coordinates of the free parameters: logarithms for `LOG_SCALED`, square roots for
-    `SQRT_SCALED`)."""
+    `SQRT_SCALED`). Bounded memory: a fit that would need more than `max_bytes` (8 GiB
+    by default; the batched likelihood takes ~150 kB per run and start) is refused before
+    anything is allocated."""
     problem = build_problem(dataset, free=free, fixed=fixed, use_spin_down=use_spin_down,
                             default_shake_time_s=default_shake_time_s, flux=flux)
     free = problem.free
+    need = BYTES_PER_RUN_AND_START * len(dataset) * starts
+    if need > max_bytes:
+        raise ValueError(
+            f"`fit` of {len(dataset):,} runs with {starts} starts would need about {need / 2**30:.3g} GiB "
+            f"(~{BYTES_PER_RUN_AND_START // 1000} kB per run and start), more than max_bytes = "
+            f"{max_bytes / 2**30:.3g} GiB; fit a subset, use fewer starts, or raise max_bytes.")
     if len(dataset) < len(free):
         raise ValueError(f"`fit` has {len(dataset)} run(s) for {len(free)} free parameters {list(free)}: "
                          "measure more runs, or fix some parameters (free=...)")

@@ -143,3 +143,42 @@ def test_counts_overflowing_int64_are_refused(tmp_path):
     path.write_text("frequency_hz,start,count_1,count_2\n21,uniform,1_0,300\n")
     with pytest.raises(gj.DataError, match="counts must be non-negative integers, got '1_0'"):
         gj.load_counts(str(path))
+
+
+def test_fit_memory_is_bounded_before_allocation(tmp_path, capsys):
+    rows = ["frequency_hz,start,count_1,count_2,count_3"] + [f"{20 + i % 10},uniform,200,200,200"
+                                                             for i in range(100_000)]
+    path = tmp_path / "big.csv"
+    path.write_text("\n".join(rows) + "\n")
+    assert main(["fit", str(path), "--json"]) == 2
+    err = capsys.readouterr().err
+    assert "100,000 runs with 6 starts would need about 83.8 GiB" in err and "--max-memory-gb" in err
+
+
+def test_sensitivity_without_a_fold_reports_nulls_and_why(capsys):
+    # The pair's pitchfork has no fold: nulls, flags and the reason, exit 0 (an answer).
+    assert main(["sensitivity", "--boxes", "2", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["B_sn"] is None and out["converged"] == {"B_sn": False, "B_bif": True}
+    assert out["B_bif"] == pytest.approx(1.0, abs=1e-12) and "no fold" in out["note"]
+
+
+@pytest.mark.parametrize("sigma", ["1e-4", "1"])
+def test_ramp_never_leaves_the_simplex_and_flags_missing_switches(capsys, sigma):
+    assert main(["ramp", "--B", "0.5:1.5", "--rate", "1e-2", "--points", "201", "--perturbation", sigma,
+                 "--json"]) == 0
+    captured = capsys.readouterr()
+    out = json.loads(captured.out)
+    for key in ("max_n_up", "max_n_down"):
+        assert max(out[key]) <= 1.0 + 1e-9 and min(out[key]) >= 1 / 3 - 1e-9
+    for leg in ("up", "down"):
+        assert out[f"{leg}_switch_found"] == (out[f"{leg}_switch_B"] is not None)
+    if not (out["up_switch_found"] and out["down_switch_found"]):
+        assert "never crossed" in out["note"] and "never crossed" in captured.err
+
+
+def test_fast_ramp_null_switches_are_flagged(capsys):
+    assert main(["ramp", "--B", "0.5:1.5", "--rate", "10", "--points", "51", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["up_switch_B"] is None and out["up_switch_found"] is False
+    assert "slow the ramp" in out["note"]
