@@ -155,6 +155,7 @@ def test_fit_memory_is_bounded_before_allocation(tmp_path, capsys):
     assert "100,000 runs with 6 starts would need about 83.8 GiB" in err and "--max-memory-gb" in err
 
 
+@pytest.mark.slow
 def test_sensitivity_without_a_fold_reports_nulls_and_why(capsys):
     # The pair's pitchfork has no fold: nulls, flags and the reason, exit 0 (an answer).
     assert main(["sensitivity", "--boxes", "2", "--json"]) == 0
@@ -163,7 +164,7 @@ def test_sensitivity_without_a_fold_reports_nulls_and_why(capsys):
     assert out["B_bif"] == pytest.approx(1.0, abs=1e-12) and "no fold" in out["note"]
 
 
-@pytest.mark.parametrize("sigma", ["1e-4", "1"])
+@pytest.mark.parametrize("sigma", [pytest.param("1e-4", marks=pytest.mark.slow), "1"])
 def test_ramp_never_leaves_the_simplex_and_flags_missing_switches(capsys, sigma):
     assert main(["ramp", "--B", "0.5:1.5", "--rate", "1e-2", "--points", "201", "--perturbation", sigma,
                  "--json"]) == 0

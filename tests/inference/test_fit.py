@@ -217,3 +217,16 @@ def test_fit_refuses_fewer_runs_than_parameters():
                                        counts=np.array([[200, 200, 200]]))
     with pytest.raises(ValueError, match=r"`fit` has 1 run\(s\) for 4 free parameters"):
         gj.fit(one, progress=False)
+
+
+@pytest.mark.slow
+def test_alpha_kappa_degeneracy_is_reported_not_raised(capsys):
+    # Issue 14: `--free kappa,alpha,beta` is the near-degeneracy the fit exists to report.
+    from granjax._cli import main
+
+    assert main(["fit", "data/seed_N3_simulated.csv", "--json", "--quiet", "--free", "kappa,alpha,beta"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["non_identifiable"], out
+    for name in out["non_identifiable"]:
+        assert out["parameters"][name]["stderr"] is None
+        assert name in out["profile_interval_notes"]

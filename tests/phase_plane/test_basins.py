@@ -92,6 +92,7 @@ def test_separatrix_extremes_and_flags(separatrices):
         gj.phase_plane.uniform_basin_separatrices(RING, 0.0)
 
 
+@pytest.mark.slow
 def test_separatrix_matches_lattice_at_078(separatrices):
     # The adaptive lattice (independent: forward settling of a refined grid) at a B where
     # the basin is a fat region and its refinement levels agree to 0.1%.

@@ -207,6 +207,7 @@ def test_uniform_basin_decreases_between_fold_and_one():
     assert fractions[0] < 1.0 and fractions[-1] > 0.0
 
 
+@pytest.mark.slow
 def test_monte_carlo_matches_grid():
     B = 0.8
     grid = gj.phase_plane.basin_map(RING, B, resolution=24, refine=3).fractions[UNIFORM]
