@@ -625,15 +625,7 @@ def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
     wanted = [free.index(n) for n in profile
               if n in free and n not in non_identifiable and np.isfinite(stderr[n])]
     intervals = profile_intervals(evaluate, free, theta, value, wanted, H, covariance) if wanted else {}
-    interval_notes = {}
-    for name, (lo, hi) in intervals.items():
-        open_sides = [side for side, end in (("lower", lo), ("upper", hi)) if not np.isfinite(end)]
-        if open_sides:
-            interval_notes[name] = (
-                f"open {' and '.join(open_sides)} end: the profile stayed below the 95% level out to "
-                f"{PROFILE_OFFSETS[-1]:g} standard errors (the likelihood is flat there); reported null")
-    for name in non_identifiable:
-        interval_notes.setdefault(name, "no interval: the data do not pin this parameter down")
+    interval_notes = explain_intervals(intervals, non_identifiable)
     say(f"granjax fit: done ({time.perf_counter() - t_start:.1f} s, {evaluate.calls} batched evaluations "
         f"of {starts})")
     converged = bool(gnorm < 1e-3 * max(1.0, abs(value)))
@@ -655,6 +647,21 @@ def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
                      profile_intervals=intervals, interval_notes=interval_notes, notes=tuple(notes),
                      iterations=adam_steps + used, gradient_norm=gnorm,
                      starts_parameters=tuple(tuple(float(x) for x in t) for t in thetas))
+
+
+def explain_intervals(intervals: dict, non_identifiable) -> dict:
+    """name -> why its 95% profile interval has an open (NaN, reported null) end, or why
+    it has none; parameters with a closed interval are not listed."""
+    notes = {}
+    for name, (lo, hi) in intervals.items():
+        open_sides = [side for side, end in (("lower", lo), ("upper", hi)) if not np.isfinite(end)]
+        if open_sides:
+            notes[name] = (
+                f"open {' and '.join(open_sides)} end: the profile stayed below the 95% level out to "
+                f"{PROFILE_OFFSETS[-1]:g} standard errors (the likelihood is flat there); reported null")
+    for name in non_identifiable:
+        notes.setdefault(name, "no interval: the data do not pin this parameter down")
+    return notes
 
 
 STARTS_AGREE = 1e-3  # loss units: starts closer than this to the best ended at the same optimum

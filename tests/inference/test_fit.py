@@ -230,3 +230,15 @@ def test_alpha_kappa_degeneracy_is_reported_not_raised(capsys):
     for name in out["non_identifiable"]:
         assert out["parameters"][name]["stderr"] is None
         assert name in out["profile_interval_notes"]
+
+
+def test_open_profile_interval_ends_are_explained():
+    # Issue 14: a null interval end must come with the reason, not alone.
+    from granjax._inference._fit import explain_intervals
+
+    notes = explain_intervals({"kappa": (600.0, 640.0), "beta": (1.9, float("nan")),
+                               "c": (float("nan"), float("nan"))}, ("rate",))
+    assert "kappa" not in notes
+    assert notes["beta"].startswith("open upper end: the profile stayed below the 95% level out to 3")
+    assert notes["c"].startswith("open lower and upper end")
+    assert notes["rate"] == "no interval: the data do not pin this parameter down"
