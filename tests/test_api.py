@@ -97,6 +97,8 @@ def test_public_names_load_on_first_use():
         "assert not heavy, heavy\n"
         "granjax.GranularModel, granjax.bifurcation.Diagram\n"
         "assert 'diffrax' not in sys.modules\n"
+        "granjax.stochastic.is_clustered, granjax.stochastic.apparent_transition\n"
+        "assert 'scipy' not in sys.modules, 'the stochastic layer needs no scipy'\n"
         "assert 'sweep' in dir(granjax) and 'fit' in dir(granjax)\n"
         "try:\n"
         "    granjax.sweeep\n"

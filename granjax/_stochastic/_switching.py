@@ -17,9 +17,10 @@ Kramers-type form $p(T) \approx 1 - e^{-T/\tau}$ (exact for N ≤ 3, P ≤ ~100,
 
 from __future__ import annotations
 
+import math
+
 import jax.numpy as jnp
 import numpy as np
-from scipy.stats import binom
 
 from .._core import require_x64
 from ._master import MasterEquation, evolve
@@ -97,8 +98,16 @@ def escape_rate(me: MasterEquation, B, start: str, *, threshold: float | None = 
 
 def majority_probability(p, repetitions: int):
     """P(more than half of `repetitions` independent runs switch), each with probability p."""
+    # The binomial tail sum_{k > R/2} C(R, k) p^k (1-p)^(R-k), in logs (exact for any R
+    # an experiment repeats; numpy only, so the stochastic layer needs no scipy).
     p = np.asarray(p, dtype=np.float64)
-    return binom.sf(repetitions // 2, repetitions, p)
+    R = int(repetitions)
+    k = np.arange(R // 2 + 1, R + 1, dtype=np.float64)
+    log_comb = np.array([math.lgamma(R + 1) - math.lgamma(x + 1) - math.lgamma(R - x + 1) for x in k])
+    with np.errstate(divide="ignore", invalid="ignore"):  # p = 0 or 1: a term 0 * log 0 is 0
+        log_p, log_q = np.log(p)[..., None], np.log1p(-p)[..., None]
+        terms = np.where(k > 0, k * log_p, 0.0) + np.where(R - k > 0, (R - k) * log_q, 0.0)
+    return np.sum(np.exp(log_comb + terms), axis=-1)
 
 
 def crossing(B_grid, p, level: float = 0.5, *, increasing: bool = True):
