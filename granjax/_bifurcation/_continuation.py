@@ -19,8 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._core import eigvals
-from .._core import as_float64, check_positive_B, require_x64
+from .._core import as_float64, check_positive_B, eigvals, require_x64
 from .._model import GranularModel, mass_residual, tangent_jacobian
 
 

@@ -33,13 +33,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._detection import detect_special_points
-from .._core import require_x64
+from .._core import compiled, require_x64
 from ._continuation import _H, Branch, ContinuationSettings, _continuation, _point_data, correct
-from .._model import GranularModel, tangent_basis, tangent_jacobian
+from .._model import (
+    automorphisms,
+    equal_walls,
+    GranularModel,
+    orbit_states,
+    subset_orbits,
+    tangent_basis,
+    tangent_jacobian,
+)
 from ._diagram_seeds import seed_equilibria
-from .._core import compiled
 from ._diagram_points import _dedupe, _numpy_branch, _on_family, _specials, _two_level_direction
-from .._model import equal_walls, automorphisms, orbit_states, subset_orbits
 
 
 @dataclasses.dataclass

@@ -23,11 +23,9 @@ import numpy as np
 import optimistix as optx
 
 from ._detection import Fold, _fold_residual, _locate_fold, detect_special_points, locate_fold
-from .._core import require_x64
-from .._core import compiled
+from .._core import compiled, require_x64
 from ._continuation import ContinuationSettings, _continuation, correct
-from .._model import GranularModel
-from .._model import equal_walls
+from .._model import equal_walls, GranularModel
 
 
 def _elasticity(B, model):

@@ -98,21 +98,23 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def _number(text: str) -> float:
-    # Python's float() also reads "2_1" (21) and " 3 "; a number on the command line is
-    # digits, sign, point and exponent only.
+def _plain(text: str) -> str:
+    # Python's float() and int() also read "2_1" (21) and " 3 "; a number on the command
+    # line is digits, sign, point and exponent only.
     if not isinstance(text, str) or "_" in text or text != text.strip():
         raise ValueError(text)
-    return float(text)
+    return text
+
+
+def _number(text: str) -> float:
+    return float(_plain(text))
 
 
 def _as_int(text: str) -> int:
-    if not isinstance(text, str) or "_" in text or text != text.strip():
-        raise ValueError(text)
-    return int(text)
+    return int(_plain(text))
 
 
-def real(*, low=None, high=None, low_open=False, allow_low=None):
+def real(*, low=None, high=None, low_open=False):
     """An argparse type: a finite float within the bounds (both closed unless `low_open`)."""
 
     def convert(text):
@@ -190,6 +192,16 @@ def parse_range(text: str, option: str, *, default_count: int | None = None,
     if count > 1 and stop <= start:
         raise CLIError(f"{option} needs STOP > START, got {text!r}")
     return np.linspace(start, stop, count)
+
+
+def limit_error(err: Exception, options: dict[str, str]) -> Exception:
+    """A library error about a resource limit, its keyword (`raise max_bytes`) renamed to the
+    command-line option that sets it (`raise --max-memory-gb`); any other error unchanged."""
+    text = str(err)
+    hits = [keyword for keyword in options if f"raise {keyword}" in text]
+    for keyword in hits:
+        text = text.replace(f"raise {keyword}", f"raise {options[keyword]}")
+    return CLIError(text) if hits else err
 
 
 def check_B(values, option: str) -> np.ndarray:

@@ -18,7 +18,7 @@ def register(subparsers) -> None:
     )
     add_model_arguments(p)
     p.add_argument("--B-range", default="0.05:2.0", help="START:STOP of the continuation in B")
-    p.add_argument("--max-points", type=integer(low=8, high=100_000), default=400, help="buffer length per continuation run")
+    p.add_argument("--max-points", type=integer(low=10, high=100_000), default=400, help="buffer length per continuation run")
     p.add_argument("--ds-max", type=positive, default=0.05, help="largest arclength step")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", metavar="FILE", help="draw the diagram (stable solid, unstable dashed) to FILE")
@@ -76,10 +76,6 @@ def run(args) -> int:
         raise CLIError(f"--B-range expects START:STOP, got {args.B_range!r}")
     B_min, B_max = float(B[0]), float(B[-1])
     check_B(B, "--B-range")
-    if args.max_points < 10:
-        raise CLIError(f"--max-points must be >= 10, got {args.max_points}")
-    if not args.ds_max > 0:
-        raise CLIError(f"--ds-max must be > 0, got {args.ds_max}")
     model = model_from_arguments(args)
     settings = gj.ContinuationSettings(max_points=args.max_points, ds_max=args.ds_max, B_min=B_min, B_max=B_max)
     diagram = gj.bifurcation_diagram(model, B_min, B_max, settings=settings)

@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-from ._common import CLIError, emit_json, integer, parse_number, positive, seed
+from ._common import CLIError, emit_json, limit_error, integer, parse_number, positive, seed
 
 
 def register(subparsers) -> None:
@@ -131,17 +131,13 @@ def run(args) -> int:
     if bad:
         raise CLIError(f"--free has unknown parameter(s) {bad}; with --flux {args.flux} choose from "
                        f"{', '.join(names)}{unfittable_note(law)}")
-    if args.starts < 1:
-        raise CLIError(f"--starts must be >= 1, got {args.starts}")
     dataset = gj.load_counts(args.file)
     limits = {} if args.max_memory_gb is None else {"max_bytes": int(args.max_memory_gb * 2**30)}
     try:
         result = fit(dataset, flux=law, free=free, use_spin_down=not args.no_spin_down, starts=args.starts,
                      seed=args.seed, progress=not args.quiet, default_shake_time_s=args.shake_time, **limits)
     except ValueError as err:
-        if "max_bytes" in str(err):
-            raise CLIError(str(err).replace("raise max_bytes", "raise --max-memory-gb")) from None
-        raise
+        raise limit_error(err, {"max_bytes": "--max-memory-gb"}) from None
     p = result.parameters
     line = LineModel(N=dataset.n_boxes, flux=result.flux)
     topology = gj.Topology.from_name(dataset.topology or "cyclic", dataset.n_boxes)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._common import CLIError, check_B, add_model_arguments, emit_json, integer, model_from_arguments, parse_number
+from ._common import CLIError, check_B, limit_error, add_model_arguments, emit_json, integer, model_from_arguments, parse_number
 
 
 def register(subparsers) -> None:
@@ -46,16 +46,13 @@ def run(args) -> int:
     B = float(check_B(parse_number(args.B, "--B"), "--B")[0])
     if args.boxes != 3:
         raise CLIError(f"flow diagrams need --boxes 3 (the triangle), got --boxes {args.boxes}")
-    if args.resolution < 1 or args.refine < 0:
-        raise CLIError(f"--resolution must be >= 1 and --refine >= 0, got {args.resolution}, {args.refine}")
     model = model_from_arguments(args)
     # The basin map first: its size limits are checked before any other work.
     limits = {k: v for k, v in (("max_lattice", args.max_lattice), ("max_starts", args.max_starts)) if v}
     try:
         basins = basin_map(model, B, resolution=args.resolution, refine=args.refine, **limits)
     except ValueError as err:
-        raise CLIError(str(err).replace("raise max_lattice", "raise --max-lattice")
-                       .replace("raise max_starts", "raise --max-starts")) from None
+        raise limit_error(err, {"max_lattice": "--max-lattice", "max_starts": "--max-starts"}) from None
     eq = triangle_equilibria(model, B)
     valid = np.asarray(eq.valid)
     residual = np.asarray(jax.vmap(lambda y: jnp.max(jnp.abs(model.vector_field(y, B))))(eq.n))

@@ -41,8 +41,6 @@ def run(args) -> int:
     rate = parse_number(args.rate, "--rate")
     if not rate > 0:
         raise CLIError(f"--rate must be > 0, got {args.rate!r}")
-    if args.points < 3:
-        raise CLIError(f"--points must be >= 3, got {args.points}")
     model = model_from_arguments(args)
     result = gj.ramp(model, B_low, B_high, rate, perturbation=args.perturbation, points=args.points,
                      threshold=args.threshold, max_steps=args.max_steps)

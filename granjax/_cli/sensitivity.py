@@ -36,6 +36,8 @@ def sensitivity_values(model):
     topology = model.topology
     power = gj.GranularModel(topology, gj.PowerFlux(A=A, alpha=alpha, beta=beta))
     names = ("B_sn", "B_bif", "ratio")
+    about = {"boxes": model.n_boxes, "topology": topology.name,
+             "flux": {"alpha": float(alpha), "beta": float(beta), "A": float(A)}}
     try:
         fold = gj.single_peak_fold(power)
     except RuntimeError as err:
@@ -43,9 +45,7 @@ def sensitivity_values(model):
         # B_bif: reported as nulls with the reason, never as numbers.
         B_bif, ok = gj.bifurcation_B(power)
         payload = {
-            "boxes": model.n_boxes,
-            "topology": topology.name,
-            "flux": {"alpha": float(alpha), "beta": float(beta), "A": float(A)},
+            **about,
             "B_sn": None, "n_sn": None,
             "B_bif": float(B_bif) if bool(ok) else None,
             "ratio": None,
@@ -57,9 +57,7 @@ def sensitivity_values(model):
         return payload, None
     vals, jac, f, ok = power_fold_sensitivity(power, fold)
     payload = {
-        "boxes": model.n_boxes,
-        "topology": topology.name,
-        "flux": {"alpha": float(alpha), "beta": float(beta), "A": float(A)},
+        **about,
         "B_sn": float(vals[0]),
         "n_sn": np.asarray(f.n),
         "B_bif": float(vals[1]),

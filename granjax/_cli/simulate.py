@@ -55,10 +55,6 @@ def _drive(args):
         return float(check_B(args.B, "--B")[0]), None
     if args.kappa is None:
         raise CLIError("--frequency needs --kappa (B = kappa / f^gamma)")
-    for name in ("frequency", "kappa", "gamma"):
-        value = getattr(args, name)
-        if not (np.isfinite(value) and value > 0):
-            raise CLIError(f"--{name} must be > 0, got {value!r}")
     fmap = gj.FrequencyMap(kappa=args.kappa, gamma=args.gamma)
     B = float(fmap.B(args.frequency))
     check_B(B, f"B = kappa / f^gamma = {args.kappa:g} / {args.frequency:g}^{args.gamma:g}:")
@@ -87,20 +83,8 @@ def run(args) -> int:
     from granjax.stochastic import STARTS, experiment, start_counts
     from granjax.stochastic import is_clustered
 
-    if args.beads < 1:
-        raise CLIError(f"--beads must be >= 1, got {args.beads}")
-    if args.runs < 1:
-        raise CLIError(f"--runs must be >= 1, got {args.runs}")
-    if not (np.isfinite(args.time) and args.time >= 0):
-        raise CLIError(f"--time must be a finite time >= 0, got {args.time!r}")
-    if not (np.isfinite(args.rate) and args.rate > 0):
-        raise CLIError(f"--rate must be > 0 (a rate per second), got {args.rate!r}")
-    if args.spin_down is not None and not (np.isfinite(args.spin_down) and args.spin_down >= 0):
-        raise CLIError(f"--spin-down must be a time >= 0, got {args.spin_down!r}")
     if args.start not in STARTS:
         raise CLIError(f"--start {args.start!r} is unknown; choose uniform or clustered")
-    if args.record < 0:
-        raise CLIError(f"--record must be >= 0, got {args.record}")
     B, fmap = _drive(args)
     model = model_from_arguments(args)
     model = eqx.tree_at(lambda m: m.flux.A, model, jnp.asarray(args.rate, dtype=jnp.float64))

@@ -50,8 +50,6 @@ def run(args) -> int:
     for s in starts:
         if s not in gj.dynamics.STARTS:
             raise CLIError(f"--start {s!r} is unknown; choose from {', '.join(gj.dynamics.STARTS)}")
-    if args.chunk_size is not None and args.chunk_size < 1:
-        raise CLIError(f"--chunk-size must be >= 1, got {args.chunk_size}")
     elements = len(B) * len(starts)
     if elements > limit:
         raise CLIError(f"{len(B):,} B values x {len(starts)} start(s) = {elements:,} elements, more than "

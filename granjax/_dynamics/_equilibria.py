@@ -8,8 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from .._core import eigvals
-from .._core import as_float64, check_fractions, check_positive_B, is_concrete, require_x64
+from .._core import as_float64, check_fractions, check_positive_B, eigvals, is_concrete, require_x64
 from .._model import GranularModel, mass_residual, tangent_jacobian
 
 

@@ -22,8 +22,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from .._core import as_float64, check_fractions, check_positive_B, compiled, require_x64
 from ._integrate import Settled, check_settle_options, settle
 from ._lanes import _settle_groups, default_lanes
-from .._model import GranularModel
-from .._model import STARTS
+from .._model import GranularModel, STARTS
 
 
 UNIFORM_PERTURBATION = 1e-6

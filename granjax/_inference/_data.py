@@ -33,8 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._core import require_x64
-from .._model import Topology
-from .._model import STARTS
+from .._model import STARTS, Topology
 
 
 """Allowed `start` values; code 0 is ``uniform`` (the seed's dots), 1 ``clustered`` (crosses)."""
