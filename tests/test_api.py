@@ -41,7 +41,7 @@ NAMESPACES = {
                    "mean_first_passage_time", "product_form_stationary", "ramp_schedule", "simulate_jump",
                    "simulate_langevin", "simulate_runs", "spin_down_schedule", "start_counts", "state_space",
                    "switched_fraction", "switching_probability"},
-    "inference": {"CountsDataset", "DRIVE_PARAMETERS", "DataError", "FitResult", "LineModel",
+    "inference": {"CountsDataset", "DRIVE_PARAMETERS", "DataError", "FitResult", "ReactionLine", "Channels", "line_of", "run_log_likelihood", "fit_topology",
                   "OPTIONAL_COLUMNS", "REQUIRED_COLUMNS", "STARTS", "TIME_PARAMETERS", "build_problem",
                   "default_free", "fit", "flux_parameter_names", "law_with", "line_equilibria", "load_counts",
                   "negative_log_likelihood", "parameter_names", "unfittable_note", "write_counts"},

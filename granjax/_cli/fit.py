@@ -28,6 +28,13 @@ def register(subparsers) -> None:
                    help="comma-separated parameters to fit, from kappa, gamma, the law's parameters (alpha, beta "
                    "for power), rate, spin_down; default kappa, the law's shape parameters (beta only for power: "
                    "alpha is tied to kappa), rate, spin_down")
+    p.add_argument("--topology", choices=("pair", "cyclic", "row"), default=None,
+                   help="the wall graph (rings and rows of N = 2..8); default the file's topology column, else "
+                   "the ring; an error if it contradicts the column")
+    p.add_argument("--walls", default=None, metavar="H1,H2,...",
+                   help="relative wall heights, one per wall in the topology's order (row: box 1|2, 2|3, ...; "
+                   "ring: 1|2, ..., N|1); B grows with wall height (seed eq. 2), so each wall's B is "
+                   "B * h_w / h_1, and kappa refers to the first wall")
     p.add_argument("--no-spin-down", action="store_true", help="model counting without the spin-down bias")
     p.add_argument("--max-memory-gb", type=positive, default=None,
                    help="refuse fits that would need more memory than this (default 8 GiB, ~150 kB per run and start)")
@@ -113,7 +120,7 @@ def load_flux_law(spec: str, params: list[str]):
 def run(args) -> int:
     import granjax as gj
     from granjax.inference import default_free, fit, flux_parameter_names, parameter_names, unfittable_note
-    from granjax.inference import LineModel, line_equilibria
+    from granjax.inference import fit_topology, line_equilibria, line_of
 
 
     law = load_flux_law(args.flux, args.flux_param)
@@ -132,16 +139,16 @@ def run(args) -> int:
         raise CLIError(f"--free has unknown parameter(s) {bad}; with --flux {args.flux} choose from "
                        f"{', '.join(names)}{unfittable_note(law)}")
     dataset = gj.load_counts(args.file)
+    topology = _topology(args, dataset, fit_topology)
     limits = {} if args.max_memory_gb is None else {"max_bytes": int(args.max_memory_gb * 2**30)}
     try:
-        result = fit(dataset, flux=law, free=free, use_spin_down=not args.no_spin_down, starts=args.starts,
+        result = fit(dataset, flux=law, topology=topology, free=free, use_spin_down=not args.no_spin_down, starts=args.starts,
                      seed=args.seed, progress=not args.quiet, default_shake_time_s=args.shake_time, **limits)
     except ValueError as err:
         raise limit_error(err, {"max_bytes": "--max-memory-gb"}) from None
     p = result.parameters
-    line = LineModel(N=dataset.n_boxes, flux=result.flux)
-    topology = gj.Topology.from_name(dataset.topology or "cyclic", dataset.n_boxes)
     model = gj.GranularModel(topology, result.flux)
+    line = line_of(model)
     # The transitions at the fitted law, by the full model's bifurcation analysis (Newton
     # from the line's own B_bif); a solver failure is reported (null, flag), not a number.
     guess = float(line.B_bif())
@@ -164,6 +171,8 @@ def run(args) -> int:
     payload = {
         "file": args.file,
         "n_boxes": dataset.n_boxes,
+        "topology": topology.name,
+        "wall_factors": [float(c) for c in np.asarray(topology.wall_factors)],
         "runs": len(dataset),
         "parameters": {name: {"value": p[name], "stderr": result.stderr.get(name)} for name in result.free},
         "fixed": {name: p[name] for name in names if name not in result.free},
@@ -196,6 +205,31 @@ def run(args) -> int:
     if args.plot:
         _plot(args.plot, dataset, p, line, B_sn, B_bif, line_equilibria)
     return 0
+
+
+def _topology(args, dataset, fit_topology):
+    """The wall graph from --topology / the file's column, with --walls' factors."""
+    import granjax as gj
+
+    try:
+        topology = fit_topology(dataset, args.topology)
+    except ValueError as err:
+        raise CLIError(f"{err}") from None
+    if args.walls is None:
+        return topology
+    heights = []
+    for text in args.walls.split(","):
+        value = parse_number(text.strip(), "--walls")
+        if value <= 0:
+            raise CLIError(f"--walls {args.walls!r}: wall height {text.strip()!r} is not a positive number")
+        heights.append(value)
+    W = len(topology.walls)
+    if len(heights) != W:
+        order = ", ".join(f"{i + 1}|{j + 1}" for i, j in topology.walls)
+        raise CLIError(f"--walls {args.walls!r} gives {len(heights)} height(s) but the {topology.name} of "
+                       f"N={topology.n_boxes} has {W} wall(s) ({order}); give one height per wall")
+    factors = np.asarray(heights) / heights[0]
+    return gj.Topology.from_walls(topology.n_boxes, topology.walls, factors, name=topology.name)
 
 
 def _plot(path, dataset, p, line, B_sn, B_bif, line_equilibria):

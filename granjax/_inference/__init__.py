@@ -7,8 +7,9 @@ from .._core import lazy_exports
 
 EXPORTS = {  # module -> names; granjax.inference re-exports them all
     "._data": ("STARTS", "REQUIRED_COLUMNS", "OPTIONAL_COLUMNS", "DataError", "CountsDataset", "load_counts", "write_counts",),
-    "._fit": ("DRIVE_PARAMETERS", "TIME_PARAMETERS", "flux_parameter_names", "unfittable_note", "parameter_names", "law_with", "negative_log_likelihood", "FitResult", "default_free", "build_problem", "fit",),
-    "._likelihood": ("LineModel", "line_equilibria",),
+    "._fit": ("DRIVE_PARAMETERS", "TIME_PARAMETERS", "flux_parameter_names", "unfittable_note", "parameter_names", "law_with", "negative_log_likelihood", "FitResult", "default_free", "build_problem", "fit", "fit_topology",),
+    "._likelihood": ("line_equilibria", "run_log_likelihood",),
+    "._reaction": ("ReactionLine", "Channels", "line_of",),
 }
 
 if TYPE_CHECKING:
@@ -33,10 +34,16 @@ if TYPE_CHECKING:
         default_free as default_free,
         build_problem as build_problem,
         fit as fit,
+        fit_topology as fit_topology,
     )
     from ._likelihood import (
-        LineModel as LineModel,
         line_equilibria as line_equilibria,
+        run_log_likelihood as run_log_likelihood,
+    )
+    from ._reaction import (
+        ReactionLine as ReactionLine,
+        Channels as Channels,
+        line_of as line_of,
     )
 else:  # a module __getattr__ seen by a type checker would accept any name
     __getattr__, __dir__, __all__ = lazy_exports(__name__, __package__, EXPORTS)

@@ -4,7 +4,8 @@ File format (documented in full in data/README.md): a header line, then one row 
 run. Required columns are ``frequency_hz``, ``start`` (``uniform`` for the seed's
 dots, ``clustered`` for its crosses) and ``count_1`` ... ``count_N`` (beads found in
 each box after the run). Optional: ``run``, ``n_boxes``, ``topology``,
-``amplitude_mm``, ``shake_time_s``, ``beads``. Any other column is kept verbatim.
+``amplitude_mm``, ``shake_time_s``, ``beads``, ``start_box`` (1-based box a clustered
+start was filled in). Any other column is kept verbatim.
 
 Every rule is checked on the host while parsing; a broken row raises `DataError`
 naming the file, the 1-based data row, the file line (the header is line 1), the
@@ -41,7 +42,7 @@ from .._model import STARTS, Topology
 REQUIRED_COLUMNS = ("frequency_hz", "start")
 """Required columns besides ``count_1`` ... ``count_N``."""
 
-OPTIONAL_COLUMNS = ("run", "n_boxes", "topology", "amplitude_mm", "shake_time_s", "beads")
+OPTIONAL_COLUMNS = ("run", "n_boxes", "topology", "amplitude_mm", "shake_time_s", "beads", "start_box")
 """Optional columns with a meaning; any other column is kept as an extra column."""
 
 DATA_TOPOLOGIES = ("cyclic", "row", "pair")
@@ -139,6 +140,8 @@ class CountsDataset(eqx.Module):
     - `amplitude_mm` (M,) float64: shaking amplitude; NaN where not recorded.
     - `shake_time_s` (M,) float64: shaking time; NaN where not recorded.
     - `total` (M,) int64: beads counted in each run (row sum of `counts`).
+    - `start_box` (M,) int64: the box (0-based here, 1-based in files) a clustered start
+      was filled in; -1 where not recorded and for uniform starts.
 
     Static (host-side, hashable) fields: `source` (the path as given, or the name passed
     to `from_arrays`), `columns` (column names in file order), `n_boxes`, `topology`
@@ -157,6 +160,7 @@ class CountsDataset(eqx.Module):
     amplitude_mm: jax.Array
     shake_time_s: jax.Array
     total: jax.Array
+    start_box: jax.Array
     n_boxes: int = eqx.field(static=True)
     source: str = eqx.field(static=True, default="<arrays>")
     columns: tuple[str, ...] = eqx.field(static=True, default=())
@@ -238,7 +242,8 @@ class CountsDataset(eqx.Module):
 
         arrays = {
             name: getattr(self, name)[sel]
-            for name in ("frequency_hz", "counts", "start_clustered", "amplitude_mm", "shake_time_s", "total")
+            for name in ("frequency_hz", "counts", "start_clustered", "amplitude_mm", "shake_time_s", "total",
+                         "start_box")
         }
         return CountsDataset(
             **arrays,
@@ -270,6 +275,7 @@ class CountsDataset(eqx.Module):
         amplitude_mm=None,
         shake_time_s=None,
         beads=None,
+        start_box=None,
         extra=None,
         source: str = "<arrays>",
     ) -> CountsDataset:
@@ -282,7 +288,9 @@ class CountsDataset(eqx.Module):
           `topology`: ``"cyclic"``/``"row"`` (``"pair"`` for N=2), one name;
           `amplitude_mm`, `shake_time_s`: (M,) positive numbers, NaN/None = not recorded;
           `beads`: (M,) integers, each equal to its row's total (without it all rows must
-          have the same total); `extra`: a mapping name -> (M,) cells, kept as text.
+          have the same total); `start_box`: (M,) 1-based boxes a clustered start was
+          filled in (None/blank = not recorded; must be blank for uniform starts);
+          `extra`: a mapping name -> (M,) cells, kept as text.
 
         Messages name the argument, e.g. ``"CountsDataset.from_arrays(counts=...), row 7,
         column 'count_2': ..."``; `source` only labels the dataset.
@@ -335,6 +343,7 @@ class CountsDataset(eqx.Module):
             "amplitude_mm": amplitude_mm,
             "shake_time_s": shake_time_s,
             "beads": beads,
+            "start_box": start_box,
         }
         for name, value in optional.items():
             if value is None:
@@ -344,7 +353,7 @@ class CountsDataset(eqx.Module):
             ):
                 value = [value] * M
             cells = seq(name, value)
-            if name in ("amplitude_mm", "shake_time_s"):
+            if name in ("amplitude_mm", "shake_time_s", "start_box"):
                 cells = [
                     None if (isinstance(c, (float, np.floating)) and math.isnan(c)) else c
                     for c in cells
@@ -399,6 +408,7 @@ def _build(table, columns, N, locate: Callable[[int, str], str], *, source, line
     clustered = np.empty(M, dtype=bool)
     amplitude = np.full(M, np.nan)
     shake = np.full(M, np.nan)
+    start_box = np.full(M, -1, dtype=np.int64)
     beads = [] if "beads" in has else None
     runs = [] if "run" in has else None
     topo_name = None
@@ -489,6 +499,16 @@ def _build(table, columns, N, locate: Callable[[int, str], str], *, source, line
                 if x is None:
                     fail(i, name, f"{what} must be a positive finite number, got {_show(cell)}.")
                 out[i] = x
+        # start_box: 1-based, only for clustered starts, blank = not recorded
+        if "start_box" in has and not _is_blank(table["start_box"][i]):
+            cell = table["start_box"][i]
+            k = _parse_nonneg_int(cell)
+            if k is None or not 1 <= k <= N:
+                fail(i, "start_box", f"start_box must be a box number 1..{N} (1-based), got {_show(cell)}.")
+            if not clustered[i]:
+                fail(i, "start_box", f"start_box is {k} but the run started uniform; start_box names the box "
+                                     "a clustered start was filled in (leave it blank for uniform starts).")
+            start_box[i] = k - 1
         # beads
         if beads is not None:
             cell = table["beads"][i]
@@ -536,6 +556,7 @@ def _build(table, columns, N, locate: Callable[[int, str], str], *, source, line
         amplitude_mm=jnp.asarray(amplitude, dtype=jnp.float64),
         shake_time_s=jnp.asarray(shake, dtype=jnp.float64),
         total=jnp.asarray(totals, dtype=jnp.int64),
+        start_box=jnp.asarray(start_box, dtype=jnp.int64),
         n_boxes=N,
         source=source,
         columns=tuple(columns),
@@ -677,6 +698,7 @@ def write_counts(path, dataset: CountsDataset) -> None:
         )
     amp = np.asarray(dataset.amplitude_mm)
     shake = np.asarray(dataset.shake_time_s)
+    start_box = np.asarray(dataset.start_box)
     starts = dataset.start
     extra = dataset.extra_columns
     columns = list(dataset.columns) or (["frequency_hz", "start"] + list(dataset.count_columns))
@@ -703,6 +725,8 @@ def write_counts(path, dataset: CountsDataset) -> None:
             return _format_float(shake[i])
         if col == "beads":
             return str(int(dataset.beads[i])) if dataset.beads is not None else str(int(counts[i].sum()))
+        if col == "start_box":
+            return "" if start_box[i] < 0 else str(int(start_box[i]) + 1)
         return extra[col][i]
 
     with open(path, "w", newline="", encoding="utf-8") as fh:

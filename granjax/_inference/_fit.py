@@ -28,8 +28,9 @@ import numpy as np
 import optax
 
 from .._core import check_tolerance, refuse_derivatives, require_x64
-from .._model import AbstractFlux, PowerFlux
-from ._likelihood import LineModel, run_log_likelihood
+from .._model import AbstractFlux, GranularModel, PowerFlux, Topology, equal_walls
+from ._likelihood import run_log_likelihood
+from ._reaction import Channels
 
 
 DRIVE_PARAMETERS = ("kappa", "gamma")
@@ -153,13 +154,20 @@ class Problem(eqx.Module):
     frequency_hz: jax.Array
     counts: jax.Array
     clustered: jax.Array
+    start_box: jax.Array  # 0-based box of a clustered start, -1 unknown
     shake_time_s: jax.Array
     fixed: jax.Array  # internal values of all parameters (order `names`); free ones are overwritten
     flux: AbstractFlux
+    topology: Topology
+    channels: Channels
     names: tuple[str, ...] = eqx.field(static=True)
     free: tuple[str, ...] = eqx.field(static=True)
-    n_boxes: int = eqx.field(static=True)
     use_spin_down: bool = eqx.field(static=True)
+    langer: bool = eqx.field(static=True, default=True)
+
+    @property
+    def n_boxes(self) -> int:
+        return self.topology.n_boxes
 
     @property
     def flux_names(self):
@@ -171,22 +179,22 @@ class Problem(eqx.Module):
             values[name] = v
         return {name: _to_physical(name, values[name]) for name in self.names}
 
-    def line(self, p):
-        """The one-high line of the law with the flux parameters of `p`."""
+    def model(self, p):
+        """The `GranularModel` (at unit rate) with the flux parameters of `p`."""
         law = law_with(self.flux, {n: p[n] for n in self.flux_names})
-        return LineModel(N=self.n_boxes, flux=law)
+        return GranularModel(self.topology, law)
 
 
 def _negative_log_likelihood(theta, problem: Problem):
     p = problem.parameters(theta)
-    line = problem.line(p)
+    model = problem.model(p)
     B = p["kappa"] / problem.frequency_hz ** p["gamma"]
     A_T = p["rate"] * problem.shake_time_s
     A_t_off = p["rate"] * p["spin_down"]
     per_run = jax.vmap(
-        lambda m, b, c, at: run_log_likelihood(line, m, b, c, at, A_t_off, p["gamma"],
-                                               use_spin_down=problem.use_spin_down)
-    )(problem.counts, B, problem.clustered, A_T)
+        lambda m, b, c, k, at: run_log_likelihood(model, problem.channels, m, b, c, k, at, A_t_off, p["gamma"],
+                                                  use_spin_down=problem.use_spin_down, langer=problem.langer)
+    )(problem.counts, B, problem.clustered, problem.start_box, A_T)
     return -jnp.sum(per_run)
 
 
@@ -271,16 +279,15 @@ def _check_law(law, N, values, shape_names):
     """The law at the start values must have a clustering transition and finite fluxes."""
     where = f"fit(flux={type(law).__name__}(...))"
     law_at = law_with(law, {n: values[n] for n in shape_names})
-    line = LineModel(N=N, flux=law_at)
     n = jnp.linspace(1e-3, 1.0, 64)
     for B in (0.5, 1.0, 2.0):
-        F = np.asarray(line.F(n, B))
+        F = np.asarray(law_at(n, B, N))
         bad = ~(np.isfinite(F) & (F > 0))
         if bad.any():
             i = int(np.argmax(bad))
             raise ValueError(f"{where}: F(n={float(n[i]):.3g}, B={B}, N={N}) = {F[i]!r}; a flux law must be "
                              f"finite and positive for 0 < n <= 1")
-    B_bif = float(line.B_bif())
+    B_bif = float(law_at.uniform_instability_B(N))
     if not (np.isfinite(B_bif) and B_bif > 0):
         raise ValueError(f"{where}: at the start values {dict((n, values[n]) for n in shape_names)} F'(1/N) "
                          f"does not change sign for B in [e^-20, e^5] (N={N}): the law has no clustering "
@@ -288,11 +295,43 @@ def _check_law(law, N, values, shape_names):
     return B_bif
 
 
+FIT_BOXES = range(2, 9)
+FIT_TOPOLOGIES = ("pair", "cyclic", "row")
+
+
+def fit_topology(dataset, topology=None) -> Topology:
+    """The wall graph a fit of `dataset` runs on: `topology` (a `Topology`, or a name
+    ``pair``/``cyclic``/``row``) or the dataset's ``topology`` column (the ring when
+    neither is given; for N = 2 ring, row and pair are one wall). Rings and rows of
+    N = 2..8, any wall factors, are supported; a column that contradicts the argument
+    is an error."""
+    N = dataset.n_boxes
+    if N not in FIT_BOXES:
+        raise ValueError(f"`fit` supports rings and rows of N = 2..8 boxes; the dataset {dataset.source} has "
+                         f"N={N} count columns.")
+    name = topology.name if isinstance(topology, Topology) else topology
+    if name is not None and name not in FIT_TOPOLOGIES:
+        raise ValueError(f"`fit` supports the topologies {', '.join(FIT_TOPOLOGIES)} (rings and rows); got "
+                         f"{name!r}.")
+    same = (lambda a, b: a == b or (N == 2 and {a, b} <= set(FIT_TOPOLOGIES)))  # noqa: E731
+    if name is not None and dataset.topology is not None and not same(name, dataset.topology):
+        raise ValueError(f"the dataset {dataset.source} says topology {dataset.topology!r} in its `topology` "
+                         f"column, but the fit was asked for {name!r}; drop one of the two.")
+    if isinstance(topology, Topology):
+        if topology.n_boxes != N:
+            raise ValueError(f"the topology has N={topology.n_boxes} boxes but the dataset {dataset.source} has "
+                             f"N={N} count columns.")
+        return topology
+    return Topology.from_name(name or dataset.topology or "cyclic", N)
+
+
 def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default_shake_time_s=60.0,
-                  flux=None) -> Problem:
+                  flux=None, topology=None, langer=True) -> Problem:
     """The data of `dataset` as arrays, with the flux law `flux` (default `PowerFlux()`;
     any `AbstractFlux`, whose scalar float fields become parameters, their values the
-    start point) and the free parameters (default `default_free(flux)`)."""
+    start point), the wall graph (`fit_topology`) and the free parameters (default
+    `default_free(flux)`). `langer=False` uses the line model's escape rates (no N-1
+    dimensional Langer prefactor), for comparison."""
     default_shake_time_s = check_tolerance("build_problem", "default_shake_time_s", default_shake_time_s)
     require_x64("fit")
     law = _shape_law(PowerFlux() if flux is None else flux)
@@ -307,15 +346,15 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
         raise _unknown_parameter_error("fixed", unknown, law, names)
     if not use_spin_down and "spin_down" in free:
         free = tuple(f for f in free if f != "spin_down")
-    if dataset.n_boxes not in (2, 3):
-        raise ValueError(f"`fit` supports N = 2 (pair) and N = 3 (ring) datasets; got N={dataset.n_boxes}.")
-    # For two boxes the ring, the row and the pair are one wall (data/README.md).
-    if dataset.topology not in (None, "cyclic", "pair") and not (dataset.n_boxes == 2 and dataset.topology == "row"):
-        raise ValueError(f"`fit` needs the pair or the 3-ring; the dataset has topology {dataset.topology!r}.")
+    topology = fit_topology(dataset, topology)
     values = dict(DEFAULTS)
     values.update({n: float(getattr(law, n)) for n in shape_names})
     values.update(fixed or {})
     B_bif = _check_law(law, dataset.n_boxes, values, shape_names)
+    if not equal_walls(topology):
+        # The highest wall (largest factor on B) makes the uniform state unstable first
+        # (exactly so on a row: a tree's Laplacian has the signs of its wall weights).
+        B_bif = B_bif / float(np.max(np.asarray(topology.wall_factors)))
     if values["kappa"] is None:
         values["kappa"] = guess_kappa(dataset, values["gamma"], B_bif)
     shake = np.asarray(dataset.shake_time_s, dtype=float)
@@ -324,13 +363,16 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
         frequency_hz=jnp.asarray(dataset.frequency_hz, dtype=jnp.float64),
         counts=jnp.asarray(dataset.counts),
         clustered=jnp.asarray(dataset.start_clustered, dtype=bool),
+        start_box=jnp.asarray(dataset.start_box, dtype=jnp.int64),
         shake_time_s=jnp.asarray(shake),
         fixed=jnp.asarray([_to_internal(k, values[k]) for k in names]),
         flux=law,
+        topology=topology,
+        channels=Channels.of(topology),
         names=names,
         free=free,
-        n_boxes=dataset.n_boxes,
         use_spin_down=use_spin_down,
+        langer=langer,
     )
 
 
@@ -530,13 +572,14 @@ BYTES_PER_RUN_AND_START = 150_000
 MAX_FIT_BYTES = 8 * 2**30
 
 
-def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
+def fit(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_down=True,
         starts=6, adam_steps=40, learning_rate=0.05, seed=0, profile=None,
         progress=True, default_shake_time_s=60.0, initial=None,
-        max_bytes: int = MAX_FIT_BYTES) -> FitResult:
+        max_bytes: int = MAX_FIT_BYTES, langer: bool = True) -> FitResult:
     """Maximum-likelihood calibration of a `CountsDataset`; see the module docstring.
 
-    `flux`: the flux law, `PowerFlux()` by default, or a user's `AbstractFlux` whose
+    `topology`: the wall graph (`fit_topology`: a `Topology`, with any wall factors, or
+    a name; default the dataset's column, else the ring). `flux`: the flux law, `PowerFlux()` by default, or a user's `AbstractFlux` whose
     scalar float fields (other than `A`) are its shape parameters, their values the start
     point. `free`: the parameters to fit (default `default_free(flux)`); the others are
     held at `fixed` or their defaults. `profile`: the free parameters that get profile
@@ -549,7 +592,8 @@ def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
     by default; the batched likelihood takes ~150 kB per run and start) is refused before
     anything is allocated."""
     problem = build_problem(dataset, free=free, fixed=fixed, use_spin_down=use_spin_down,
-                            default_shake_time_s=default_shake_time_s, flux=flux)
+                            default_shake_time_s=default_shake_time_s, flux=flux, topology=topology,
+                            langer=langer)
     free = problem.free
     need = BYTES_PER_RUN_AND_START * len(dataset) * starts
     if need > max_bytes:
@@ -638,7 +682,7 @@ def fit(dataset, *, flux=None, free=None, fixed=None, use_spin_down=True,
         say(f"granjax fit: {at_optimum} of {len(values)} starts reached the best optimum"
             + (f"; {len(others)} stopped {', '.join(f'{d:.3g}' for d in others)} loss units higher (local optima)"
                if others else "") + (f"; {lost} ended at a non-finite loss" if lost else ""))
-    law = problem.line(phys).flux
+    law = problem.model(phys).flux
     if any(f.name == "A" for f in dataclasses.fields(law)):
         law = law_with(law, {"A": parameters["rate"]})
     return FitResult(parameters=parameters, stderr=stderr, covariance=covariance, free=free, flux=law,

@@ -59,54 +59,11 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.special import logsumexp
 
-from .._model import AbstractFlux, PowerFlux
-
-
-# The low-box fraction is kept above this in the counting model, so a run that found a
-# bead in a box the model calls (almost) empty costs a large but finite likelihood.
-MIN_FRACTION = 1e-12
-
-
-class LineModel(eqx.Module):
-    """A flux law restricted to the one-high line, at unit rate (the rate A is the fit's
-    `rate`): `LineModel(N, alpha, beta)` for the power family
-    $F(n) = n^\alpha e^{-N^2 B n^\beta}$, or `LineModel(N, flux=law)` for any
-    `AbstractFlux` (a user's law; its closed forms are used where it has them)."""
-
-    N: int = eqx.field(static=True)
-    flux: AbstractFlux
-
-    def __init__(self, N, alpha=None, beta=None, *, flux=None):
-        if flux is None:
-            flux = PowerFlux(A=1.0, alpha=2.0 if alpha is None else alpha, beta=2.0 if beta is None else beta)
-        elif alpha is not None or beta is not None:
-            raise TypeError("LineModel: give either alpha/beta (the power family) or flux=..., not both")
-        if not isinstance(flux, AbstractFlux):
-            raise TypeError(f"LineModel(flux=...) needs a granjax.AbstractFlux, got {type(flux).__name__}")
-        self.N = int(N)
-        self.flux = flux
-
-    def F(self, n, B):
-        return self.flux(n, B, self.N)
-
-    def h(self, x, B):
-        """dx/dt on the line: the low boxes gain F(high) - F(low) (pair and 3-ring)."""
-        return self.F(1 - (self.N - 1) * x, B) - self.F(x, B)
-
-    def G(self, n, B):
-        r"""$G(n) = \int_0^n \ln F$, the product-form quasi-potential of one box."""
-        return self.flux.log_integral(n, B, self.N)
-
-    def potential(self, x, B):
-        """Phi on the line, per bead (the P in the exponent is applied by the caller)."""
-        return self.G(1 - (self.N - 1) * x, B) + (self.N - 1) * self.G(x, B)
-
-    def B_bif(self):
-        r"""Uniform state loses stability where F'(1/N) = 0 ($\alpha N^{\beta-2}/\beta$ for
-        the power family)."""
-        return self.flux.uniform_instability_B(self.N)
+from .._model import tangent_basis
+from ._reaction import MIN_FRACTION, Channels, ReactionLine
 
 
 def _bisect(f, lo, hi, iterations=56):
@@ -134,11 +91,11 @@ def _polish(h, x0):
     return x0 - h(x0) / slope
 
 
-def line_equilibria(line: LineModel, B):
+def line_equilibria(line: ReactionLine, B):
     """Cluster root x_c, saddle root x_s of h on (0, 1/N), and whether they exist."""
     N = line.N
     top = 1.0 / N
-    h = lambda x: line.h(x, B)  # noqa: E731
+    h = lambda x: line.root_function(x, B)  # noqa: E731
     # The minimum of h on (0, 1/N) separates the two roots (golden-section, no gradient).
     def golden(_, ab):
         a, b = ab
@@ -161,7 +118,7 @@ def line_equilibria(line: LineModel, B):
     return x_c, x_s, exists
 
 
-def uniform_exit(line: LineModel, B, x_s, delta):
+def uniform_exit(line: ReactionLine, B, x_s, delta):
     r"""Where a run from the uniform state counts as having left it: `delta` past the
     saddle, $x_\mathrm{exit} = 1/N - \delta - w\,\mathrm{softplus}(y/w)$ with
     $y = 1/N - x_s$ and $w = \delta/2$.
@@ -175,14 +132,14 @@ def uniform_exit(line: LineModel, B, x_s, delta):
     top = 1.0 / N
     saddle = x_s
     if N >= 3:
-        h = lambda x: line.h(x, B)  # noqa: E731
+        h = lambda x: line.root_function(x, B)  # noqa: E731
         two_high = _polish(h, _bisect(h, top * (1 + 1e-12), (1.0 / (N - 1)) * (1 - 1e-12)))
         saddle = jnp.where(B <= line.B_bif(), x_s, two_high)  # x_s = 1/N at B_bif itself
         # Within ~1e-3 of the uniform state h is too flat there to bracket the saddle in
         # double precision (h ~ y (B - B_bif) sits below rounding): take the
         # transcritical normal form y = -2 h'/h'' at 1/N and Newton on h(1/N + y)/y,
         # which has the saddle, not the uniform state, as its root.
-        hy = lambda y: line.h(top + y, B)  # noqa: E731
+        hy = lambda y: line.root_function(top + y, B)  # noqa: E731
         y = -2 * jax.grad(hy)(0.0) / jax.grad(jax.grad(hy))(0.0)
         near = jnp.abs(y) < 1e-3
         q = lambda y: hy(y) / y  # noqa: E731
@@ -201,7 +158,7 @@ RK4_HORIZON = 1000.0  # beyond this, implicit Euler on geometric steps (L-stable
 LONG_STEPS = 48
 
 
-def _flow_on_line(line: LineModel, x0, B_of_t, t1, *, long_tail: bool = True):
+def _flow_on_line(line: ReactionLine, x0, B_of_t, t1, *, long_tail: bool = True):
     """x(t1) under dx/dt = h(x, B(t)).
 
     Classical RK4 with steps of at most MAX_TIME_STEP up to RK4_HORIZON, then implicit
@@ -256,7 +213,7 @@ SPIN_DOWN_STEPS = 32  # 1e-6 typical, 4e-5 at the slowest (A t_off = 8) against 
 MAX_SPIN_DOWN = 8.0  # A t_off; RK4 in u is stable up to |h'| A t_off du / gamma ~ 2.8
 
 
-def spin_down(line: LineModel, x, B0, A_t_off, gamma):
+def spin_down(line: ReactionLine, x, B0, A_t_off, gamma):
     r"""Low-box fraction after the shaker stops over A·t_off (model time units).
 
     f falls linearly to 0, so $B(t) = B_0 (1 - t/t_\mathrm{off})^{-\gamma}$ diverges at
@@ -286,7 +243,7 @@ def spin_down(line: LineModel, x, B0, A_t_off, gamma):
 PAIR_SPREAD_NODES = 256
 
 
-def _pair_log_law(line: LineModel, y, B, P):
+def _pair_log_law(line: ReactionLine, y, B, P):
     r"""log of the pair's product-form law at low-box fraction y, up to a constant.
 
     $\ln\pi(m) = -\sum_{i\le m}\ln F(i/P) - \sum_{i\le P-m}\ln F(i/P)$; Euler–Maclaurin
@@ -298,7 +255,7 @@ def _pair_log_law(line: LineModel, y, B, P):
     return -P * line.potential(y, B) - 0.5 * (half(y) + half(1 - y))
 
 
-def pair_uniform_spread(line: LineModel, B, P):
+def pair_uniform_spread(line: ReactionLine, B, P):
     r"""N = 2: the spread of the uniform state from the exact product-form law, in units
     of 1/G'' (the units of `log_counts_gaussian`'s precision).
 
@@ -324,12 +281,12 @@ PAIR_WELL_NODES = 256
 PAIR_WELL_WINDOW = 0.02  # width of the logistic split between the pair's two wells
 
 
-def _pair_well_log_q(line: LineModel, y, B, P):
+def _pair_well_log_q(line: ReactionLine, y, B, P):
     """log of one well of the pair's law: `_pair_log_law` times the logistic window."""
     return _pair_log_law(line, y, B, P) - jax.nn.softplus((y - 0.5) / PAIR_WELL_WINDOW)
 
 
-def pair_well_log_normaliser(line: LineModel, B, P):
+def pair_well_log_normaliser(line: ReactionLine, B, P):
     """log of the integral of one well (`_pair_well_log_q`) over y: left Riemann sum on
     PAIR_WELL_NODES nodes even in sqrt(y) (dense near 0, where deep wells are narrow)."""
     t = jnp.linspace(0.0, jnp.sqrt(0.5 + 10 * PAIR_WELL_WINDOW), PAIR_WELL_NODES + 1)[1:]
@@ -338,7 +295,7 @@ def pair_well_log_normaliser(line: LineModel, B, P):
     return logsumexp(jax.vmap(lambda v: _pair_well_log_q(line, v, B, P))(y) + jnp.log(dy))
 
 
-def pair_cluster_log_density(line: LineModel, counts, B, x_c, x_nodes, widths, log_Z):
+def pair_cluster_log_density(line: ReactionLine, counts, B, x_c, x_nodes, widths, log_Z, box=None):
     r"""N = 2: log density of the counts given the run sits at each node x_k (low-box
     fraction), with the *exact* well shape of the pair's product-form law instead of a
     Gaussian.
@@ -351,13 +308,16 @@ def pair_cluster_log_density(line: LineModel, counts, B, x_c, x_nodes, widths, l
     counts badly. Away from equilibrium (a drain not finished, or the spin-down's shift)
     the well is translated to $x_k$ and scaled by `widths[k]`:
     $y = x_c + (m_\mathrm{low}/P - x_k)/s_k$. `log_Z` is `pair_well_log_normaliser`
-    (the same for every node and x_c, so computed once per run).
+    (the same for every node and x_c, so computed once per run). `box` (0 or 1): the
+    density with the cluster in that box (low box the other one); None: the label average.
     """
     P = jnp.sum(counts)
 
     def one(x_k, s_k):
         terms = jnp.stack([_pair_well_log_q(line, x_c + (counts[j] / P - x_k) / s_k, B, P) for j in range(2)])
-        return logsumexp(terms) - jnp.log(2.0) - log_Z - jnp.log(P * s_k)
+        # terms[j]: box j is the low one, so the cluster sits in box 1 - j.
+        mixed = logsumexp(terms) - jnp.log(2.0) if box is None else terms[1 - box]
+        return mixed - log_Z - jnp.log(P * s_k)
 
     return jax.vmap(one)(x_nodes, widths)
 
@@ -365,7 +325,7 @@ def pair_cluster_log_density(line: LineModel, counts, B, x_c, x_nodes, widths, l
 UNIFORM_SPIN_DOWN_STEPS = 128  # midpoint-frozen steps: 1e-3 relative at A t_off = 8 against Radau
 
 
-def uniform_spin_down_variance(line: LineModel, V0, B0, A_t_off, gamma):
+def uniform_spin_down_variance(line: ReactionLine, V0, B0, A_t_off, gamma, mode_rate=None):
     r"""Spread of a run at the uniform state after the shaker stops, in units of 1/G''.
 
     Linear-noise approximation around $n = 1/N$ (exact to second order in the count
@@ -384,15 +344,20 @@ def uniform_spin_down_variance(line: LineModel, V0, B0, A_t_off, gamma):
     $a = 2\kappa\,(A t_\mathrm{off}/\gamma)\,e^{-u/\gamma}$. The recursion is linear,
     so it is summed in closed form, $V_K = V_0 e^{-\sum c} + \sum_k a_k \Delta u\,
     \varphi(c_k)\, e^{-\sum_{j>k} c_j}$: vector operations, no sequential loop.
+
+    `mode_rate` is the tangent mode's eigenvalue of the wall graph's Laplacian (default N,
+    every mode of the pair and the ring of 3): on a general graph the mode with Laplacian
+    eigenvalue λ relaxes at $-\lambda F'(1/N)$, so $\kappa = \lambda F(1/N)$.
     """
     N = line.N
+    rate_factor = N if mode_rate is None else mode_rate
     x = jnp.asarray(1.0 / N)
     scale = jnp.minimum(A_t_off, MAX_SPIN_DOWN) / gamma
     du = SPIN_DOWN_LOG_RANGE / UNIFORM_SPIN_DOWN_STEPS
     u = (jnp.arange(UNIFORM_SPIN_DOWN_STEPS) + 0.5) * du
     B = B0 * jnp.exp(u)
     F = line.F(x, B)
-    a = 2 * N * F * scale * jnp.exp(-u / gamma)
+    a = 2 * rate_factor * F * scale * jnp.exp(-u / gamma)
     # Once the fluxes have frozen the step does nothing; a law without a closed-form F'/F
     # cannot give G'' there (ln 0, and its derivatives divide by F^2), so it is taken only
     # where F > 1e-100 (a step with less moves V by < 1e-98).
@@ -405,16 +370,24 @@ def uniform_spin_down_variance(line: LineModel, V0, B0, A_t_off, gamma):
     return jnp.asarray(V0, jnp.float64) * jnp.exp(-jnp.sum(c)) + jnp.sum(a * du * phi * jnp.exp(-later))
 
 
-def diffusivity(line: LineModel, x, B):
-    r"""D(x) of the line's reduced diffusion $dx = h\,dt + \sqrt{2D/P}\,dW$, fixed by
-    $h = -D\,\Phi'$ so that its stationary law is the product form $e^{-P\Phi}$:
-    $D = L(F_\mathrm{high}, F_\mathrm{low})/(N-1)$ with L the logarithmic mean."""
-    N = line.N
-    low = line.F(jnp.maximum(x, MIN_FRACTION), B)
-    d = jnp.log(line.F(1 - (N - 1) * x, B)) - jnp.log(low)
-    small = jnp.abs(d) < 1e-8
-    ratio = jnp.where(small, 1 + d / 2, jnp.expm1(d) / jnp.where(small, 1.0, d))
-    return low * ratio / (N - 1)
+def diffusivity(line: ReactionLine, x, B):
+    r"""D(x) of the line's reduced diffusion $dx = h\,dt + \sqrt{2D/P}\,dW$: the mobility of
+    motion along the line, $1/(v^\top M^{+} v)$ (`ReactionLine.diffusivity`), so that
+    $h = -D\,\Phi'$ and the stationary law is the product form $e^{-P\Phi}$. For the pair
+    and the ring of 3 this is $\Lambda(F_\mathrm{high}, F_\mathrm{low})/(N-1)$, Λ the
+    logarithmic mean."""
+    return line.diffusivity(x, B)
+
+
+def potential_at_nodes(line: ReactionLine, x, B):
+    r"""Φ at the nodes x (per bead, up to a constant): the product form with equal walls;
+    with unequal walls the line integral $-\int h/D\,dx$ from the first node (trapezoid
+    rule on the nodes), see `granjax._inference._reaction`."""
+    if line.equal:
+        return jax.vmap(lambda v: line.potential(v, B))(x)
+    force = jax.vmap(lambda v: -line.h(v, B) / line.diffusivity(v, B))(x)
+    steps = 0.5 * (force[1:] + force[:-1]) * jnp.diff(x)
+    return jnp.concatenate([jnp.zeros(1), jnp.cumsum(steps)])
 
 
 # Quadrature nodes of the first-passage integrals, evenly spaced in sqrt(x): the well and
@@ -441,7 +414,7 @@ def _log_cumulative(log_cells):
     return jnp.concatenate([jnp.full((1,), LOG_ZERO), jnp.maximum(log_sums, LOG_ZERO)])
 
 
-def passage_time_moments(line: LineModel, B, P, x_from, x_to, nodes: int = PASSAGE_NODES):
+def passage_time_moments(line: ReactionLine, B, P, x_from, x_to, nodes: int = PASSAGE_NODES):
     r"""Mean and second moment of the first-passage time from `x_from` to `x_to` (model
     time units) of the line's diffusion $dx = h\,dt + \sqrt{2D/P}\,dW$, reflected at
     `x_from`: with $w = (P/D)\,e^{-P\Phi}$ and all integrals taken from `x_from` outward,
@@ -459,7 +432,7 @@ def passage_time_moments(line: LineModel, B, P, x_from, x_to, nodes: int = PASSA
     root = jnp.linspace(jnp.sqrt(x_from), jnp.sqrt(x_to), nodes)
     x = root**2
     widths = jnp.abs(jnp.diff(x))
-    phi = P * jax.vmap(lambda v: line.potential(v, B))(x)
+    phi = P * potential_at_nodes(line, x, B)
     log_w = -phi + jnp.log(P / jax.vmap(lambda v: diffusivity(line, v, B))(x))
     log_inner = _log_cumulative(_log_trapezoid_cells(log_w, widths))
     log_outer = phi + log_inner
@@ -504,7 +477,7 @@ SWITCH_NODES = 64
 SPIN_DOWN_STRIDE = 7  # (SWITCH_NODES - 1) % SPIN_DOWN_STRIDE == 0: the last node is an anchor
 
 
-def switch_time_nodes(line: LineModel, B, x_start, x_end, x_attractor, shape, log_scale, S,
+def switch_time_nodes(line: ReactionLine, B, x_start, x_end, x_attractor, shape, log_scale, S,
                       nodes: int = SWITCH_NODES):
     r"""Where a run that escaped at a random time is at the end, as weighted nodes.
 
@@ -531,16 +504,24 @@ def switch_time_nodes(line: LineModel, B, x_start, x_end, x_attractor, shape, lo
     w = jnp.log(gap)
     g = gap / jnp.maximum(rate, 1e-300)
     clock = jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (g[1:] + g[:-1]) * jnp.abs(jnp.diff(w)))])
+    return x, drain_time_log_weights(clock, shape, log_scale, S)
+
+
+def drain_time_log_weights(clock, shape, log_scale, S):
+    r"""log weights of nodes reached after drain times `clock` (increasing, from 0): node i
+    carries the probability that the drain time d = S - s falls in its cell, with s the
+    escape time (Weibull (`shape`, exp(`log_scale`)) conditioned on s <= S):
+    $P(d \le D) = [G(S) - G(S - D)]/G(S)$, G the law's distribution function."""
     clock = jnp.minimum(clock, S)
     # Cell edges: midpoints of the clock, then [0, ., ..., S].
     edges = jnp.concatenate([jnp.zeros(1), 0.5 * (clock[1:] + clock[:-1]), jnp.full((1,), S)])
     G_S = passage_probability(shape, log_scale, S)
     cdf = (G_S - passage_probability(shape, log_scale, S - edges)) / jnp.maximum(G_S, 1e-300)
     weights = jnp.maximum(jnp.diff(jnp.clip(cdf, 0.0, 1.0)), 0.0)
-    return x, jnp.log(jnp.maximum(weights, 1e-300))
+    return jnp.log(jnp.maximum(weights, 1e-300))
 
 
-def curvature(line: LineModel, n, B):
+def curvature(line: ReactionLine, n, B):
     r"""$G''(n) = F'(n)/F(n)$ ($\alpha/n - N^2 B \beta n^{\beta-1}$ for the power family):
     the stiffness of the quasi-potential in each box, which sets the finite-P count
     fluctuations."""
@@ -579,104 +560,327 @@ def log_counts_gaussian(counts, n, g, *, floor: bool = True):
     return -0.5 * quad + 0.5 * log_det - 0.5 * (N - 1) * jnp.log(2 * jnp.pi)
 
 
-def _line_state(N, x, k):
-    x = jnp.maximum(x, MIN_FRACTION)
-    return jnp.full((N,), x).at[k].set(1 - (N - 1) * x)
 
-
-def _log_counts_given_line(counts, x, g_low, g_high):
-    """Label symmetry: the high box is any of the N boxes, equally likely."""
+def log_counts_gaussian_tangent(counts, n, precision):
+    r"""Log density of counts m around fractions n with a general precision on the tangent
+    space: $\log\pi = -\frac{1}{2P} z^\top \Lambda z + \frac12\ln\det\Lambda
+    + \frac12\ln N - \frac{N-1}{2}\ln(2\pi P)$, $z = Q^\top(m - P n)$ in the orthonormal
+    tangent basis Q (`precision` = Λ, (N-1) x (N-1), in units of 1/fraction like G'').
+    The ½ ln N is the lattice of integer compositions (cell volume √N in the plane
+    Σm = P); with $\Lambda = Q^\top \mathrm{diag}(g) Q$ this is `log_counts_gaussian`."""
+    P = jnp.sum(counts)
     N = counts.shape[0]
-    terms = []
-    for k in range(N):
-        g = jnp.full((N,), g_low).at[k].set(g_high)
-        terms.append(log_counts_gaussian(counts, _line_state(N, x, k), g))
-    return logsumexp(jnp.stack(terms)) - jnp.log(N)
+    Q = jnp.asarray(tangent_basis(N))
+    z = Q.T @ (counts - P * n)
+    _, log_det = jnp.linalg.slogdet(precision)
+    return (-0.5 * z @ precision @ z / P + 0.5 * log_det + 0.5 * jnp.log(N)
+            - 0.5 * (N - 1) * (jnp.log(2 * jnp.pi) + jnp.log(P)))
 
 
-def run_log_likelihood(line: LineModel, counts, B, clustered_start, A_T, A_t_off, gamma,
-                       *, use_spin_down: bool = True):
-    """log p(counts | model) for one run; see the module docstring."""
+# ---------------------------------------------------------------------------------------
+# The general likelihood: channels (one per symmetry class of boxes) on the full model.
+
+DRAIN_STEPS = 256  # RK4 steps of the full-ODE drains (step S/256: 0.47 at S = 120)
+
+
+def drain_path(model, n0, B, S, steps: int = DRAIN_STEPS):
+    """The full mean-field flow from n0 for model time S: (steps + 1, N) states at the
+    times k S / steps (classical RK4, fixed steps, so every parameter enters smoothly)."""
+    dt = S / steps
+    f = lambda n: model.vector_field(n, B)  # noqa: E731
+
+    def step(n, _):
+        k1 = f(n)
+        k2 = f(n + dt / 2 * k1)
+        k3 = f(n + dt / 2 * k2)
+        k4 = f(n + dt * k3)
+        out = jnp.clip(n + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4), 0.0, 1.0)
+        return out, out
+
+    _, path = jax.lax.scan(step, n0, None, length=steps)
+    return jnp.concatenate([n0[None], path])
+
+
+def drain_nodes(line: ReactionLine, path, S, shape, log_scale, nodes: int = SWITCH_NODES):
+    r"""`switch_time_nodes` on the full ODE: nodes along a stored drain `path` (from
+    `drain_path`), evenly spaced in $\sqrt{\bar x}$ with $\bar x = (1 - n_k)/(N-1)$ the mean
+    low-box fraction of the line's box k, each at the drain time where the path passes it
+    (linear interpolation between stored steps), weighted by `drain_time_log_weights`.
+    Returns (states (nodes, N), log_weights)."""
     N = line.N
-    P = jnp.sum(counts).astype(jnp.float64)
-    counts = counts.astype(jnp.float64)
-    x_c, x_s, exists = line_equilibria(line, B)
+    steps = path.shape[0] - 1
+    times = jnp.linspace(0.0, 1.0, steps + 1) * S
+    x_path = (1 - path[:, line.box]) / (N - 1)
+    # The progress coordinate is monotone along a drain up to rounding; make it so.
+    rising = x_path[-1] >= x_path[0]
+    sign = jnp.where(rising, 1.0, -1.0)
+    z = jax.lax.cummax(sign * x_path)
+    r0 = jnp.sqrt(jnp.maximum(x_path[0], 1e-30))
+    r1 = jnp.sqrt(jnp.maximum(x_path[-1], 1e-30))
+    x = (r0 + (r1 - r0) * jnp.linspace(0.0, 1.0, nodes)) ** 2
+    clock = jnp.interp(sign * x, z, times)
+    clock = clock.at[-1].set(S)
+    states = jax.vmap(lambda c: jnp.interp(clock, times, c), out_axes=1)(path.T)
+    states = states.at[-1].set(path[-1])
+    return states, drain_time_log_weights(clock, shape, log_scale, S)
+
+
+def spin_down_state(model, n, B0, A_t_off, gamma):
+    """`spin_down` on the full ODE: the state after the shaker stops (same drive, same
+    fixed RK4 steps in u = ln(B/B0))."""
+    scale = jnp.minimum(A_t_off, MAX_SPIN_DOWN) / gamma
+    du = SPIN_DOWN_LOG_RANGE / SPIN_DOWN_STEPS
+    f = lambda u, y: scale * jnp.exp(-u / gamma) * model.vector_field(jnp.clip(y, 0.0, 1.0), B0 * jnp.exp(u))  # noqa: E731
+
+    def step(k, y):
+        u = k * du
+        k1 = f(u, y)
+        k2 = f(u + du / 2, y + du / 2 * k1)
+        k3 = f(u + du / 2, y + du / 2 * k2)
+        k4 = f(u + du, y + du * k3)
+        return jnp.clip(y + du / 6 * (k1 + 2 * k2 + 2 * k3 + k4), 0.0, 1.0)
+
+    return jax.lax.fori_loop(0, SPIN_DOWN_STEPS, step, n)
+
+
+def growth_rate_ratio(line: ReactionLine, n, B):
+    r"""Langer's growth rate at a saddle n over the line's own: $R = \theta_-/\theta(v)$,
+    with $\theta_-$ the negative eigenvalue of the pencil $(H, M^{-1})$ on the tangent space
+    ($-\theta_-$ is the unstable eigenvalue of the Jacobian $-M H$, H = diag G'' the
+    Hessian of Φ) and $\theta(v) = v^\top H v / v^\top M^{-1} v = D\,\Phi''$ its Rayleigh
+    quotient along the line. R >= 1, and R = 1 where the line is the unstable direction
+    (pair, ring of 3). Returns 1 where n is not a saddle."""
+    Q = jnp.asarray(tangent_basis(line.N))
+    g = curvature(line, n, B)
+    H = Q.T @ (g[:, None] * Q)
+    M, _ = line.mobility(n, B)
+    C = jnp.linalg.cholesky(M)
+    theta = jnp.linalg.eigvalsh(C.T @ H @ C)[0]
+    v = Q.T @ jnp.asarray(line.direction())
+    rq = (v @ H @ v) / (v @ jnp.linalg.solve(M, v))
+    ok = (rq < -1e-12) & (theta < 0)
+    return jnp.clip(jnp.where(ok, theta / jnp.where(ok, rq, -1.0), 1.0), 1.0, 100.0)
+
+
+class ChannelLaw(eqx.Module):
+    """One channel's escape: Weibull (shape, log_scale) of its passage, its barrier and
+    equilibria on its line."""
+
+    shape: jax.Array
+    log_scale: jax.Array
+    x_c: jax.Array
+    x_s: jax.Array
+    exists: jax.Array
+    x_start: jax.Array
+
+
+def _channel_law(line, counts_P, B, clustered_start, langer):
+    N = line.N
+    P = counts_P
     uniform = 1.0 / N
-    delta = 0.5 / jnp.sqrt(P)  # "past the saddle": half a count-noise width
-    # Leaving the uniform state: from 1/N to just past the saddle (or past the uniform
-    # state itself above B_bif). Below B_sn there is no cluster to go to.
+    x_c, x_s, exists = line_equilibria(line, B)
+    delta = 0.5 / jnp.sqrt(P)
     x_exit = uniform_exit(line, B, x_s, delta)
-    # Leaving a clustered start: from the full box (x = 0, floored at half a bead) to just
-    # past the saddle, or past the bottleneck of the fold's ghost below B_sn (x_c is the
-    # bottleneck there). The passage includes the slow first drain of the full box.
     x_return = jnp.where(exists, jnp.minimum(x_s + delta, uniform), jnp.minimum(x_c + delta, uniform))
     x_from = jnp.where(clustered_start, 0.5 / P, uniform)
     x_to = jnp.where(clustered_start, x_return, x_exit)
     shape, log_scale = passage_time_law(*passage_time_moments(line, B, P, x_from, x_to))
-    p_passed = passage_probability(shape, log_scale, A_T)
-    p_cluster = jnp.where(clustered_start, 1 - p_passed, jnp.where(exists, p_passed, 0.0))
-    # Finite time. A clustered start that has not passed is where the flow from (1, 0, ..)
-    # has got to; a uniform start that clustered has drained its low boxes from just past
-    # the saddle for the time left after its escape. Both approaches are slow (the flux
-    # out of a nearly empty box is ~ n^2), so the equilibrium itself would misread the
-    # counts.
-    x_start = jnp.where(clustered_start, 0.0, x_exit)
-    x_cluster_end = _flow_on_line(line, x_start, lambda t: B, A_T)
-    # A uniform start that clustered escaped at a random time and drained for the rest of
-    # the shaking time; a clustered start that stayed is at the end of the full flow: all
-    # weight on the last node.
-    x_nodes, log_w = switch_time_nodes(line, B, x_start, x_cluster_end, x_c, shape, log_scale, A_T)
-    log_w = jnp.where(clustered_start, jnp.where(jnp.arange(SWITCH_NODES) == SWITCH_NODES - 1, 0.0, -jnp.inf),
-                      log_w)
-    g_low = curvature(line, x_nodes, B)
-    g_high = curvature(line, 1 - (N - 1) * x_nodes, B)
-    x_fresh = x_nodes  # the nodes before the spin-down moves them
+    if langer:
+        # Langer's N-1 dimensional prefactor over the 1-D one: the growth rate (time scale)
+        # and the transverse curvatures at well and saddle (hazard), phased in with the
+        # barrier P ΔΦ, since the marginal regimes (folds, B_bif) are the 1-D passage's.
+        below_bif = B < line.B_bif()
+        saddle_ok = exists & (clustered_start | below_bif)
+        x_saddle = jnp.where(saddle_ok, x_s, jnp.where(exists, x_c, uniform))
+        x_well = jnp.where(clustered_start, x_c, uniform)
+        barrier = P * (line.potential(x_saddle, B) - line.potential(x_well, B))
+        weight = jnp.where(saddle_ok, -jnp.expm1(-jnp.maximum(barrier, 0.0)), 0.0)
+        R = growth_rate_ratio(line, line.state(x_saddle), B)
+        g_well = soft_floor_curvature(curvature(line, x_well, B))
+        g_saddle = soft_floor_curvature(curvature(line, x_saddle, B))
+        log_transverse = 0.5 * (N - 2) * (jnp.log(g_well) - jnp.log(g_saddle))
+        # A uniform start's line leaves its well on one side only: half its hazard.
+        log_hazard = weight * log_transverse + jnp.where(clustered_start, 0.0, jnp.log(0.5))
+        log_scale = log_scale - weight * jnp.log(R) - log_hazard / shape
+    else:
+        # The line model's count: the uniform start's one line carries the escapes of all
+        # N boxes (its hazard is split evenly between them).
+        log_scale = log_scale + jnp.where(clustered_start, 0.0, jnp.log(N)) / shape
+    return ChannelLaw(shape, log_scale, x_c, x_s, exists, jnp.where(clustered_start, 0.0, x_exit))
+
+
+def _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale):
+    """Fast path where the flow keeps the line (pair, ring of 3): the 1-D drain and its
+    nodes (low-box fraction x), equal to the full ODE there."""
+    x_end = _flow_on_line(line, law.x_start, lambda t: B, S)
+    x_nodes, log_w = switch_time_nodes(line, B, law.x_start, x_end, law.x_c, law.shape, node_log_scale, S)
+    return x_nodes, _only_last_if(clustered_start, log_w)
+
+
+def _only_last_if(clustered_start, log_w):
+    # A clustered start that stayed is at the end of the full drain: all weight on the last node.
+    last = jnp.arange(log_w.shape[0]) == log_w.shape[0] - 1
+    return jnp.where(clustered_start, jnp.where(last, 0.0, -jnp.inf), log_w)
+
+
+def _anchor_shift(fn, nodes):
+    """Spin-down is a smooth, monotone map of the state: computed at every
+    SPIN_DOWN_STRIDE-th node (the last one, where a full drain or a clustered start sits,
+    included) and interpolated between."""
+    anchors = jnp.arange(0, SWITCH_NODES, SPIN_DOWN_STRIDE)
+    shift = jax.vmap(fn)(nodes[anchors])
+    grid = jnp.arange(SWITCH_NODES)
+    if shift.ndim == 1:
+        return jnp.interp(grid, anchors, shift)
+    return jax.vmap(lambda s: jnp.interp(grid, anchors, s), in_axes=1, out_axes=1)(shift)
+
+
+def _channel_nodes(model, line, law, B, S, clustered_start, node_log_scale, A_t_off, gamma, use_spin_down):
+    """(counted states (nodes, N), precisions g per box (nodes, N), log weights) of one
+    channel's clustered runs, in the frame of its box."""
+    low = np.arange(line.N) != line.box
+    if line.invariant:
+        x_fresh, log_w = _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale)
+        x_counted = x_fresh
+        if use_spin_down:
+            x_counted = x_fresh - _anchor_shift(lambda x: x - spin_down(line, x, B, A_t_off, gamma), x_fresh)
+        fresh = jax.vmap(line.state)(x_fresh)
+        counted = jax.vmap(line.state)(jnp.maximum(x_counted, MIN_FRACTION))
+        thinning = (x_fresh / jnp.maximum(x_counted, MIN_FRACTION))[:, None]
+    else:
+        n0 = jnp.where(clustered_start, model.clustered_state(line.box), line.state(law.x_start))
+        path = drain_path(model, n0, B, S)
+        fresh, log_w = drain_nodes(line, path, S, law.shape, node_log_scale)
+        log_w = _only_last_if(clustered_start, log_w)
+        counted = fresh
+        if use_spin_down:
+            counted = fresh - _anchor_shift(lambda n: n - spin_down_state(model, n, B, A_t_off, gamma), fresh)
+        thinning = fresh / jnp.maximum(counted, MIN_FRACTION)
+        counted = jnp.maximum(counted, MIN_FRACTION)
+    g = curvature(line, fresh, B)
+    if use_spin_down:
+        # Beads leave the low boxes during spin-down: their spread thins with their mean.
+        g = jnp.where(low, g * thinning, g)
+    return counted, g, log_w
+
+
+def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, start_box, A_T, A_t_off, gamma,
+                       *, use_spin_down: bool = True, langer: bool = True):
+    r"""log p(counts | model) for one run (see the module docstring).
+
+    `model`: a `GranularModel` at unit rate (A T is the shaking time in model units);
+    `channels`: `Channels.of(model.topology)`; `start_box`: the 0-based box a clustered
+    start was filled in, or -1 (unknown: averaged over the boxes); `langer=False` drops
+    Langer's N-1 dimensional prefactor (the line model's rates, for comparison)."""
+    N = channels.n_boxes
+    P = jnp.sum(counts).astype(jnp.float64)
+    counts = counts.astype(jnp.float64)
+    S = A_T
+    sizes = channels.orbit_sizes()
+    lines = [channels.line(model, i) for i in range(len(channels.reps))]
+    laws = [_channel_law(line, P, B, clustered_start, langer) for line in lines]
+    # Cumulative hazards at S, per box of each channel; a uniform start's channels compete.
+    log_H = [law.shape * (jnp.log(S) - law.log_scale) for law in laws]
+    log_H_total = logsumexp(jnp.stack([jnp.log(float(m)) + h for m, h in zip(sizes, log_H)]))
+    # The escape time of a uniform start that clustered through a channel has the total
+    # hazard (taken with the channel's shape); a clustered start's is its own channel's.
+    node_scales = [jnp.where(clustered_start, law.log_scale, jnp.log(S) - log_H_total / law.shape) for law in laws]
+    if N == 2:
+        return _pair_log_likelihood(lines[0], laws[0], counts, P, B, clustered_start, start_box, S, log_H[0],
+                                    node_scales[0], A_t_off, gamma, use_spin_down)
+    tiny = 1e-300
+    parts = [_channel_nodes(model, line, law, B, S, clustered_start, scale, A_t_off, gamma, use_spin_down)
+             for line, law, scale in zip(lines, laws, node_scales)]
+    log_cluster = []
+    for j in range(N):
+        counted, g, log_w = parts[channels.orbit[j]]
+        seen = counts[np.asarray(channels.to_rep[j])]
+        log_cluster.append(logsumexp(log_w + jax.vmap(lambda n, gk: log_counts_gaussian(seen, n, gk))(counted, g)))
+    log_cluster = jnp.stack(log_cluster)
+    log_uniform = log_counts_gaussian_tangent(counts, jnp.full((N,), 1.0 / N),
+                                              uniform_precision(lines[0], channels, B, A_t_off, gamma, use_spin_down))
+    box_H = jnp.stack([log_H[channels.orbit[j]] for j in range(N)])
+    exists = jnp.stack([laws[channels.orbit[j]].exists for j in range(N)])
+    # Uniform start: it clustered in box j with the share of j's hazard.
+    p_passed = -jnp.expm1(-jnp.exp(log_H_total))
+    p_box = jnp.where(exists, p_passed * jnp.exp(box_H - log_H_total), 0.0)
+    # (Its survival as exp(-H), not 1 - p: accurate when nearly every run clustered.)
+    share = jnp.exp(box_H - log_H_total)
+    p_stayed = jnp.exp(-jnp.exp(log_H_total)) + p_passed * jnp.sum(jnp.where(exists, 0.0, share))
+    from_uniform = logsumexp(jnp.concatenate([
+        jnp.log(jnp.maximum(p_stayed, tiny))[None] + log_uniform,
+        jnp.log(jnp.maximum(p_box, tiny)) + log_cluster]))
+    # Clustered start in box j: it stayed (and drained) or escaped back to the uniform state.
+    H = jnp.exp(box_H)
+    per_start = jnp.logaddexp(jnp.log(jnp.maximum(-jnp.expm1(-H), tiny)) + log_uniform,
+                              jnp.log(jnp.maximum(jnp.exp(-H), tiny)) + log_cluster)
+    from_cluster = logsumexp(per_start + _start_box_log_weights(start_box, N))
+    return jnp.where(clustered_start, from_cluster, from_uniform)
+
+
+def _start_box_log_weights(start_box, N):
+    """log P(start box = j): the given box, or 1/N each when unknown (start_box < 0)."""
+    j = jnp.arange(N)
+    return jnp.where(start_box < 0, -jnp.log(float(N)), jnp.where(j == start_box, 0.0, -jnp.inf))
+
+
+def uniform_precision(line, channels: Channels, B, A_t_off, gamma, use_spin_down):
+    r"""Precision (tangent basis, units of 1/fraction) of the counts of a run at the uniform
+    state: $G''(1/N)$ (floored near $B_\mathrm{bif}$) in every direction, each relaxation
+    mode of the wall graph then widened by the spin-down at its own rate
+    (`uniform_spin_down_variance` with the mode's Laplacian eigenvalue)."""
+    N = channels.n_boxes
+    g_u = soft_floor_curvature(curvature(line, jnp.asarray(1.0 / N), B))
+    if not use_spin_down:
+        return g_u * jnp.eye(N - 1)
+    rates = sorted(set(round(r, 12) for r in channels.mode_rates))
+    V = {r: uniform_spin_down_variance(line, 1.0 / g_u, B, A_t_off, gamma, mode_rate=r) for r in rates}
+    modes = np.asarray(channels.modes)
+    return sum(np.outer(q, q) / V[round(r, 12)] for r, q in zip(channels.mode_rates, modes))
+
+
+def _pair_log_likelihood(line, law, counts, P, B, clustered_start, start_box, S, log_H, node_log_scale, A_t_off,
+                         gamma, use_spin_down):
+    """N = 2: the exact product-form law of the pair around its states (see
+    `pair_uniform_spread`, `pair_cluster_log_density`)."""
+    x_nodes, log_w = _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale)
+    H = jnp.exp(log_H)  # per box; the uniform start's total is twice that
+    p_cluster = jnp.where(clustered_start, jnp.exp(-H), jnp.where(law.exists, -jnp.expm1(-2 * H), 0.0))
+    x_fresh = x_nodes
     width_change = jnp.ones_like(x_nodes)
     if use_spin_down:
-        # Spin-down is a smooth, monotone map of the fraction: computed at every
-        # SPIN_DOWN_STRIDE-th node (the last one, where a full drain or a clustered start
-        # sits, included) and interpolated between, in sqrt(x) like the nodes.
-        anchors = jnp.arange(0, SWITCH_NODES, SPIN_DOWN_STRIDE)
-        shift = jax.vmap(lambda x: x - spin_down(line, x, B, A_t_off, gamma))(x_nodes[anchors])
-        x_counted = x_nodes - jnp.interp(jnp.arange(SWITCH_NODES), anchors, shift)
-        # Beads leave the low boxes during spin-down: their spread thins with their mean.
-        g_low = g_low * x_nodes / jnp.maximum(x_counted, MIN_FRACTION)
+        x_counted = x_nodes - _anchor_shift(lambda x: x - spin_down(line, x, B, A_t_off, gamma), x_nodes)
         width_change = jnp.sqrt(jnp.maximum(x_counted, MIN_FRACTION) / jnp.maximum(x_nodes, MIN_FRACTION))
         x_nodes = x_counted
-    if N == 2:  # the exact stationary spread (see `pair_uniform_spread`)
-        g_uniform = 1.0 / pair_uniform_spread(line, B, P)
-    else:
-        g_uniform = soft_floor_curvature(curvature(line, jnp.asarray(uniform), B))
-    V0 = 1.0 / g_uniform
+    V0 = pair_uniform_spread(line, B, P)
+    g_uniform = 1.0 / V0
     if use_spin_down:
         # The uniform state spreads while B(t) passes B_bif during the stop.
         g_uniform = 1.0 / uniform_spin_down_variance(line, V0, B, A_t_off, gamma)
-    if N == 2:
-        log_Z = pair_well_log_normaliser(line, B, P)
-        # The pair's exact law at the uniform state (flat-topped near the pitchfork), widened
-        # by the spin-down (width sqrt(V / V0)); the same law as the clustered component's
-        # as x_c -> 1/2, so the two agree where the pitchfork makes them one state.
-        log_uniform = pair_cluster_log_density(line, counts, B, jnp.asarray(0.5), jnp.full((1,), 0.5),
-                                               (1.0 / jnp.sqrt(V0 * g_uniform))[None], log_Z)[0]
-        # Within the pitchfork's critical window, |B - B_bif| ~ B_bif / sqrt(P) (where the
-        # quartic term of the law matters as much as the quadratic), "uniform" and
-        # "clustered" are one state: the switch to the clustered reading is phased in
-        # smoothly there instead of jumping at B_bif.
-        z = jnp.maximum(B / line.B_bif() - 1.0, 0.0) * jnp.sqrt(P)
-        p_cluster = p_cluster * -jnp.expm1(-(z**2))
-        # The exact well shape of the pair, translated to each node; its width follows the
-        # local stiffness (floored near the pitchfork, where it is ~ the well's own) and
-        # the spin-down's thinning, as the Gaussian's would.
-        # Below B_bif the pair has no clustered state (and p_cluster = 0): x_c is then the
-        # "bottleneck" of a flow with none, which can be anywhere; use the uniform state.
-        x_well = jnp.where(exists, jnp.clip(x_c, MIN_FRACTION, 0.5), 0.5)
-        g_c = soft_floor_curvature(curvature(line, x_well, B))
-        widths = jnp.sqrt(g_c / soft_floor_curvature(curvature(line, x_fresh, B))) * width_change
-        log_cluster = logsumexp(log_w + pair_cluster_log_density(line, counts, B, x_well, x_nodes, widths, log_Z))
-    else:
-        log_uniform = log_counts_gaussian(counts, jnp.full((N,), uniform), jnp.full((N,), g_uniform), floor=False)
-        log_cluster = logsumexp(log_w + jax.vmap(lambda x, gl, gh: _log_counts_given_line(counts, x, gl, gh))(
-            x_nodes, g_low, g_high))
+    log_Z = pair_well_log_normaliser(line, B, P)
+    # The pair's exact law at the uniform state (flat-topped near the pitchfork), widened by
+    # the spin-down (width sqrt(V / V0)); the same law as the clustered component's as
+    # x_c -> 1/2, so the two agree where the pitchfork makes them one state.
+    log_uniform = pair_cluster_log_density(line, counts, B, jnp.asarray(0.5), jnp.full((1,), 0.5),
+                                           (1.0 / jnp.sqrt(V0 * g_uniform))[None], log_Z)[0]
+    # Within the pitchfork's critical window, |B - B_bif| ~ B_bif / sqrt(P) (where the
+    # quartic term of the law matters as much as the quadratic), "uniform" and
+    # "clustered" are one state: the switch to the clustered reading is phased in smoothly.
+    z = jnp.maximum(B / line.B_bif() - 1.0, 0.0) * jnp.sqrt(P)
+    p_cluster = p_cluster * -jnp.expm1(-(z**2))
+    # Below B_bif the pair has no clustered state (and p_cluster = 0): x_c is then the
+    # "bottleneck" of a flow with none, which can be anywhere; use the uniform state.
+    x_well = jnp.where(law.exists, jnp.clip(law.x_c, MIN_FRACTION, 0.5), 0.5)
+    g_c = soft_floor_curvature(curvature(line, x_well, B))
+    widths = jnp.sqrt(g_c / soft_floor_curvature(curvature(line, x_fresh, B))) * width_change
+
+    def cluster_in(box):
+        return logsumexp(log_w + pair_cluster_log_density(line, counts, B, x_well, x_nodes, widths, log_Z, box))
+
+    known = jnp.logaddexp(cluster_in(0) + jnp.log(jnp.where(start_box == 0, 1.0, 1e-300)),
+                          cluster_in(1) + jnp.log(jnp.where(start_box == 1, 1.0, 1e-300)))
+    mixed = logsumexp(log_w + pair_cluster_log_density(line, counts, B, x_well, x_nodes, widths, log_Z))
+    log_cluster = jnp.where(clustered_start & (start_box >= 0), known, mixed)
     tiny = 1e-300
     return logsumexp(jnp.stack([jnp.log(jnp.maximum(1 - p_cluster, tiny)) + log_uniform,
                                 jnp.log(jnp.maximum(p_cluster, tiny)) + log_cluster]))

@@ -369,7 +369,7 @@ def test_jit_largest_fraction(tmp_path):
     assert int(n_timed) == 3
     # the static metadata rides along: partitioning keeps it out of the leaves
     arrays, static = eqx.partition(ds, eqx.is_array)
-    assert len(jax.tree_util.tree_leaves(arrays)) == 6
+    assert len(jax.tree_util.tree_leaves(arrays)) == 7  # six per-run arrays and start_box
     assert eqx.combine(arrays, static).runs == ds.runs
 
 
@@ -440,3 +440,39 @@ def test_readme_example_loads(tmp_path):
     np.testing.assert_array_equal(ds.total, [600] * 4)
     assert ds.extra_columns["note"][3] == "time not noted, see log"
     assert np.isnan(float(ds.shake_time_s[3])) and bool(ds.start_clustered[3])
+
+
+# ---------------------------------------------------------------- start_box
+
+HEADER_SB = "frequency_hz,start,count_1,count_2,count_3,topology,start_box"
+ROWS_SB = ["20.0,clustered,580,10,10,row,1", "20.0,clustered,10,580,10,row,2", "20.0,clustered,500,50,50,row,",
+           "21.0,uniform,200,200,200,row,"]
+
+
+def test_start_box_column_round_trips(tmp_path):
+    path = good_file(tmp_path, ROWS_SB, HEADER_SB)
+    ds = load_counts(path)
+    np.testing.assert_array_equal(ds.start_box, [0, 1, -1, -1])  # 0-based; -1 = not recorded / uniform
+    assert ds.select([1, 2]).start_box.tolist() == [1, -1]
+    out = tmp_path / "copy.csv"
+    write_counts(out, ds)
+    assert out.read_text().splitlines()[1:] == ROWS_SB
+    arrays = CountsDataset.from_arrays(frequency_hz=[20.0, 21.0], start=["clustered", "uniform"],
+                                       counts=[[580, 10, 10], [200, 200, 200]], start_box=[3, None])
+    assert arrays.start_box.tolist() == [2, -1]
+    # Without the column every run's start box is unknown.
+    assert load_counts(good_file(tmp_path, name="plain.csv")).start_box.tolist() == [-1, -1, -1, -1]
+
+
+@pytest.mark.parametrize("row, value, message", [
+    (1, "0", "start_box must be a box number 1..3 (1-based), got '0'"),
+    (1, "4", "start_box must be a box number 1..3 (1-based), got '4'"),
+    (1, "1.5", "start_box must be a box number 1..3 (1-based), got '1.5'"),
+    (1, "end", "start_box must be a box number 1..3 (1-based), got 'end'"),
+    (4, "2", "start_box is 2 but the run started uniform; start_box names the box a clustered start was "
+             "filled in (leave it blank for uniform starts)"),
+])
+def test_bad_start_box(tmp_path, row, value, message):
+    path = good_file(tmp_path, replace_cell(ROWS_SB, row, "start_box", value, HEADER_SB), HEADER_SB)
+    with pytest.raises(DataError, match=loc(path, row, "start_box") + ": " + re.escape(message)):
+        load_counts(path)

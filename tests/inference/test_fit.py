@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 
 import granjax as gj
+from lines import make_line, run_ll  # noqa: F401  (tests/inference is on sys.path)
 from granjax.inference import build_problem, negative_log_likelihood
-from granjax.inference import LineModel, line_equilibria
+from granjax.inference import line_equilibria
 from helpers import central_difference
 
 
-LINE3 = LineModel(N=3, alpha=jnp.asarray(2.0), beta=jnp.asarray(2.0))
+LINE3 = make_line(3)
 
 
 def test_line_roots_are_the_full_model_equilibria():
@@ -98,10 +99,19 @@ def test_fit_rejects_bad_requests():
     ds = _small_dataset()
     with pytest.raises(ValueError, match="unknown parameter"):
         build_problem(ds, free=("kappa", "width"))
+    nine = gj.CountsDataset.from_arrays(frequency_hz=np.array([20.0]), start=["uniform"],
+                                        counts=np.array([[100] * 9]))
+    with pytest.raises(ValueError, match="rings and rows of N = 2..8 boxes.*N=9"):
+        build_problem(nine)
     four = gj.CountsDataset.from_arrays(frequency_hz=np.array([20.0]), start=["uniform"],
-                                        counts=np.array([[150, 150, 150, 150]]))
-    with pytest.raises(ValueError, match="N = 2 \\(pair\\) and N = 3 \\(ring\\).*got N=4"):
-        build_problem(four)
+                                        counts=np.array([[150, 150, 150, 150]]), topology="row")
+    with pytest.raises(ValueError, match="says topology 'row' in its `topology` column, but the fit was asked "
+                                         "for 'cyclic'"):
+        build_problem(four, topology="cyclic")
+    with pytest.raises(ValueError, match="supports the topologies pair, cyclic, row.*'custom'"):
+        build_problem(four, topology=gj.Topology.from_walls(4, [(0, 1), (1, 2), (2, 3), (0, 2)]))
+    with pytest.raises(ValueError, match="topology has N=3 boxes but the dataset"):
+        build_problem(four, topology=gj.Topology.row(3))
 
 
 def test_cli_fit_unknown_parameter_is_named(tmp_path):

@@ -12,8 +12,10 @@ from scipy.special import gamma as gamma_function
 
 from granjax._inference import _likelihood as L
 
+from lines import make_line, run_ll  # noqa: E402  (tests/inference is on sys.path)
 
-LINE3 = L.LineModel(N=3, alpha=jnp.asarray(2.0), beta=jnp.asarray(2.0))
+
+LINE3 = make_line(3)
 
 
 def backward_equation_moments(line, B, P, x_from, x_to, points=4001):
@@ -97,7 +99,7 @@ def test_spin_down_matches_radau(B0, x0, A_t_off):
     assert abs(ours - ref) < 2e-5
 
 
-LINE2 = L.LineModel(N=2, alpha=jnp.asarray(2.0), beta=jnp.asarray(2.0))
+LINE2 = make_line(2)
 
 
 @pytest.mark.parametrize("line, B0, A_t_off", [(LINE2, 0.9, 0.5), (LINE2, 0.8, 4.0), (LINE2, 1.2, 1.0),
@@ -150,7 +152,7 @@ def test_pair_run_likelihood_at_equilibrium_is_the_exact_law(B):
     exact = np.exp(log_p - log_p.max())
     exact /= exact.sum()
     counts = jnp.stack([jnp.asarray(m), P - jnp.asarray(m)], axis=1)
-    ll = jax.jit(jax.vmap(lambda c: L.run_log_likelihood(LINE2, c, B, False, 3000.0, 0.0, 2.0,
+    ll = jax.jit(jax.vmap(lambda c: run_ll(LINE2, c, B, False, 3000.0, 0.0, 2.0,
                                                          use_spin_down=False)))(counts)
     model = np.exp(np.asarray(ll))
     assert model.sum() == pytest.approx(1.0, abs=0.01)
@@ -162,7 +164,7 @@ def test_pair_run_likelihood_is_continuous_through_the_pitchfork():
     # At B_bif the pair's uniform and clustered readings are one state: no jump in the
     # run likelihood (a jump would pin a fitted kappa to kappa = B_bif f^2 at a data
     # frequency f). Central differences across B_bif stay bounded, like those beside it.
-    f = jax.jit(jax.vmap(lambda B, m: L.run_log_likelihood(LINE2, jnp.stack([m, 600.0 - m]), B, False,
+    f = jax.jit(jax.vmap(lambda B, m: run_ll(LINE2, jnp.stack([m, 600.0 - m]), B, False,
                                                            120.0, 0.5, 2.0), in_axes=(0, None)))
     for m in (250.0, 300.0, 180.0):
         at = np.asarray(f(jnp.array([1 - 1e-6, 1 + 1e-6, 1 - 2e-3, 1 - 1e-3, 1 + 1e-3, 1 + 2e-3]), m))
@@ -248,7 +250,7 @@ def test_run_likelihood_gradient_through_B_bif():
     counts = jnp.asarray([23.0, 564.0, 13.0])
 
     def ll(B, clustered):
-        return L.run_log_likelihood(LINE3, counts, B, clustered, 120.0, 0.5, 2.0)
+        return run_ll(LINE3, counts, B, clustered, 120.0, 0.5, 2.0)
 
     f = jax.jit(ll)
     d = jax.jit(lambda B, c: jax.jvp(lambda b: ll(b, c), (B,), (1.0,))[1])

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import granjax as gj
-from granjax._inference import _likelihood as L
+from lines import make_line, run_ll  # noqa: F401  (tests/inference is on sys.path)
 from granjax.inference import build_problem, default_free, flux_parameter_names, parameter_names
 from granjax._model._flux import _positive_part_power
 
@@ -95,13 +95,13 @@ def test_law_with_negative_flux_is_refused():
     (3, [12, 580, 8], False), pytest.param(3, [12, 580, 8], True, marks=pytest.mark.slow),
     pytest.param(2, [250, 350], False, marks=pytest.mark.slow)])
 def test_likelihood_through_the_generic_path_equals_the_closed_forms(N, counts, clustered):
-    generic = L.LineModel(N, flux=GenericPower(jnp.asarray(2.0), jnp.asarray(2.1)))
-    closed = L.LineModel(N, 2.0, 2.1)
+    generic = make_line(N, flux=GenericPower(jnp.asarray(2.0), jnp.asarray(2.1)))
+    closed = make_line(N, 2.0, 2.1)
     counts = jnp.asarray(counts)
 
     @jax.jit
     def both(B):
-        f = lambda line: L.run_log_likelihood(line, counts, B, clustered, 60.0, 1.5, 2.0)  # noqa: E731
+        f = lambda line: run_ll(line, counts, B, clustered, 60.0, 1.5, 2.0)  # noqa: E731
         return f(generic), f(closed)
 
     for B in (0.8, 0.97, 1.1):
@@ -136,8 +136,8 @@ def test_parameters_of_a_user_law():
     p = problem.parameters(np.asarray(problem.fixed)[[problem.names.index(f) for f in problem.free]])
     assert float(p["c"]) == 0.6
     assert float(p["kappa"]) == pytest.approx(float(SoftWall(c=0.6).uniform_instability_B(3)) * 25.0**2)
-    line = problem.line(p)
-    assert isinstance(line.flux, SoftWall) and float(line.flux.c) == 0.6
+    model = problem.model(p)
+    assert isinstance(model.flux, SoftWall) and float(model.flux.c) == 0.6
 
 
 @pytest.mark.slow

@@ -1,0 +1,202 @@
+r"""Reaction lines of the N-box model: where the likelihood's one-dimensional passages run.
+
+For box k the line $n(x) = x\,\mathbf 1 + (1 - N x)\,e_k$ ("box k high, the others at
+x") holds every equilibrium that switching connects: the uniform state ($x = 1/N$), the
+one-high cluster of box k and the index-1 saddle between them. With equal walls this is
+exact on any wall graph (a steady state has F equal in every box, so all low boxes sit at
+the same root); the topology changes the rates along the line, not the states on it.
+
+**Drift and mobility from the full model.** The zero-range flux over a wall can be written
+$F(n_i) - F(n_j) = \Lambda(F_i, F_j)\,(\ln F_i - \ln F_j)$ with Λ the logarithmic mean, so
+the mean-field flow is $\dot n = -M(n)\,\nabla\Phi$ with $\Phi = \sum_k G(n_k)$ and the
+mobility $M = \sum_w \Lambda_w\,\ell_w$ ($\ell_w = (e_i - e_j)(e_i - e_j)^\top$, the wall's
+Laplacian; wall factors enter through $F_w = F(\cdot; c_w B)$). Motion constrained to the
+line has the mobility $D(x) = 1/(v^\top M^{+} v)$ ($v = dn/dx$, $M^{+}$ the inverse on the
+tangent space) and the drift $h = D\,v^\top M^{+} \dot n$, which is $-D\,\Phi'(x)$ with
+equal walls: the 1-D diffusion $dx = h\,dt + \sqrt{2D/P}\,dW$ then has the product-form
+law $e^{-P\Phi}$ as its stationary law. For the pair and the ring of 3 the line is
+invariant (`invariant`): D is then the line model's $\Lambda/(N-1)$ and h is the flow's own
+component, $F(\text{high}) - F(x)$.
+
+**Unequal walls** break the product form (detailed balance fails across walls with
+different B, see `granjax.stochastic.master_stationary`): the line's potential is then the
+line integral of the constrained force, $\Phi(x) = -\int h/D\,dx$, whose stationary points
+are where the flow has no component along the line. It is exact at the uniform state and
+on lines a mirror symmetry keeps, and an approximation elsewhere.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .._model import GranularModel, Topology, automorphisms, equal_walls
+from .._model import tangent_basis
+
+# Fractions are floored here wherever a logarithm of the flux is taken (ln F ~ 2 ln n).
+MIN_FRACTION = 1e-12
+
+
+def logarithmic_mean(a, b):
+    r"""$\Lambda(a, b) = (a - b)/(\ln a - \ln b)$, with its limit a at a = b."""
+    d = jnp.log(a) - jnp.log(b)
+    small = jnp.abs(d) < 1e-8
+    ratio = jnp.where(small, 1 + d / 2, jnp.expm1(d) / jnp.where(small, 1.0, d))
+    return b * ratio
+
+
+class ReactionLine(eqx.Module):
+    """The line of box `box` of a `GranularModel` (see the module docstring).
+
+    `invariant` (static): the flow keeps the line (each box's stabiliser in the wall
+    graph's symmetry group moves every other box onto every other, as in the pair and the
+    ring of 3). `equal` (static): all walls have the same factor on B, so the product-form
+    potential is exact."""
+
+    model: GranularModel
+    box: int = eqx.field(static=True)
+    invariant: bool = eqx.field(static=True)
+    equal: bool = eqx.field(static=True)
+
+    @property
+    def N(self) -> int:
+        return self.model.n_boxes
+
+    @property
+    def flux(self):
+        return self.model.flux
+
+    def state(self, x):
+        """n(x): box `box` at 1 - (N-1) x, every other box at x."""
+        x = jnp.asarray(x, jnp.float64)
+        return jnp.full((self.N,), x).at[self.box].set(1 - (self.N - 1) * x)
+
+    def direction(self):
+        """v = dn/dx (host constant)."""
+        v = np.ones(self.N)
+        v[self.box] = -(self.N - 1)
+        return v
+
+    def F(self, n, B):
+        """The flux law at the nominal B (the walls' factors are the model's business)."""
+        return self.flux(n, B, self.N)
+
+    def G(self, n, B):
+        r"""$G(n) = \int_0^n \ln F$, the product-form quasi-potential of one box."""
+        return self.flux.log_integral(n, B, self.N)
+
+    def potential(self, x, B):
+        """Φ on the line, per bead: G(high) + (N-1) G(x). Exact with equal walls."""
+        return self.G(1 - (self.N - 1) * x, B) + (self.N - 1) * self.G(x, B)
+
+    def B_bif(self):
+        r"""Where the uniform state loses stability with equal walls, F'(1/N) = 0."""
+        return self.flux.uniform_instability_B(self.N)
+
+    def mobility(self, n, B):
+        """(M_t, flow_t): the mobility and the flow in the tangent basis, at state n."""
+        Q = jnp.asarray(tangent_basis(self.N))
+        out_i, out_j = self.model.wall_fluxes(n, B)
+        weights = logarithmic_mean(jnp.maximum(out_i, 1e-300), jnp.maximum(out_j, 1e-300))
+        D = jnp.asarray(self.model.topology.incidence)
+        M = (D * weights) @ D.T
+        return Q.T @ M @ Q, Q.T @ self.model.vector_field(n, B)
+
+    def diffusivity(self, x, B):
+        r"""$D(x) = 1/(v^\top M^{+} v)$, the mobility of motion along the line."""
+        n = self.state(jnp.maximum(x, MIN_FRACTION))
+        M_t, _ = self.mobility(n, B)
+        v_t = jnp.asarray(tangent_basis(self.N).T @ self.direction())
+        return 1.0 / (v_t @ jnp.linalg.solve(M_t, v_t))
+
+    def h(self, x, B):
+        """dx/dt along the line: the flow's low-box component where the line is invariant,
+        the constrained projection D vᵀM⁺ṅ otherwise."""
+        if self.invariant:
+            low = (self.box + 1) % self.N
+            return self.model.vector_field(self.state(x), B)[low]
+        n = self.state(jnp.maximum(x, MIN_FRACTION))
+        M_t, flow_t = self.mobility(n, B)
+        v_t = jnp.asarray(tangent_basis(self.N).T @ self.direction())
+        w = jnp.linalg.solve(M_t, v_t)
+        return (w @ flow_t) / (w @ v_t)
+
+    def root_function(self, x, B):
+        """A function with the sign and the roots of h (the line's equilibria), cheap to
+        evaluate: F(high) - F(x) with equal walls, h itself otherwise."""
+        if self.invariant or not self.equal:
+            return self.h(x, B)
+        return self.F(1 - (self.N - 1) * x, B) - self.F(x, B)
+
+
+class Channels(eqx.Module):
+    """The wall graph's boxes grouped by symmetry, for the likelihood (host-side, static).
+
+    - `reps`: one box per orbit of the symmetry group (the channels computed);
+    - `orbit`: for each box, the index of its representative in `reps`;
+    - `to_rep`: for each box j, a permutation q with `n_j[q] = n_rep` for states related by
+      the symmetry, so `counts[q]` reads box j's counts in the representative's frame;
+    - `invariant`: per representative, whether the flow keeps its line;
+    - `equal`: equal walls;
+    - `mode_rates`, `modes`: the unit Laplacian's nonzero eigenvalues and eigenvectors in
+      the tangent basis (the uniform state's relaxation modes).
+    """
+
+    n_boxes: int = eqx.field(static=True)
+    reps: tuple[int, ...] = eqx.field(static=True)
+    orbit: tuple[int, ...] = eqx.field(static=True)
+    to_rep: tuple[tuple[int, ...], ...] = eqx.field(static=True)
+    invariant: tuple[bool, ...] = eqx.field(static=True)
+    equal: bool = eqx.field(static=True)
+    mode_rates: tuple[float, ...] = eqx.field(static=True)
+    modes: tuple[tuple[float, ...], ...] = eqx.field(static=True)
+
+    @classmethod
+    def of(cls, topology: Topology) -> Channels:
+        N = topology.n_boxes
+        group = automorphisms(topology)  # rows p: p[k] = image of box k
+        reps, orbit, to_rep = [], [None] * N, [None] * N
+        for j in range(N):
+            for r_index, r in enumerate(reps):
+                hit = [p for p in group if p[r] == j]
+                if hit:
+                    p = hit[0]
+                    orbit[j] = r_index
+                    # n_j = n_rep moved by p: n_j[p[k]] = n_rep[k], so n_j[p] = n_rep.
+                    to_rep[j] = tuple(int(i) for i in p)
+                    break
+            if orbit[j] is None:
+                orbit[j] = len(reps)
+                reps.append(j)
+                to_rep[j] = tuple(range(N))
+        invariant = []
+        for r in reps:
+            stab = [p for p in group if p[r] == r]
+            images = {int(p[k]) for p in stab for k in range(N) if k != r}
+            # The line is invariant when the stabiliser maps some low box onto every other
+            # one: every orbit of the stabiliser on the low boxes is all of them.
+            first = (r + 1) % N
+            reach = {int(p[first]) for p in stab}
+            invariant.append(len(reach) == N - 1 and len(images) == N - 1)
+        Q = tangent_basis(N)
+        rates, vecs = np.linalg.eigh(Q.T @ topology.laplacian @ Q)
+        return cls(n_boxes=N, reps=tuple(reps), orbit=tuple(orbit), to_rep=tuple(to_rep),
+                   invariant=tuple(invariant), equal=equal_walls(topology),
+                   mode_rates=tuple(float(v) for v in rates),
+                   modes=tuple(tuple(float(c) for c in row) for row in vecs.T))
+
+    def orbit_sizes(self) -> tuple[int, ...]:
+        return tuple(self.orbit.count(i) for i in range(len(self.reps)))
+
+    def line(self, model: GranularModel, index: int) -> ReactionLine:
+        return ReactionLine(model, self.reps[index], self.invariant[index], self.equal)
+
+
+def line_of(model: GranularModel, box: int = 0) -> ReactionLine:
+    """The reaction line of `box` (host-side symmetry analysis of the model's walls)."""
+    channels = Channels.of(model.topology)
+    index = channels.orbit[box]
+    if channels.reps[index] != box:
+        return ReactionLine(model, box, channels.invariant[index], channels.equal)
+    return channels.line(model, index)

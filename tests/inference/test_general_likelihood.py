@@ -1,0 +1,200 @@
+"""The general likelihood on the full N-box model, against independent references: the
+frozen line-model likelihood where the two models coincide, the full ODE against the 1-D
+fast path, the model's own equilibrium and stability analysis for the states on the
+reaction lines, symmetry identities, and finite differences for gradients."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import granjax as gj
+import line_reference as R  # noqa: E402  (tests/inference is on sys.path)
+from granjax._inference import _likelihood as L
+from granjax.inference import Channels, line_equilibria, line_of
+from granjax.model import tangent_jacobian
+
+
+SHIPPED = {"N3": (621.7067458236265, 2.0727650337027352, 0.94476, 2.0092), "N2": (None, 2.0, 1.0, 0.5)}
+
+
+def _shipped(name):
+    ds = gj.load_counts(f"data/seed_{name}_simulated.csv")
+    kappa, beta, rate, t_off = SHIPPED[name]
+    if kappa is None:
+        kappa = float(np.median(np.asarray(ds.frequency_hz))) ** 2
+    B = kappa / np.asarray(ds.frequency_hz) ** 2
+    T = np.where(np.isnan(np.asarray(ds.shake_time_s)), 60.0, np.asarray(ds.shake_time_s))
+    args = (jnp.asarray(ds.counts), jnp.asarray(B), jnp.asarray(ds.start_clustered), jnp.asarray(rate * T))
+    return ds, beta, rate * t_off, args
+
+
+@pytest.mark.parametrize("name, spin", [
+    ("N3", True), ("N2", False),
+    pytest.param("N3", False, marks=pytest.mark.slow), pytest.param("N2", True, marks=pytest.mark.slow)])
+def test_general_path_equals_the_line_model_where_they_coincide(name, spin):
+    # The pair and the ring of 3 keep the one-high line invariant: there the general
+    # likelihood with Langer's prefactor switched off (the line model's rates) must be the
+    # line model's, run by run, on the shipped data at its fitted parameters.
+    ds, beta, A_t_off, args = _shipped(name)
+    N = ds.n_boxes
+    law = gj.PowerFlux(A=1.0, alpha=2.0, beta=beta)
+    topology = gj.Topology.pair() if N == 2 else gj.Topology.cyclic(3)
+    model = gj.GranularModel(topology, law)
+    channels = Channels.of(topology)
+    ref = R.LineModel(N=N, flux=law)
+    old = jax.jit(jax.vmap(lambda c, b, cl, t: R.run_log_likelihood(ref, c, b, cl, t, A_t_off, 2.0,
+                                                                    use_spin_down=spin)))(*args)
+    new = jax.jit(jax.vmap(lambda c, b, cl, t: L.run_log_likelihood(model, channels, c, b, cl, -1, t, A_t_off, 2.0,
+                                                                    use_spin_down=spin, langer=False)))(*args)
+    np.testing.assert_allclose(np.asarray(new), np.asarray(old), rtol=1e-6)
+
+
+def test_full_ode_path_matches_the_line_fast_path_on_the_ring_of_3():
+    # The general path (full-ODE drains and spin-down, nodes along the stored path,
+    # constrained drift) run on the ring of 3, where the 1-D fast path is exact: equal up
+    # to the two discretisations.
+    ds, beta, A_t_off, args = _shipped("N3")
+    model = gj.GranularModel(gj.Topology.cyclic(3), gj.PowerFlux(A=1.0, alpha=2.0, beta=beta))
+    fast = Channels.of(model.topology)
+    general = dataclasses.replace(fast, invariant=(False,))
+
+    def total(ch):
+        return jax.jit(jax.vmap(lambda c, b, cl, t: L.run_log_likelihood(model, ch, c, b, cl, -1, t, A_t_off, 2.0)))(*args)
+
+    a, b = np.asarray(total(fast)), np.asarray(total(general))
+    assert np.max(np.abs(a - b)) < 0.03
+    assert abs(a.sum() - b.sum()) < 0.02
+
+
+@pytest.mark.parametrize("topology, reps, invariant", [
+    (gj.Topology.pair(), (0,), (True,)),
+    (gj.Topology.cyclic(3), (0,), (True,)),
+    (gj.Topology.row(3), (0, 1), (False, True)),
+    (gj.Topology.cyclic(4), (0,), (False,)),
+    (gj.Topology.row(4), (0, 1), (False, False)),
+    (gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.2], name="row"), (0, 1, 2), (False, False, False)),
+])
+def test_channels_group_boxes_by_symmetry(topology, reps, invariant):
+    ch = Channels.of(topology)
+    assert ch.reps == reps and ch.invariant == invariant
+    # to_rep reads box j's state in its representative's frame: the drain from a full box j,
+    # permuted, is the drain from the full representative box (an independent ODE solve).
+    model = gj.GranularModel(topology, gj.EggersFlux())
+    for j in range(topology.n_boxes):
+        r = ch.reps[ch.orbit[j]]
+        from_j = np.asarray(L.drain_path(model, model.clustered_state(j), 0.8, 30.0)[-1])
+        from_r = np.asarray(L.drain_path(model, model.clustered_state(r), 0.8, 30.0)[-1])
+        np.testing.assert_allclose(from_j[np.asarray(ch.to_rep[j])], from_r, atol=1e-13)
+    # The uniform state's relaxation modes: the Laplacian's nonzero eigenvalues.
+    lap = np.linalg.eigvalsh(topology.laplacian)[1:]
+    np.testing.assert_allclose(sorted(ch.mode_rates), lap, atol=1e-12)
+
+
+@pytest.mark.parametrize("topology, B", [
+    (gj.Topology.row(3), 0.8), (gj.Topology.cyclic(4), 0.95), (gj.Topology.row(6), 0.8),
+    *(pytest.param(t, B, marks=pytest.mark.slow) for t, B in [
+        (gj.Topology.row(3), 0.95), (gj.Topology.cyclic(4), 0.8), (gj.Topology.row(4), 0.8),
+        (gj.Topology.row(4), 0.95), (gj.Topology.cyclic(5), 0.8), (gj.Topology.cyclic(5), 0.95),
+        (gj.Topology.row(6), 0.95)])])
+def test_line_states_are_the_models_equilibria_with_their_stability(topology, B):
+    # With equal walls the cluster and the saddle of each channel lie on its line: the
+    # full vector field vanishes there, the cluster is stable and the saddle has exactly
+    # one unstable direction (granjax.stability on the full model), for every box.
+    model = gj.GranularModel(topology, gj.EggersFlux())
+    ch = Channels.of(topology)
+    for i in range(len(ch.reps)):
+        line = ch.line(model, i)
+        x_c, x_s, exists = (float(v) for v in line_equilibria(line, B))
+        if not exists:
+            continue
+        for x, unstable in ((x_c, 0), (x_s, 1)):
+            n = line.state(x)
+            assert float(jnp.max(jnp.abs(model.vector_field(n, B)))) < 1e-12
+            eig = np.asarray(gj.stability(model, B, n).eigenvalues).real
+            assert int(np.sum(eig > 1e-9)) == unstable
+
+
+def test_growth_rate_ratio_is_langers_eigenvalue():
+    # R = lambda_+ / (D Phi''): lambda_+ from the full Jacobian's eigenvalues at the saddle
+    # (numpy), D Phi'' from the line's drift slope (forward differences of h).
+    topology = gj.Topology.row(4)
+    model = gj.GranularModel(topology, gj.EggersFlux())
+    B = 0.85
+    for box in (0, 1):
+        line = line_of(model, box)
+        _, x_s, exists = line_equilibria(line, B)
+        assert bool(exists)
+        n = line.state(x_s)
+        lam = np.max(np.linalg.eigvals(np.asarray(tangent_jacobian(model, B, n))).real)
+        eps = 1e-6
+        slope = (float(line.h(x_s + eps, B)) - float(line.h(x_s - eps, B))) / (2 * eps)
+        R = float(L.growth_rate_ratio(line, n, B))
+        assert R == pytest.approx(lam / slope, rel=1e-5)
+        assert R > 1.0  # the row's lines are not the unstable direction
+    ring3 = line_of(gj.GranularModel(gj.Topology.cyclic(3), gj.EggersFlux()))
+    _, x_s, _ = line_equilibria(ring3, B)
+    assert float(L.growth_rate_ratio(ring3, ring3.state(x_s), B)) == pytest.approx(1.0, abs=1e-9)
+
+
+def _row_runs():
+    counts = jnp.asarray([[560, 25, 15], [20, 565, 15], [15, 25, 560], [210, 195, 195], [400, 190, 10]])
+    return counts
+
+
+def test_unknown_start_box_is_the_average_over_boxes():
+    # With the start box unknown the likelihood is the mean of the known-box likelihoods
+    # (each box a start with probability 1/N): an exact identity of the mixture.
+    model = gj.GranularModel(gj.Topology.row(3), gj.PowerFlux(A=1.0, alpha=2.0, beta=2.0))
+    ch = Channels.of(model.topology)
+    f = jax.jit(lambda c, k: L.run_log_likelihood(model, ch, c, 0.85, True, k, 100.0, 0.5, 2.0))
+    for c in _row_runs():
+        known = np.array([float(f(c, k)) for k in range(3)])
+        assert float(f(c, -1)) == pytest.approx(np.log(np.mean(np.exp(known))), rel=1e-12)
+    # The end box and the middle box are different states (different drains, rates): a
+    # cluster found in box 1 is far likelier from a start in box 1 than from box 2.
+    c = _row_runs()[0]
+    assert float(f(c, 0)) > float(f(c, 1)) + 5
+    # Mirror symmetry of the row: box 1 and box 3 are the same channel.
+    assert float(f(c, 0)) == pytest.approx(float(f(c[::-1], 2)), rel=1e-12)
+
+
+@pytest.mark.slow
+def test_run_likelihood_gradients_match_finite_differences_on_a_row():
+    # jit + grad through the general path (full-ODE drains, the channels' passages,
+    # Langer's prefactor) against central differences, in B, beta and the time scales.
+    topology = gj.Topology.row(3)
+    ch = Channels.of(topology)
+    c = _row_runs()[4]
+
+    def ll(theta, clustered):
+        B, beta, A_T, A_t_off = theta
+        model = gj.GranularModel(topology, gj.PowerFlux(A=1.0, alpha=2.0, beta=beta))
+        return L.run_log_likelihood(model, ch, c, B, clustered, -1, A_T, A_t_off, 2.0)
+
+    theta = jnp.asarray([0.88, 2.05, 90.0, 0.7])
+    for clustered in (False, True):
+        # (Forward mode, as the fit differentiates: the 1-D drains have dynamic trip counts.)
+        grad = np.asarray(jax.jit(jax.jacfwd(ll), static_argnums=1)(theta, clustered))
+        f = jax.jit(ll, static_argnums=1)
+        for i, h in enumerate((1e-5, 1e-5, 1e-3, 1e-5)):
+            e = jnp.zeros(4).at[i].set(h)
+            fd = (float(f(theta + e, clustered)) - float(f(theta - e, clustered))) / (2 * h)
+            assert grad[i] == pytest.approx(fd, rel=2e-4, abs=1e-6)
+
+
+@pytest.mark.slow
+def test_vmap_over_runs_equals_a_loop_and_everything_is_finite():
+    topology = gj.Topology.cyclic(4)
+    model = gj.GranularModel(topology, gj.EggersFlux(A=1.0))
+    ch = Channels.of(topology)
+    counts = jnp.asarray([[540, 20, 20, 20], [150, 150, 150, 150], [300, 10, 280, 10], [20, 540, 20, 20]])
+    B = jnp.asarray([0.7, 0.9, 1.1, 1.4])
+    clustered = jnp.asarray([True, False, False, True])
+    f = lambda c, b, cl: L.run_log_likelihood(model, ch, c, b, cl, -1, 120.0, 0.5, 2.0)  # noqa: E731
+    batched = np.asarray(jax.jit(jax.vmap(f))(counts, B, clustered))
+    looped = np.array([float(jax.jit(f)(counts[i], B[i], clustered[i])) for i in range(4)])
+    np.testing.assert_allclose(batched, looped, rtol=1e-12)
+    assert np.all(np.isfinite(batched))
