@@ -1,57 +1,62 @@
-r"""Likelihood of measured end counts under the flux model with finite-P switching.
+r"""Likelihood of measured end counts under the N-box flux model with finite-P switching.
 
-Each run ends in one of two kinds of state on the line "one box high, the others low",
-$n = (1-(N-1)x, x, \dots, x)$ (exact for the pair and the 3-ring, whose symmetry keeps
-that line invariant), in any box (label symmetry: the cluster may form in any box).
+One likelihood for every wall graph the fit supports (rings and rows of N = 2..8, any
+wall factors), built on `GranularModel` itself (`run_log_likelihood`).
+
+**States and channels.** The boxes are grouped by the wall graph's symmetry
+(`Channels`): a ring has one class, a row of 3 two (end and middle box), unequal walls
+may make every box its own. Each class has a reaction line through the uniform state,
+its one-high cluster and the index-1 saddle between them (`ReactionLine`; with equal
+walls these are exact equilibria of the full model on any graph — tests check them, and
+their stability, against `granjax.stability`).
 
 **Switching, from the stochastic model.** With P beads hopping at rate $P F(m_k/P)$
 over each wall (a zero-range process), the stationary law has product form,
 $\pi(m) \propto \prod_k \prod_{i \le m_k} 1/(P F(i/P))$, so for large P
 $-\ln\pi \approx P\,\Phi(n)$ with the quasi-potential
 
-$$\Phi(n) = \sum_k G(n_k),\qquad G(n) = \int_0^n \ln F(x)\,dx
- = \alpha (n \ln n - n) - \frac{N^2 B\, n^{\beta+1}}{\beta+1} + \text{const}\cdot n ,$$
+$$\Phi(n) = \sum_k G(n_k),\qquad G(n) = \int_0^n \ln F(x)\,dx ,$$
 
-whose stationary points on the simplex are exactly the equilibria (F equal in every box).
-The switching times come from the line's reduced diffusion
-$dx = h\,dt + \sqrt{2D/P}\,dW$, whose drift is the mean-field rate h and whose
-stationary law is $e^{-P\Phi}$ (`diffusivity`): the first two moments of the
-first-passage time (`passage_time_moments`, exact for a 1-D diffusion) fix a Weibull law
-for it (`passage_time_law`). That one formula covers Kramers' exponential escape over a
-high barrier (it reproduces Kramers' rate, N saddles around the uniform state), the
+on any connected graph with equal walls (detailed balance across every wall). Wall
+factors on B break it (`granjax.stochastic.master_stationary` has the exact law); the
+lines then use the line integral of the constrained force. Along each line the reduced
+diffusion $dx = h\,dt + \sqrt{2D/P}\,dW$ (drift and mobility from the full model,
+stationary law $e^{-P\Phi}$) gives the first two moments of the first-passage time
+(`passage_time_moments`, exact for a 1-D diffusion) and from them a Weibull law
+(`passage_time_law`). That one formula covers Kramers' escape over a high barrier, the
 marginal cases where Kramers' prefactor vanishes (near $B_\mathrm{sn}$ and
-$B_\mathrm{bif}$), and passages with no barrier left (a uniform start above
-$B_\mathrm{bif}$, a clustered start through the fold's ghost below $B_\mathrm{sn}$,
-including the slow first drain of the full box), which are nearly deterministic. The
-probability of having passed in shaking time T is the law's distribution function at
-$A T$, with A the flux rate per second (parameter `rate`).
+$B_\mathrm{bif}$) and passages with no barrier left. Over a barrier the rate is brought to
+Langer's N-1 dimensional formula (`_channel_law`): the saddle's growth rate from the
+Jacobian $-M H$ (`growth_rate_ratio`) and the transverse curvatures of Φ at well and
+saddle, phased in with $1 - e^{-P\Delta\Phi}$ so that the marginal regimes stay the 1-D
+passage's. A uniform start's channels compete (total hazard, each box's share); without a
+barrier (near and past $B_\mathrm{bif}$) the uniform state's instability picks the box
+(`instability_shares`). The probability of having passed in shaking time T is the law's
+distribution function at $A T$, with A the flux rate per second (parameter `rate`).
 
-**Finite shaking time.** A clustered start that has not left is at the state the
-mean-field flow reaches from $(1, 0, \dots)$ in time $A T$ (with weak shaking the full
-box leaks so slowly that it stays near $(1, 0, \dots)$ — not at the equilibrium). A
-uniform start that clustered left the uniform state at a random time $s$ (that law,
-conditioned on $s < A T$) and has since drained its low boxes along the mean-field flow
-from just past the saddle (a distance $1/(2\sqrt P)$) for the remaining time
-$d = A T - s$ (slowly: the flux out of a nearly empty box is ~ n²). A run that escaped
-late is caught half drained, so the end state is a mixture over d
-(`switch_time_nodes`).
+**Finite shaking time.** A clustered start that has not left is where the full
+mean-field flow from its box (all beads there; `start_box`, or averaged over the boxes)
+has got in time $A T$. A uniform start that clustered left at a random time $s$ (that
+law, conditioned on $s < A T$) and has since drained along the full flow from just past
+its channel's saddle for $A T - s$: the end state is a mixture over nodes along the
+stored drain (`drain_nodes`; on an invariant line, the pair and the ring of 3, the same
+on the 1-D line, `switch_time_nodes`).
 
 **Spin-down.** Counting happens at rest after the shaker stops over $t_\mathrm{off}$
-(f falls linearly, so $B(t) = B_0 (1 - t/t_\mathrm{off})^{-\gamma}$): the mean-field flow
-under that drive carries beads from the nearly empty boxes into the full one, the seed's
-bias towards {1, 0}. A run still at the uniform state spreads out instead: its fluctuations
-follow the widening stationary law and then grow while B(t) is past $B_\mathrm{bif}$,
-until the fluxes freeze (`uniform_spin_down_variance`, linear-noise approximation), the
-N = 2 pitchfork's bias. The fit's parameter is `spin_down` = t_off in seconds (fitted in
-the coordinate sqrt(t_off)); the likelihood sees A t_off. Switch it off with
+(f falls linearly, so $B(t) = B_0 (1 - t/t_\mathrm{off})^{-\gamma}$): the full mean-field
+flow under that drive carries beads from the nearly empty boxes into the full one, the
+seed's bias towards {1, 0} (`spin_down_state`, `spin_down` on a line). A run still at the
+uniform state spreads out instead, mode by mode of the wall graph's Laplacian
+(`uniform_precision`, `uniform_spin_down_variance`), the N = 2 pitchfork's bias. The
+fit's parameter is `spin_down` = t_off in seconds; switch it off with
 `build_problem(..., use_spin_down=False)`.
 
 **Counts.** Gaussian around each state with the width of the product-form law
-(`log_counts_gaussian`), mixed over the states' probabilities and over which box holds
-the cluster. For the pair (N = 2) the line is the whole state space and the exact
-product-form law is used instead (`pair_uniform_spread`, `pair_cluster_log_density`):
-near the pitchfork its wells are flat and join, where a Gaussian misreads the counts. Not modelled: runs caught in the two-high saddle transient at the end of
-the shaking time (largest fraction near 1/2), which the seed sees at B >> 1.
+(`log_counts_gaussian`, `log_counts_gaussian_tangent`), mixed over the states'
+probabilities and over which box holds the cluster. For the pair the exact product-form
+law is used instead (`pair_uniform_spread`, `pair_cluster_log_density`). Not modelled
+beyond what the full-ODE drains give: runs caught in a multi-peak transient (the seed's
+two-high state at B >> 1, the row's ends-high state past B_bif).
 """
 
 from __future__ import annotations
@@ -63,7 +68,7 @@ import numpy as np
 from jax.scipy.special import logsumexp
 
 from .._model import tangent_basis
-from ._reaction import MIN_FRACTION, Channels, ReactionLine
+from ._reaction import MIN_FRACTION, Channels, ReactionLine, cholesky_small, solve_spd_small
 
 
 def _bisect(f, lo, hi, iterations=56):
@@ -539,6 +544,15 @@ def soft_floor_curvature(g):
     return 0.5 * (g + jnp.sqrt(g**2 + 4 * MIN_CURVATURE**2))
 
 
+def lattice_precision(g, P):
+    r"""A box's precision g (variance $P/g$ in beads²) with the unit cell of the integer
+    counts added to its variance, $P/g + 1/12$: a count is an integer, so a law narrower
+    than one bead (a box the drain has all but emptied) must not give a density above
+    ~1 per count — the continuous Gaussian would, and would reward predicting emptier
+    boxes without bound."""
+    return g / (1 + g / (12 * P))
+
+
 def log_counts_gaussian(counts, n, g, *, floor: bool = True):
     r"""Log density of counts m around fractions n under the product-form stationary law
     to second order: $\log\pi \approx -\frac{1}{2P}\sum_k g_k (m_k - P n_k)^2$ on the
@@ -572,7 +586,8 @@ def log_counts_gaussian_tangent(counts, n, precision):
     N = counts.shape[0]
     Q = jnp.asarray(tangent_basis(N))
     z = Q.T @ (counts - P * n)
-    _, log_det = jnp.linalg.slogdet(precision)
+    L_chol = cholesky_small(precision)
+    log_det = 2 * jnp.sum(jnp.log(jnp.diagonal(L_chol)))
     return (-0.5 * z @ precision @ z / P + 0.5 * log_det + 0.5 * jnp.log(N)
             - 0.5 * (N - 1) * (jnp.log(2 * jnp.pi) + jnp.log(P)))
 
@@ -580,7 +595,10 @@ def log_counts_gaussian_tangent(counts, n, precision):
 # ---------------------------------------------------------------------------------------
 # The general likelihood: channels (one per symmetry class of boxes) on the full model.
 
-DRAIN_STEPS = 256  # RK4 steps of the full-ODE drains (step S/256: 0.47 at S = 120)
+DRAIN_STEPS = 128  # RK4 steps of the full-ODE drains (step S/128: 0.94 at S = 120; the shipped-size
+# ring-of-4 likelihood moves by 2e-3 of 3167 against 256 steps)
+GENERAL_SPIN_DOWN_STRIDE = SPIN_DOWN_STRIDE  # spin-down anchors of the full-ODE path (stride 21
+# moves the ring of 3's run log-likelihoods by up to 0.22 against the 1-D path, stride 7 by 0.02)
 
 
 def drain_path(model, n0, B, S, steps: int = DRAIN_STEPS):
@@ -643,6 +661,25 @@ def spin_down_state(model, n, B0, A_t_off, gamma):
     return jax.lax.fori_loop(0, SPIN_DOWN_STEPS, step, n)
 
 
+POWER_ITERATIONS = 64
+
+
+def _lowest_eigenvalue(S):
+    """The lowest eigenvalue of a small symmetric S: power iteration on ||S||_F I - S
+    (whose dominant eigenvalue it maps to), from a fixed start, then the Rayleigh
+    quotient. Plain jnp (see `cholesky_small`)."""
+    shift = jnp.sqrt(jnp.sum(S**2))
+    A = shift * jnp.eye(S.shape[0]) - S
+    u = jnp.ones(S.shape[0]) + 0.1 * jnp.arange(S.shape[0])
+
+    def step(_, u):
+        w = A @ u
+        return w / jnp.sqrt(jnp.sum(w**2))
+
+    u = jax.lax.fori_loop(0, POWER_ITERATIONS, step, u / jnp.sqrt(jnp.sum(u**2)))
+    return u @ S @ u
+
+
 def growth_rate_ratio(line: ReactionLine, n, B):
     r"""Langer's growth rate at a saddle n over the line's own: $R = \theta_-/\theta(v)$,
     with $\theta_-$ the negative eigenvalue of the pencil $(H, M^{-1})$ on the tangent space
@@ -654,10 +691,10 @@ def growth_rate_ratio(line: ReactionLine, n, B):
     g = curvature(line, n, B)
     H = Q.T @ (g[:, None] * Q)
     M, _ = line.mobility(n, B)
-    C = jnp.linalg.cholesky(M)
-    theta = jnp.linalg.eigvalsh(C.T @ H @ C)[0]
+    C = cholesky_small(M)
+    theta = _lowest_eigenvalue(C.T @ H @ C)
     v = Q.T @ jnp.asarray(line.direction())
-    rq = (v @ H @ v) / (v @ jnp.linalg.solve(M, v))
+    rq = (v @ H @ v) / (v @ solve_spd_small(M, v))
     ok = (rq < -1e-12) & (theta < 0)
     return jnp.clip(jnp.where(ok, theta / jnp.where(ok, rq, -1.0), 1.0), 1.0, 100.0)
 
@@ -672,6 +709,7 @@ class ChannelLaw(eqx.Module):
     x_s: jax.Array
     exists: jax.Array
     x_start: jax.Array
+    barrier_weight: jax.Array  # 1 - exp(-P ΔΦ): 1 deep in Kramers' regime, 0 without a barrier
 
 
 def _channel_law(line, counts_P, B, clustered_start, langer):
@@ -695,7 +733,8 @@ def _channel_law(line, counts_P, B, clustered_start, langer):
         x_well = jnp.where(clustered_start, x_c, uniform)
         barrier = P * (line.potential(x_saddle, B) - line.potential(x_well, B))
         weight = jnp.where(saddle_ok, -jnp.expm1(-jnp.maximum(barrier, 0.0)), 0.0)
-        R = growth_rate_ratio(line, line.state(x_saddle), B)
+        # (On an invariant line the line is the unstable direction: R = 1 exactly.)
+        R = 1.0 if line.invariant else growth_rate_ratio(line, line.state(x_saddle), B)
         g_well = soft_floor_curvature(curvature(line, x_well, B))
         g_saddle = soft_floor_curvature(curvature(line, x_saddle, B))
         log_transverse = 0.5 * (N - 2) * (jnp.log(g_well) - jnp.log(g_saddle))
@@ -703,10 +742,11 @@ def _channel_law(line, counts_P, B, clustered_start, langer):
         log_hazard = weight * log_transverse + jnp.where(clustered_start, 0.0, jnp.log(0.5))
         log_scale = log_scale - weight * jnp.log(R) - log_hazard / shape
     else:
+        weight = jnp.asarray(0.0)
         # The line model's count: the uniform start's one line carries the escapes of all
         # N boxes (its hazard is split evenly between them).
         log_scale = log_scale + jnp.where(clustered_start, 0.0, jnp.log(N)) / shape
-    return ChannelLaw(shape, log_scale, x_c, x_s, exists, jnp.where(clustered_start, 0.0, x_exit))
+    return ChannelLaw(shape, log_scale, x_c, x_s, exists, jnp.where(clustered_start, 0.0, x_exit), weight)
 
 
 def _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale):
@@ -723,11 +763,11 @@ def _only_last_if(clustered_start, log_w):
     return jnp.where(clustered_start, jnp.where(last, 0.0, -jnp.inf), log_w)
 
 
-def _anchor_shift(fn, nodes):
-    """Spin-down is a smooth, monotone map of the state: computed at every
-    SPIN_DOWN_STRIDE-th node (the last one, where a full drain or a clustered start sits,
-    included) and interpolated between."""
-    anchors = jnp.arange(0, SWITCH_NODES, SPIN_DOWN_STRIDE)
+def _anchor_shift(fn, nodes, stride=SPIN_DOWN_STRIDE):
+    """Spin-down is a smooth, monotone map of the state: computed at every `stride`-th
+    node (the last one, where a full drain or a clustered start sits, included) and
+    interpolated between."""
+    anchors = jnp.arange(0, SWITCH_NODES, stride)
     shift = jax.vmap(fn)(nodes[anchors])
     grid = jnp.arange(SWITCH_NODES)
     if shift.ndim == 1:
@@ -754,7 +794,9 @@ def _channel_nodes(model, line, law, B, S, clustered_start, node_log_scale, A_t_
         log_w = _only_last_if(clustered_start, log_w)
         counted = fresh
         if use_spin_down:
-            counted = fresh - _anchor_shift(lambda n: n - spin_down_state(model, n, B, A_t_off, gamma), fresh)
+            # Each anchor is a full N-box spin-down, the costliest part of the general path.
+            counted = fresh - _anchor_shift(lambda n: n - spin_down_state(model, n, B, A_t_off, gamma), fresh,
+                                            GENERAL_SPIN_DOWN_STRIDE)
         thinning = fresh / jnp.maximum(counted, MIN_FRACTION)
         counted = jnp.maximum(counted, MIN_FRACTION)
     g = curvature(line, fresh, B)
@@ -765,13 +807,15 @@ def _channel_nodes(model, line, law, B, S, clustered_start, node_log_scale, A_t_
 
 
 def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, start_box, A_T, A_t_off, gamma,
-                       *, use_spin_down: bool = True, langer: bool = True):
+                       *, use_spin_down: bool = True, langer: bool = True, lattice: bool = True):
     r"""log p(counts | model) for one run (see the module docstring).
 
     `model`: a `GranularModel` at unit rate (A T is the shaking time in model units);
     `channels`: `Channels.of(model.topology)`; `start_box`: the 0-based box a clustered
     start was filled in, or -1 (unknown: averaged over the boxes); `langer=False` drops
-    Langer's N-1 dimensional prefactor (the line model's rates, for comparison)."""
+    Langer's N-1 dimensional prefactor (the line model's rates, for comparison);
+    `lattice=False` drops the integer-count cell from the widths (`lattice_precision`),
+    which the line model also left out."""
     N = channels.n_boxes
     P = jnp.sum(counts).astype(jnp.float64)
     counts = counts.astype(jnp.float64)
@@ -795,17 +839,23 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     for j in range(N):
         counted, g, log_w = parts[channels.orbit[j]]
         seen = counts[np.asarray(channels.to_rep[j])]
-        log_cluster.append(logsumexp(log_w + jax.vmap(lambda n, gk: log_counts_gaussian(seen, n, gk))(counted, g)))
+        if lattice:
+            g = lattice_precision(soft_floor_curvature(g), P)
+        log_cluster.append(logsumexp(log_w + jax.vmap(lambda n, gk: log_counts_gaussian(seen, n, gk, floor=not lattice))(counted, g)))
     log_cluster = jnp.stack(log_cluster)
     log_uniform = log_counts_gaussian_tangent(counts, jnp.full((N,), 1.0 / N),
                                               uniform_precision(lines[0], channels, B, A_t_off, gamma, use_spin_down))
     box_H = jnp.stack([log_H[channels.orbit[j]] for j in range(N)])
     exists = jnp.stack([laws[channels.orbit[j]].exists for j in range(N)])
-    # Uniform start: it clustered in box j with the share of j's hazard.
+    # Uniform start: it clustered in box j with the share of j's hazard over a barrier;
+    # without one (near and above B_bif) the uniform state's instability picks the box.
     p_passed = -jnp.expm1(-jnp.exp(log_H_total))
-    p_box = jnp.where(exists, p_passed * jnp.exp(box_H - log_H_total), 0.0)
-    # (Its survival as exp(-H), not 1 - p: accurate when nearly every run clustered.)
     share = jnp.exp(box_H - log_H_total)
+    if langer:
+        w = jnp.mean(jnp.stack([laws[channels.orbit[j]].barrier_weight for j in range(N)]))
+        share = w * share + (1 - w) * instability_shares(channels, P)
+    p_box = jnp.where(exists, p_passed * share, 0.0)
+    # (Its survival as exp(-H), not 1 - p: accurate when nearly every run clustered.)
     p_stayed = jnp.exp(-jnp.exp(log_H_total)) + p_passed * jnp.sum(jnp.where(exists, 0.0, share))
     from_uniform = logsumexp(jnp.concatenate([
         jnp.log(jnp.maximum(p_stayed, tiny))[None] + log_uniform,
@@ -816,6 +866,40 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
                               jnp.log(jnp.maximum(jnp.exp(-H), tiny)) + log_cluster)
     from_cluster = logsumexp(per_start + _start_box_log_weights(start_box, N))
     return jnp.where(clustered_start, from_cluster, from_uniform)
+
+
+INSTABILITY_SAMPLES = 4096
+
+
+def instability_shares(channels: Channels, P):
+    r"""Which box a run leaving an unstable uniform state clusters in: the probability that
+    box j is the highest when the growing fluctuation reaches the nonlinear scale.
+
+    Linear noise around $n = 1/N$ past $B_\mathrm{bif}$: the Laplacian mode m (eigenvalue
+    $\lambda_m$) grows at $-\lambda_m F'(1/N)$ from noise of intensity $\propto\lambda_m$,
+    so all modes start with the same spread and mode m's amplitude relative to the fastest
+    one's is $a^{\lambda_m/\lambda_\max - 1}$ once the fastest has grown by the factor
+    $a = \sqrt P$ (from the count noise, ~$1/\sqrt P$, to the nonlinear scale ~1). With
+    equal walls this does not depend on B or on the flux law. A two-high direction (the
+    row's ends, the 4-ring's opposite boxes) splits by the slower modes, as the flow does
+    afterwards. Fixed normal samples (INSTABILITY_SAMPLES, seed 0), so the result is a
+    deterministic function of P. (Unequal walls: the unit-weight Laplacian's modes, an
+    approximation.)"""
+    N = channels.n_boxes
+    rates = np.asarray(channels.mode_rates)
+    modes = np.asarray(channels.modes)  # rows: tangent-basis eigenvectors
+    xi = np.random.default_rng(0).standard_normal((INSTABILITY_SAMPLES // 2, N - 1))
+    log_a = 0.5 * jnp.log(P)
+    sigma = jnp.exp(log_a * (jnp.asarray(rates) / rates.max() - 1.0))
+    Q = jnp.asarray(tangent_basis(N))
+    xi = np.concatenate([xi, -xi])  # antithetic pairs: the law is symmetric under z -> -z
+    n = (jnp.asarray(xi) * sigma) @ jnp.asarray(modes) @ Q.T  # (samples, N) box deviations
+    shares = jnp.mean(jax.nn.one_hot(jnp.argmax(n, axis=1), N), axis=0)
+    # Boxes related by the wall graph's symmetry have equal shares: average each orbit
+    # (removes the sampling noise between them).
+    orbit = np.asarray(channels.orbit)
+    member = jnp.asarray((orbit[:, None] == orbit[None, :]) / np.bincount(orbit)[orbit][:, None])
+    return member @ shares
 
 
 def _start_box_log_weights(start_box, N):

@@ -46,6 +46,37 @@ def logarithmic_mean(a, b):
     return b * ratio
 
 
+def cholesky_small(A):
+    """Lower Cholesky factor of a small SPD matrix, unrolled in plain jnp (static size).
+
+    The likelihood solves thousands of (N-1) x (N-1) systems per run, batched over runs,
+    starts and tangents; written out they fuse into the surrounding program, where
+    batched LAPACK calls of this size were both slower and, in large batches on the CPU,
+    seen to stall."""
+    n = A.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = A[j, j] - sum(L[j][k] ** 2 for k in range(j))
+        L[j][j] = jnp.sqrt(jnp.maximum(d, 1e-300))
+        for i in range(j + 1, n):
+            L[i][j] = (A[i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    zero = jnp.zeros_like(A[0, 0])
+    return jnp.stack([jnp.stack([L[i][j] if j <= i else zero for j in range(n)]) for i in range(n)])
+
+
+def solve_spd_small(A, b):
+    """A^-1 b for a small SPD A (`cholesky_small`, then two unrolled triangular solves)."""
+    L = cholesky_small(A)
+    n = A.shape[-1]
+    y = []
+    for i in range(n):
+        y.append((b[i] - sum(L[i, k] * y[k] for k in range(i))) / L[i, i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[k, i] * x[k] for k in range(i + 1, n))) / L[i, i]
+    return jnp.stack(x)
+
+
 class ReactionLine(eqx.Module):
     """The line of box `box` of a `GranularModel` (see the module docstring).
 
@@ -108,7 +139,7 @@ class ReactionLine(eqx.Module):
         n = self.state(jnp.maximum(x, MIN_FRACTION))
         M_t, _ = self.mobility(n, B)
         v_t = jnp.asarray(tangent_basis(self.N).T @ self.direction())
-        return 1.0 / (v_t @ jnp.linalg.solve(M_t, v_t))
+        return 1.0 / (v_t @ solve_spd_small(M_t, v_t))
 
     def h(self, x, B):
         """dx/dt along the line: the flow's low-box component where the line is invariant,
@@ -119,7 +150,7 @@ class ReactionLine(eqx.Module):
         n = self.state(jnp.maximum(x, MIN_FRACTION))
         M_t, flow_t = self.mobility(n, B)
         v_t = jnp.asarray(tangent_basis(self.N).T @ self.direction())
-        w = jnp.linalg.solve(M_t, v_t)
+        w = solve_spd_small(M_t, v_t)
         return (w @ flow_t) / (w @ v_t)
 
     def root_function(self, x, B):

@@ -32,8 +32,8 @@ def _shipped(name):
 
 
 @pytest.mark.parametrize("name, spin", [
-    ("N3", True), ("N2", False),
-    pytest.param("N3", False, marks=pytest.mark.slow), pytest.param("N2", True, marks=pytest.mark.slow)])
+    ("N3", True),
+    *(pytest.param(name, spin, marks=pytest.mark.slow) for name, spin in [("N3", False), ("N2", True), ("N2", False)])])
 def test_general_path_equals_the_line_model_where_they_coincide(name, spin):
     # The pair and the ring of 3 keep the one-high line invariant: there the general
     # likelihood with Langer's prefactor switched off (the line model's rates) must be the
@@ -48,7 +48,7 @@ def test_general_path_equals_the_line_model_where_they_coincide(name, spin):
     old = jax.jit(jax.vmap(lambda c, b, cl, t: R.run_log_likelihood(ref, c, b, cl, t, A_t_off, 2.0,
                                                                     use_spin_down=spin)))(*args)
     new = jax.jit(jax.vmap(lambda c, b, cl, t: L.run_log_likelihood(model, channels, c, b, cl, -1, t, A_t_off, 2.0,
-                                                                    use_spin_down=spin, langer=False)))(*args)
+                                                                    use_spin_down=spin, langer=False, lattice=False)))(*args)
     np.testing.assert_allclose(np.asarray(new), np.asarray(old), rtol=1e-6)
 
 
@@ -198,3 +198,24 @@ def test_vmap_over_runs_equals_a_loop_and_everything_is_finite():
     looped = np.array([float(jax.jit(f)(counts[i], B[i], clustered[i])) for i in range(4)])
     np.testing.assert_allclose(batched, looped, rtol=1e-12)
     assert np.all(np.isfinite(batched))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("topology", [gj.Topology.row(3), gj.Topology.cyclic(3)])
+def test_escape_probability_matches_the_jump_process(topology):
+    # Over a barrier (B = 0.86, below B_bif): the probability that a uniform start has
+    # clustered by T = 120 (model time) from the channels' competing Langer rates, against
+    # 300 runs of the exact jump process (P = 600, counted clustered once one box holds
+    # more than half the beads; no spin-down).
+    from granjax.stochastic import experiment
+
+    B, runs = 0.86, 300
+    model = gj.GranularModel(topology, gj.EggersFlux(A=1.0))
+    c = np.asarray(experiment(model, 600, start="uniform", time=120.0, key=jax.random.key(1), runs=runs,
+                              B=jnp.asarray([B]), spin_down=None))[0]
+    p_mc = float(np.mean(c.max(axis=1) > 300))
+    ch = Channels.of(topology)
+    log_H = [L._channel_law(ch.line(model, i), 600.0, B, False, True) for i in range(len(ch.reps))]
+    H = sum(m * np.exp(float(law.shape * (np.log(120.0) - law.log_scale))) for m, law in zip(ch.orbit_sizes(), log_H))
+    p_model = 1 - np.exp(-H)
+    assert abs(p_model - p_mc) < 3 * np.sqrt(p_mc * (1 - p_mc) / runs)

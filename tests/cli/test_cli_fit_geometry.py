@@ -1,0 +1,48 @@
+"""`granjax fit` on rows, rings and unequal walls: the geometry options and their errors
+(each one line naming the bad value, exit status 2, before any numerical work)."""
+
+import os
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+import hostile_cli  # noqa: E402
+
+
+def _csv(tmp_path, name, header, rows):
+    path = tmp_path / name
+    path.write_text(header + "\n" + "\n".join(rows) + "\n")
+    return str(path)
+
+
+@pytest.fixture
+def files(tmp_path):
+    row3 = _csv(tmp_path, "row3.csv", "frequency_hz,start,count_1,count_2,count_3,topology",
+                ["25,uniform,200,200,200,row", "25,clustered,580,10,10,row"])
+    plain4 = _csv(tmp_path, "ring4.csv", "frequency_hz,start,count_1,count_2,count_3,count_4",
+                  ["25,uniform,150,150,150,150", "25,clustered,540,20,20,20"])
+    nine = _csv(tmp_path, "nine.csv", "frequency_hz,start," + ",".join(f"count_{k}" for k in range(1, 10)),
+                ["25,uniform," + ",".join(["100"] * 9)])
+    return {"row3": row3, "ring4": plain4, "nine": nine}
+
+
+@pytest.mark.parametrize("key, extra, message", [
+    ("row3", ["--walls", "1,1.2,1"], "--walls '1,1.2,1' gives 3 height(s) but the row of N=3 has 2 wall(s) "
+                                     "(1|2, 2|3); give one height per wall"),
+    ("row3", ["--walls", "1,0"], "--walls '1,0': wall height '0' is not a positive number"),
+    ("row3", ["--walls", "1,-2"], "--walls '1,-2': wall height '-2' is not a positive number"),
+    ("row3", ["--walls", "1,high"], "--walls expects a number, got 'high'"),
+    ("ring4", ["--walls", "1,1,1"], "--walls '1,1,1' gives 3 height(s) but the cyclic of N=4 has 4 wall(s) "
+                                    "(1|2, 2|3, 3|4, 4|1)"),
+    ("row3", ["--topology", "cyclic"], "says topology 'row' in its `topology` column, but the fit was asked for "
+                                       "'cyclic'; drop one of the two"),
+    ("nine", [], "`fit` supports rings and rows of N = 2..8 boxes"),
+    ("ring4", ["--topology", "star"], "argument --topology: invalid choice: 'star'"),
+])
+def test_geometry_errors_are_one_line(files, key, extra, message):
+    status, out, err = hostile_cli.run_case(["fit", files[key], *extra])
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert status == 2 and out == "" and len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith("granjax fit: error: ")
+    assert message in lines[0], lines[0]
