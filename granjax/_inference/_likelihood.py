@@ -229,10 +229,16 @@ def spin_down(line: ReactionLine, x, B0, A_t_off, gamma):
     count). A·t_off is capped at MAX_SPIN_DOWN (8 flux times, far slower than a shaker
     stops), where the fixed steps stop being stable.
     """
-    top = 1.0 / line.N
+    return _spin_down_flow(line.h, x, 1.0 / line.N, B0, A_t_off, gamma)
+
+
+def _spin_down_flow(rate, y, top, B0, A_t_off, gamma):
+    """y after the stop under dy/du = (A t_off/γ) e^{-u/γ} rate(y, B0 e^u), fixed RK4 in
+    u (see `spin_down`), the state clipped to [0, top]: one scheme for a line's fraction
+    and for the full N-box state."""
     scale = jnp.minimum(A_t_off, MAX_SPIN_DOWN) / gamma
     du = SPIN_DOWN_LOG_RANGE / SPIN_DOWN_STEPS
-    f = lambda u, y: scale * jnp.exp(-u / gamma) * line.h(jnp.clip(y, 0.0, top), B0 * jnp.exp(u))  # noqa: E731
+    f = lambda u, y: scale * jnp.exp(-u / gamma) * rate(jnp.clip(y, 0.0, top), B0 * jnp.exp(u))  # noqa: E731
 
     def step(k, y):
         u = k * du
@@ -242,7 +248,7 @@ def spin_down(line: ReactionLine, x, B0, A_t_off, gamma):
         k4 = f(u + du, y + du * k3)
         return jnp.clip(y + du / 6 * (k1 + 2 * k2 + 2 * k3 + k4), 0.0, top)
 
-    return jax.lax.fori_loop(0, SPIN_DOWN_STEPS, step, x)
+    return jax.lax.fori_loop(0, SPIN_DOWN_STEPS, step, y)
 
 
 PAIR_SPREAD_NODES = 256
@@ -646,19 +652,7 @@ def drain_nodes(line: ReactionLine, path, S, shape, log_scale, nodes: int = SWIT
 def spin_down_state(model, n, B0, A_t_off, gamma):
     """`spin_down` on the full ODE: the state after the shaker stops (same drive, same
     fixed RK4 steps in u = ln(B/B0))."""
-    scale = jnp.minimum(A_t_off, MAX_SPIN_DOWN) / gamma
-    du = SPIN_DOWN_LOG_RANGE / SPIN_DOWN_STEPS
-    f = lambda u, y: scale * jnp.exp(-u / gamma) * model.vector_field(jnp.clip(y, 0.0, 1.0), B0 * jnp.exp(u))  # noqa: E731
-
-    def step(k, y):
-        u = k * du
-        k1 = f(u, y)
-        k2 = f(u + du / 2, y + du / 2 * k1)
-        k3 = f(u + du / 2, y + du / 2 * k2)
-        k4 = f(u + du, y + du * k3)
-        return jnp.clip(y + du / 6 * (k1 + 2 * k2 + 2 * k3 + k4), 0.0, 1.0)
-
-    return jax.lax.fori_loop(0, SPIN_DOWN_STEPS, step, n)
+    return _spin_down_flow(model.vector_field, n, 1.0, B0, A_t_off, gamma)
 
 
 POWER_ITERATIONS = 64
