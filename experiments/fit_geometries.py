@@ -47,6 +47,11 @@ GEOMETRIES = {
 def frequencies(topology, kappa=TRUTH["kappa"], count=10):
     """Frequencies whose B spans the hysteresis band [B_sn, B_bif] and a little beyond
     (B from 0.9 B_sn to 1.15 B_bif; for the pair, 0.8 to 1.25 B_bif)."""
+    # (Unequal walls: the band of the same graph with equal walls, scaled by the mean factor.)
+    factor = float(np.mean(np.asarray(topology.wall_factors)))
+    if not gj.model.equal_walls(topology):
+        topology = gj.Topology.from_name(topology.name, topology.n_boxes)
+        kappa = kappa * factor
     model = gj.GranularModel(topology, gj.EggersFlux(A=1.0))
     B_bif, _ = gj.bifurcation_B(model)
     B_bif = float(B_bif)

@@ -152,7 +152,11 @@ def run(args) -> int:
     # The transitions at the fitted law, by the full model's bifurcation analysis (Newton
     # from the line's own B_bif); a solver failure is reported (null, flag), not a number.
     guess = float(line.B_bif())
-    B_bif, bif_ok = gj.bifurcation_B(model, B_guess=guess if np.isfinite(guess) else 1.0)
+    try:
+        B_bif, bif_ok = gj.bifurcation_B(model, B_guess=guess if np.isfinite(guess) else 1.0)
+    except ValueError as err:  # unequal walls: the transitions are not computed (null, flag)
+        print(f"granjax fit: note: {err} The fit stands; B_sn and B_bif are reported as null.", file=sys.stderr)
+        B_bif, bif_ok = float("nan"), False
     bif_ok = bool(bif_ok)
     B_bif = float(B_bif) if bif_ok else float("nan")
     if dataset.n_boxes >= 3:
@@ -160,7 +164,7 @@ def run(args) -> int:
             fold = gj.single_peak_fold(model)
             sn_ok = bool(fold.converged)
             B_sn = float(fold.B) if sn_ok else float("nan")
-        except RuntimeError:  # no fold at the fitted law: reported null with the flag
+        except (RuntimeError, ValueError):  # no fold at the fitted law (or unequal walls): null with the flag
             sn_ok, B_sn = False, float("nan")
     else:  # N = 2 has a pitchfork (no fold): the two transitions coincide.
         sn_ok, B_sn = bif_ok, B_bif

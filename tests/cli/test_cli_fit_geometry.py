@@ -46,3 +46,27 @@ def test_geometry_errors_are_one_line(files, key, extra, message):
     assert status == 2 and out == "" and len(lines) == 1 and "Traceback" not in err, err
     assert lines[0].startswith("granjax fit: error: ")
     assert message in lines[0], lines[0]
+
+
+@pytest.mark.slow
+def test_fit_with_unequal_walls_end_to_end(tmp_path):
+    # A row of 3 whose second wall is 20% higher, simulated by the exact jump process: the
+    # fit runs on those walls, reports them, and flags the transitions it cannot compute
+    # for unequal walls as null instead of failing after the fit.
+    import json
+
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "experiments"))
+    from fit_geometries import GEOMETRIES, simulate
+
+    topology = GEOMETRIES["row3_high"]()
+    path = tmp_path / "row3_high.csv"
+    from granjax.inference import write_counts
+
+    write_counts(path, simulate(topology, 5, repetitions=2))
+    status, out, err = hostile_cli.run_case(["fit", str(path), "--walls", "1,1.2", "--starts", "2", "--json",
+                                             "--quiet"])
+    assert status == 0, err
+    payload = json.loads(out)
+    assert payload["topology"] == "row" and payload["wall_factors"] == [1.0, 1.2]
+    assert payload["B_bif"] is None and payload["transitions_converged"]["B_bif"] is False
+    assert abs(payload["parameters"]["kappa"]["value"] / 625 - 1) < 0.1
