@@ -204,12 +204,10 @@ class Channels(eqx.Module):
         invariant = []
         for r in reps:
             stab = [p for p in group if p[r] == r]
-            images = {int(p[k]) for p in stab for k in range(N) if k != r}
-            # The line is invariant when the stabiliser maps some low box onto every other
-            # one: every orbit of the stabiliser on the low boxes is all of them.
+            # The line is invariant when the stabiliser maps one low box onto every other
+            # one (it is then transitive on the low boxes, which the flow treats alike).
             first = (r + 1) % N
-            reach = {int(p[first]) for p in stab}
-            invariant.append(len(reach) == N - 1 and len(images) == N - 1)
+            invariant.append(len({int(p[first]) for p in stab}) == N - 1)
         Q = tangent_basis(N)
         rates, vecs = np.linalg.eigh(Q.T @ topology.laplacian @ Q)
         return cls(n_boxes=N, reps=tuple(reps), orbit=tuple(orbit), to_rep=tuple(to_rep),
@@ -227,7 +225,5 @@ class Channels(eqx.Module):
 def line_of(model: GranularModel, box: int = 0) -> ReactionLine:
     """The reaction line of `box` (host-side symmetry analysis of the model's walls)."""
     channels = Channels.of(model.topology)
-    index = channels.orbit[box]
-    if channels.reps[index] != box:
-        return ReactionLine(model, box, channels.invariant[index], channels.equal)
-    return channels.line(model, index)
+    # Every box of an orbit shares its representative's invariance.
+    return ReactionLine(model, box, channels.invariant[channels.orbit[box]], channels.equal)
