@@ -29,7 +29,7 @@ import optax
 
 from .._core import check_tolerance, refuse_derivatives, require_x64
 from .._model import AbstractFlux, GranularModel, PowerFlux, Topology, equal_walls
-from ._likelihood import run_log_likelihood
+from ._likelihood import log_counts_under, run_law
 from ._reaction import Channels
 
 
@@ -157,6 +157,11 @@ class Problem(eqx.Module):
     start_box: jax.Array  # 0-based box of a clustered start, -1 unknown
     shake_time_s: jax.Array
     fixed: jax.Array  # internal values of all parameters (order `names`); free ones are overwritten
+    # Runs under the same conditions (frequency, start, shaking time, beads) share the
+    # law of their end state (`run_law`), computed once: one representative run per
+    # condition, and each run's condition.
+    condition_run: jax.Array
+    run_condition: jax.Array
     flux: AbstractFlux
     topology: Topology
     channels: Channels
@@ -191,10 +196,14 @@ def _negative_log_likelihood(theta, problem: Problem):
     B = p["kappa"] / problem.frequency_hz ** p["gamma"]
     A_T = p["rate"] * problem.shake_time_s
     A_t_off = p["rate"] * p["spin_down"]
-    per_run = jax.vmap(
-        lambda m, b, c, k, at: run_log_likelihood(model, problem.channels, m, b, c, k, at, A_t_off, p["gamma"],
-                                                  use_spin_down=problem.use_spin_down, langer=problem.langer)
-    )(problem.counts, B, problem.clustered, problem.start_box, A_T)
+    rep = problem.condition_run
+    beads = jnp.sum(problem.counts[rep], axis=1).astype(jnp.float64)
+    laws = jax.vmap(
+        lambda P, b, c, at: run_law(model, problem.channels, P, b, c, at, A_t_off, p["gamma"],
+                                    use_spin_down=problem.use_spin_down, langer=problem.langer)
+    )(beads, B[rep], problem.clustered[rep], A_T[rep])
+    per_run = jax.vmap(lambda law, m, k: log_counts_under(law, model, problem.channels, m, k))(
+        jax.tree_util.tree_map(lambda x: x[problem.run_condition], laws), problem.counts, problem.start_box)
     return -jnp.sum(per_run)
 
 
@@ -359,6 +368,7 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
         values["kappa"] = guess_kappa(dataset, values["gamma"], B_bif)
     shake = np.asarray(dataset.shake_time_s, dtype=float)
     shake = np.where(np.isnan(shake), default_shake_time_s, shake)
+    condition_run, run_condition = run_conditions(dataset, shake)
     return Problem(
         frequency_hz=jnp.asarray(dataset.frequency_hz, dtype=jnp.float64),
         counts=jnp.asarray(dataset.counts),
@@ -366,6 +376,8 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
         start_box=jnp.asarray(dataset.start_box, dtype=jnp.int64),
         shake_time_s=jnp.asarray(shake),
         fixed=jnp.asarray([_to_internal(k, values[k]) for k in names]),
+        condition_run=jnp.asarray(condition_run),
+        run_condition=jnp.asarray(run_condition),
         flux=law,
         topology=topology,
         channels=Channels.of(topology),
@@ -374,6 +386,16 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
         use_spin_down=use_spin_down,
         langer=langer,
     )
+
+
+def run_conditions(dataset, shake_time_s):
+    """(one run per distinct condition, each run's condition): runs agree in a condition
+    when their frequency, start, shaking time and bead total are equal."""
+    counts = np.asarray(dataset.counts)
+    keys = np.stack([np.asarray(dataset.frequency_hz, dtype=float), np.asarray(dataset.start_clustered, dtype=float),
+                     np.asarray(shake_time_s, dtype=float), counts.sum(axis=1).astype(float)], axis=1)
+    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    return first.astype(np.int64), inverse.reshape(-1).astype(np.int64)
 
 
 def guess_kappa(dataset, gamma, B_bif=1.0):

@@ -809,10 +809,45 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     start was filled in, or -1 (unknown: averaged over the boxes); `langer=False` drops
     Langer's N-1 dimensional prefactor (the line model's rates, for comparison);
     `lattice=False` drops the integer-count cell from the widths (`lattice_precision`),
-    which the line model also left out."""
-    N = channels.n_boxes
+    which the line model also left out.
+
+    The composition of `run_law` (everything that depends on the run's conditions) and
+    `log_counts_under` (the density of its counts); runs measured under the same
+    conditions share the first (the fit computes it once per condition)."""
     P = jnp.sum(counts).astype(jnp.float64)
-    counts = counts.astype(jnp.float64)
+    law = run_law(model, channels, P, B, clustered_start, A_T, A_t_off, gamma,
+                  use_spin_down=use_spin_down, langer=langer, lattice=lattice)
+    return log_counts_under(law, model, channels, counts, start_box)
+
+
+class RunLaw(eqx.Module):
+    """The law of a run's end state under given conditions (B, start, shaking time, P),
+    before its counts are seen (`run_law`). N >= 3: per box j the cluster's nodes in j's
+    channel frame (`counted`, precisions `g`, log weights), the uniform state's precision,
+    and the probabilities of each outcome; N = 2: the pair's exact-law pieces."""
+
+    B: jax.Array
+    clustered_start: jax.Array
+    log_p_uniform: jax.Array  # uniform start: log P(still at the uniform state)
+    log_p_box: jax.Array  # (N,) uniform start: log P(clustered in box j); pair: (2,) [uniform, cluster]
+    log_p_escaped: jax.Array  # (N,) clustered start in box j: log P(escaped back to uniform)
+    log_p_kept: jax.Array  # (N,) clustered start in box j: log P(still clustered there)
+    counted: tuple  # per channel: (nodes, N) counted states; pair: (nodes,) low-box fractions
+    g: tuple  # per channel: (nodes, N) precisions; pair: (nodes,) width factors
+    log_w: tuple  # per channel: (nodes,) log weights of the nodes
+    uniform_precision: jax.Array  # (N-1, N-1); pair: () width factor of the uniform reading
+    x_well: jax.Array  # pair only: the well the cluster's law is translated from
+    log_Z: jax.Array  # pair only: `pair_well_log_normaliser`
+    floor: bool = eqx.field(static=True, default=False)
+
+
+def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamma, *,
+            use_spin_down: bool = True, langer: bool = True, lattice: bool = True) -> RunLaw:
+    """The part of `run_log_likelihood` that does not depend on the counts (only on their
+    total P): equilibria, escape laws, drains, spin-down, widths and outcome
+    probabilities, as a `RunLaw`."""
+    N = channels.n_boxes
+    P = jnp.asarray(P, dtype=jnp.float64)
     S = A_T
     sizes = channels.orbit_sizes()
     lines = [channels.line(model, i) for i in range(len(channels.reps))]
@@ -824,21 +859,18 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     # hazard (taken with the channel's shape); a clustered start's is its own channel's.
     node_scales = [jnp.where(clustered_start, law.log_scale, jnp.log(S) - log_H_total / law.shape) for law in laws]
     if N == 2:
-        return _pair_log_likelihood(lines[0], laws[0], counts, P, B, clustered_start, start_box, S, log_H[0],
-                                    node_scales[0], A_t_off, gamma, use_spin_down)
+        return _pair_run_law(lines[0], laws[0], P, B, clustered_start, S, log_H[0], node_scales[0], A_t_off,
+                             gamma, use_spin_down)
     tiny = 1e-300
     parts = [_channel_nodes(model, line, law, B, S, clustered_start, scale, A_t_off, gamma, use_spin_down)
              for line, law, scale in zip(lines, laws, node_scales)]
-    log_cluster = []
-    for j in range(N):
-        counted, g, log_w = parts[channels.orbit[j]]
-        seen = counts[np.asarray(channels.to_rep[j])]
+    counted, gs, log_ws = [], [], []
+    for c, g, log_w in parts:
         if lattice:
             g = lattice_precision(soft_floor_curvature(g), P)
-        log_cluster.append(logsumexp(log_w + jax.vmap(lambda n, gk: log_counts_gaussian(seen, n, gk, floor=not lattice))(counted, g)))
-    log_cluster = jnp.stack(log_cluster)
-    log_uniform = log_counts_gaussian_tangent(counts, jnp.full((N,), 1.0 / N),
-                                              uniform_precision(lines[0], channels, B, A_t_off, gamma, use_spin_down))
+        counted.append(c)
+        gs.append(g)
+        log_ws.append(log_w)
     box_H = jnp.stack([log_H[channels.orbit[j]] for j in range(N)])
     exists = jnp.stack([laws[channels.orbit[j]].exists for j in range(N)])
     # Uniform start: it clustered in box j with the share of j's hazard over a barrier;
@@ -851,15 +883,37 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     p_box = jnp.where(exists, p_passed * share, 0.0)
     # (Its survival as exp(-H), not 1 - p: accurate when nearly every run clustered.)
     p_stayed = jnp.exp(-jnp.exp(log_H_total)) + p_passed * jnp.sum(jnp.where(exists, 0.0, share))
-    from_uniform = logsumexp(jnp.concatenate([
-        jnp.log(jnp.maximum(p_stayed, tiny))[None] + log_uniform,
-        jnp.log(jnp.maximum(p_box, tiny)) + log_cluster]))
     # Clustered start in box j: it stayed (and drained) or escaped back to the uniform state.
     H = jnp.exp(box_H)
-    per_start = jnp.logaddexp(jnp.log(jnp.maximum(-jnp.expm1(-H), tiny)) + log_uniform,
-                              jnp.log(jnp.maximum(jnp.exp(-H), tiny)) + log_cluster)
+    return RunLaw(
+        B=jnp.asarray(B), clustered_start=jnp.asarray(clustered_start),
+        log_p_uniform=jnp.log(jnp.maximum(p_stayed, tiny)), log_p_box=jnp.log(jnp.maximum(p_box, tiny)),
+        log_p_escaped=jnp.log(jnp.maximum(-jnp.expm1(-H), tiny)), log_p_kept=jnp.log(jnp.maximum(jnp.exp(-H), tiny)),
+        counted=tuple(counted), g=tuple(gs), log_w=tuple(log_ws),
+        uniform_precision=uniform_precision(lines[0], channels, B, A_t_off, gamma, use_spin_down),
+        x_well=jnp.asarray(0.0), log_Z=jnp.asarray(0.0), floor=not lattice)
+
+
+def log_counts_under(law: RunLaw, model, channels: Channels, counts, start_box):
+    """log p(counts | the run's conditions), from `run_law`'s law; `start_box` as in
+    `run_log_likelihood`."""
+    N = channels.n_boxes
+    P = jnp.sum(counts).astype(jnp.float64)
+    counts = counts.astype(jnp.float64)
+    if N == 2:
+        return _pair_log_counts(law, channels.line(model, 0), counts, P, start_box)
+    log_cluster = []
+    for j in range(N):
+        c = channels.orbit[j]
+        seen = counts[np.asarray(channels.to_rep[j])]
+        log_cluster.append(logsumexp(law.log_w[c] + jax.vmap(
+            lambda n, gk: log_counts_gaussian(seen, n, gk, floor=law.floor))(law.counted[c], law.g[c])))
+    log_cluster = jnp.stack(log_cluster)
+    log_uniform = log_counts_gaussian_tangent(counts, jnp.full((N,), 1.0 / N), law.uniform_precision)
+    from_uniform = logsumexp(jnp.concatenate([law.log_p_uniform[None] + log_uniform, law.log_p_box + log_cluster]))
+    per_start = jnp.logaddexp(law.log_p_escaped + log_uniform, law.log_p_kept + log_cluster)
     from_cluster = logsumexp(per_start + _start_box_log_weights(start_box, N))
-    return jnp.where(clustered_start, from_cluster, from_uniform)
+    return jnp.where(law.clustered_start, from_cluster, from_uniform)
 
 
 INSTABILITY_SAMPLES = 4096
@@ -917,10 +971,9 @@ def uniform_precision(line, channels: Channels, B, A_t_off, gamma, use_spin_down
     return sum(np.outer(q, q) / V[round(r, 12)] for r, q in zip(channels.mode_rates, modes))
 
 
-def _pair_log_likelihood(line, law, counts, P, B, clustered_start, start_box, S, log_H, node_log_scale, A_t_off,
-                         gamma, use_spin_down):
-    """N = 2: the exact product-form law of the pair around its states (see
-    `pair_uniform_spread`, `pair_cluster_log_density`)."""
+def _pair_run_law(line, law, P, B, clustered_start, S, log_H, node_log_scale, A_t_off, gamma, use_spin_down):
+    """N = 2: the pieces of the exact product-form law of the pair around its states (see
+    `pair_uniform_spread`, `pair_cluster_log_density`) that do not depend on the counts."""
     x_nodes, log_w = _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale)
     H = jnp.exp(log_H)  # per box; the uniform start's total is twice that
     p_cluster = jnp.where(clustered_start, jnp.exp(-H), jnp.where(law.exists, -jnp.expm1(-2 * H), 0.0))
@@ -936,11 +989,6 @@ def _pair_log_likelihood(line, law, counts, P, B, clustered_start, start_box, S,
         # The uniform state spreads while B(t) passes B_bif during the stop.
         g_uniform = 1.0 / uniform_spin_down_variance(line, V0, B, A_t_off, gamma)
     log_Z = pair_well_log_normaliser(line, B, P)
-    # The pair's exact law at the uniform state (flat-topped near the pitchfork), widened by
-    # the spin-down (width sqrt(V / V0)); the same law as the clustered component's as
-    # x_c -> 1/2, so the two agree where the pitchfork makes them one state.
-    log_uniform = pair_cluster_log_density(line, counts, B, jnp.asarray(0.5), jnp.full((1,), 0.5),
-                                           (1.0 / jnp.sqrt(V0 * g_uniform))[None], log_Z)[0]
     # Within the pitchfork's critical window, |B - B_bif| ~ B_bif / sqrt(P) (where the
     # quartic term of the law matters as much as the quadratic), "uniform" and
     # "clustered" are one state: the switch to the clustered reading is phased in smoothly.
@@ -951,14 +999,29 @@ def _pair_log_likelihood(line, law, counts, P, B, clustered_start, start_box, S,
     x_well = jnp.where(law.exists, jnp.clip(law.x_c, MIN_FRACTION, 0.5), 0.5)
     g_c = soft_floor_curvature(curvature(line, x_well, B))
     widths = jnp.sqrt(g_c / soft_floor_curvature(curvature(line, x_fresh, B))) * width_change
+    tiny = 1e-300
+    log_p = jnp.stack([jnp.log(jnp.maximum(1 - p_cluster, tiny)), jnp.log(jnp.maximum(p_cluster, tiny))])
+    nothing = jnp.zeros(2)
+    return RunLaw(B=jnp.asarray(B), clustered_start=jnp.asarray(clustered_start), log_p_uniform=log_p[0],
+                  log_p_box=log_p, log_p_escaped=nothing, log_p_kept=nothing, counted=(x_nodes,), g=(widths,),
+                  log_w=(log_w,), uniform_precision=1.0 / jnp.sqrt(V0 * g_uniform), x_well=x_well, log_Z=log_Z)
+
+
+def _pair_log_counts(law: RunLaw, line, counts, P, start_box):
+    """N = 2: log density of the counts under `_pair_run_law`'s law."""
+    B, log_Z, log_w = law.B, law.log_Z, law.log_w[0]
+    x_nodes, widths = law.counted[0], law.g[0]
+    # The pair's exact law at the uniform state (flat-topped near the pitchfork), widened by
+    # the spin-down (width sqrt(V / V0)); the same law as the clustered component's as
+    # x_c -> 1/2, so the two agree where the pitchfork makes them one state.
+    log_uniform = pair_cluster_log_density(line, counts, B, jnp.asarray(0.5), jnp.full((1,), 0.5),
+                                           law.uniform_precision[None], log_Z)[0]
 
     def cluster_in(box):
-        return logsumexp(log_w + pair_cluster_log_density(line, counts, B, x_well, x_nodes, widths, log_Z, box))
+        return logsumexp(log_w + pair_cluster_log_density(line, counts, B, law.x_well, x_nodes, widths, log_Z, box))
 
     known = jnp.logaddexp(cluster_in(0) + jnp.log(jnp.where(start_box == 0, 1.0, 1e-300)),
                           cluster_in(1) + jnp.log(jnp.where(start_box == 1, 1.0, 1e-300)))
-    mixed = logsumexp(log_w + pair_cluster_log_density(line, counts, B, x_well, x_nodes, widths, log_Z))
-    log_cluster = jnp.where(clustered_start & (start_box >= 0), known, mixed)
-    tiny = 1e-300
-    return logsumexp(jnp.stack([jnp.log(jnp.maximum(1 - p_cluster, tiny)) + log_uniform,
-                                jnp.log(jnp.maximum(p_cluster, tiny)) + log_cluster]))
+    mixed = logsumexp(log_w + pair_cluster_log_density(line, counts, B, law.x_well, x_nodes, widths, log_Z))
+    log_cluster = jnp.where(law.clustered_start & (start_box >= 0), known, mixed)
+    return logsumexp(jnp.stack([law.log_p_box[0] + log_uniform, law.log_p_box[1] + log_cluster]))
