@@ -17,7 +17,7 @@ import sys
 
 # Each action lives in granjax/_cli/<name>.py and defines `register(subparsers)`, which
 # adds its parser and sets `func(args) -> int` as the default.
-ACTIONS = ("sweep", "bifurcation", "sensitivity", "flow", "ramp", "simulate", "fit")
+ACTIONS = ("sweep", "bifurcation", "sensitivity", "flow", "ramp", "simulate", "fit", "posterior", "design")
 
 
 def build_parser() -> argparse.ArgumentParser:

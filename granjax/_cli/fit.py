@@ -17,6 +17,19 @@ def register(subparsers) -> None:
         description="Maximum-likelihood fit of B = kappa/f^gamma, the flux law's shape (beta by default, "
         "or the parameters of a user's law, --flux), the flux rate A and the spin-down time to end counts from uniform (dots) and clustered (crosses) starts.",
     )
+    add_calibration_options(p)
+    p.add_argument("--max-memory-gb", type=positive, default=None,
+                   help="refuse fits that would need more memory than this (default 8 GiB, ~150 kB per run and start)")
+    p.add_argument("--starts", type=integer(low=1, high=64), default=6, help="optimiser starts (run side by side)")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the random starts")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--plot", metavar="FILE", help="data over the fitted diagram, to FILE (PNG)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(func=run)
+
+
+def add_calibration_options(p) -> None:
+    """The data and model options `fit`, `posterior` and `design` share."""
     p.add_argument("file", help="CSV with frequency_hz, start, count_1..count_N (data/README.md)")
     p.add_argument("--flux", default="power", metavar="LAW",
                    help="the flux law: power (A n^alpha exp(-N^2 B n^beta), the default), eggers (alpha = "
@@ -36,16 +49,31 @@ def register(subparsers) -> None:
                    "ring: 1|2, ..., N|1); B grows with wall height (seed eq. 2), so each wall's B is "
                    "B * h_w / h_1, and kappa refers to the first wall")
     p.add_argument("--no-spin-down", action="store_true", help="model counting without the spin-down bias")
-    p.add_argument("--max-memory-gb", type=positive, default=None,
-                   help="refuse fits that would need more memory than this (default 8 GiB, ~150 kB per run and start)")
-    p.add_argument("--starts", type=integer(low=1, high=64), default=6, help="optimiser starts (run side by side)")
-    p.add_argument("--seed", type=seed, default=0, help="seed of the random starts")
     p.add_argument("--shake-time", type=positive, default=60.0,
                    help="shaking time (s) for rows without shake_time_s")
-    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    p.add_argument("--plot", metavar="FILE", help="data over the fitted diagram, to FILE (PNG)")
-    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
-    p.set_defaults(func=run)
+
+
+def calibration_setup(args):
+    """(dataset, law, free, topology) from the shared options, with one-line errors."""
+    import granjax as gj
+    from granjax.inference import default_free, fit_topology, parameter_names, unfittable_note
+
+    law = load_flux_law(args.flux, args.flux_param)
+    try:
+        names = parameter_names(law)
+    except (TypeError, ValueError) as error:
+        raise CLIError(f"--flux {args.flux!r}: {error}") from None
+    if args.free is None:
+        free = default_free(law)
+    else:
+        free = tuple(s.strip() for s in args.free.split(",") if s.strip())
+    bad = [f for f in free if f not in names]
+    if bad:
+        raise CLIError(f"--free has unknown parameter(s) {bad}; with --flux {args.flux} choose from "
+                       f"{', '.join(names)}{unfittable_note(law)}")
+    dataset = gj.load_counts(args.file)
+    topology = _topology(args, dataset, fit_topology)
+    return dataset, law, free, topology
 
 
 def load_flux_law(spec: str, params: list[str]):
@@ -119,27 +147,12 @@ def load_flux_law(spec: str, params: list[str]):
 
 def run(args) -> int:
     import granjax as gj
-    from granjax.inference import default_free, fit, flux_parameter_names, parameter_names, unfittable_note
-    from granjax.inference import fit_topology, line_equilibria, line_of
+    from granjax.inference import fit, flux_parameter_names, line_equilibria, line_of, parameter_names
 
-
-    law = load_flux_law(args.flux, args.flux_param)
     # The likelihood's compile (~20 s) is saved to disk (the XLA cache, keyed on the program,
     # so also safe for a user's law): a second fit of data of the same shape loads it.
-    try:
-        names = parameter_names(law)
-    except (TypeError, ValueError) as error:
-        raise CLIError(f"--flux {args.flux!r}: {error}") from None
-    if args.free is None:
-        free = default_free(law)
-    else:
-        free = tuple(s.strip() for s in args.free.split(",") if s.strip())
-    bad = [f for f in free if f not in names]
-    if bad:
-        raise CLIError(f"--free has unknown parameter(s) {bad}; with --flux {args.flux} choose from "
-                       f"{', '.join(names)}{unfittable_note(law)}")
-    dataset = gj.load_counts(args.file)
-    topology = _topology(args, dataset, fit_topology)
+    dataset, law, free, topology = calibration_setup(args)
+    names = parameter_names(law)
     limits = {} if args.max_memory_gb is None else {"max_bytes": int(args.max_memory_gb * 2**30)}
     try:
         result = fit(dataset, flux=law, topology=topology, free=free, use_spin_down=not args.no_spin_down, starts=args.starts,

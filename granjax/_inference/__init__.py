@@ -7,7 +7,10 @@ from .._core import lazy_exports
 
 EXPORTS = {  # module -> names; granjax.inference re-exports them all
     "._data": ("STARTS", "REQUIRED_COLUMNS", "OPTIONAL_COLUMNS", "DataError", "CountsDataset", "load_counts", "write_counts",),
-    "._fit": ("DRIVE_PARAMETERS", "TIME_PARAMETERS", "flux_parameter_names", "unfittable_note", "parameter_names", "law_with", "negative_log_likelihood", "FitResult", "default_free", "build_problem", "fit", "fit_topology",),
+    "._fit": ("DRIVE_PARAMETERS", "TIME_PARAMETERS", "flux_parameter_names", "unfittable_note", "parameter_names", "law_with", "negative_log_likelihood", "FitResult", "default_free", "build_problem", "fit", "fit_topology", "run_log_likelihoods", "to_internal", "coordinate_name",),
+    "._comparison": ("K_WARN", "Elpd", "fit_generalized_pareto", "psis_log_weights", "psis_loo", "waic", "compare",),
+    "._design": ("TARGETS", "Design", "design_runs", "run_information", "problem_with_runs",),
+    "._posterior": ("MAX_R_HAT", "MIN_ESS_PER_CHAIN", "Prior", "default_prior", "Posterior", "PosteriorCheckError", "sample_posterior", "run_nuts", "split_r_hat", "effective_sample_size", "check_diagnostics", "derived_draws", "pointwise_log_likelihood", "summarize",),
     "._likelihood": ("line_equilibria", "run_log_likelihood",),
     "._reaction": ("ReactionLine", "Channels", "line_of",),
 }
@@ -35,6 +38,41 @@ if TYPE_CHECKING:
         build_problem as build_problem,
         fit as fit,
         fit_topology as fit_topology,
+        run_log_likelihoods as run_log_likelihoods,
+        to_internal as to_internal,
+        coordinate_name as coordinate_name,
+    )
+    from ._comparison import (
+        K_WARN as K_WARN,
+        Elpd as Elpd,
+        fit_generalized_pareto as fit_generalized_pareto,
+        psis_log_weights as psis_log_weights,
+        psis_loo as psis_loo,
+        waic as waic,
+        compare as compare,
+    )
+    from ._design import (
+        TARGETS as TARGETS,
+        Design as Design,
+        design_runs as design_runs,
+        run_information as run_information,
+        problem_with_runs as problem_with_runs,
+    )
+    from ._posterior import (
+        MAX_R_HAT as MAX_R_HAT,
+        MIN_ESS_PER_CHAIN as MIN_ESS_PER_CHAIN,
+        run_nuts as run_nuts,
+        split_r_hat as split_r_hat,
+        effective_sample_size as effective_sample_size,
+        check_diagnostics as check_diagnostics,
+        Prior as Prior,
+        default_prior as default_prior,
+        Posterior as Posterior,
+        PosteriorCheckError as PosteriorCheckError,
+        sample_posterior as sample_posterior,
+        derived_draws as derived_draws,
+        pointwise_log_likelihood as pointwise_log_likelihood,
+        summarize as summarize,
     )
     from ._likelihood import (
         line_equilibria as line_equilibria,

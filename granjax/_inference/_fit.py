@@ -124,7 +124,14 @@ def _shape_law(law):
     return law
 
 
-def _to_internal(name, value):
+def coordinate_name(name) -> str:
+    """The fit's coordinate for a parameter: "log kappa", "sqrt spin_down", "beta", ..."""
+    return f"log {name}" if name in LOG_SCALED else (f"sqrt {name}" if name in SQRT_SCALED else name)
+
+
+def to_internal(name, value):
+    """A parameter's physical value in the fit's coordinates (log for `LOG_SCALED`, sqrt
+    for `SQRT_SCALED`, itself otherwise)."""
     if name in LOG_SCALED:
         return float(np.log(value))
     return float(np.sqrt(value)) if name in SQRT_SCALED else float(value)
@@ -190,7 +197,10 @@ class Problem(eqx.Module):
         return GranularModel(self.topology, law)
 
 
-def _negative_log_likelihood(theta, problem: Problem):
+def run_log_likelihoods(theta, problem: Problem):
+    """log p(counts_i | θ) of each run i (shape (runs,)); θ as in `negative_log_likelihood`.
+    Plain JAX (no custom derivative rule): differentiate it in forward mode
+    (`jax.jacfwd`), as the loops inside need."""
     p = problem.parameters(theta)
     model = problem.model(p)
     B = p["kappa"] / problem.frequency_hz ** p["gamma"]
@@ -204,7 +214,11 @@ def _negative_log_likelihood(theta, problem: Problem):
     )(beads, B[rep], problem.clustered[rep], A_T[rep])
     per_run = jax.vmap(lambda law, m, k: log_counts_under(law, model, problem.channels, m, k))(
         jax.tree_util.tree_map(lambda x: x[problem.run_condition], laws), problem.counts, problem.start_box)
-    return -jnp.sum(per_run)
+    return per_run
+
+
+def _negative_log_likelihood(theta, problem: Problem):
+    return -jnp.sum(run_log_likelihoods(theta, problem))
 
 
 # Few parameters, many loops inside (bisections, RK4 with a data-dependent step count):
@@ -375,7 +389,7 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
         clustered=jnp.asarray(dataset.start_clustered, dtype=bool),
         start_box=jnp.asarray(dataset.start_box, dtype=jnp.int64),
         shake_time_s=jnp.asarray(shake),
-        fixed=jnp.asarray([_to_internal(k, values[k]) for k in names]),
+        fixed=jnp.asarray([to_internal(k, values[k]) for k in names]),
         condition_run=jnp.asarray(condition_run),
         run_condition=jnp.asarray(run_condition),
         flux=law,

@@ -1,0 +1,74 @@
+"""Benchmark: the NUTS posterior of the shipped ring-of-3 dataset (4 chains x 1000 draws
+after 300 warm-up steps by default) and a design of 10 runs, from a cold start.
+
+Reports separately: the maximum-likelihood fit that places the chains, the compile of the
+warm-up and of the sampling programs (ahead of time), warm-up and sampling run times, the
+derived quantities, and the design. Baseline in the same process: one evaluation of the
+log density's value and gradient for all chains at once (the sampler's unit of work), so
+the sampling time is also given in leapfrog-step equivalents.
+
+    python experiments/bench_posterior.py [--draws 1000] [--chains 4] [--warmup 300] [--no-design]
+
+Targets (issue 16): 4 chains x 1000 draws under 300 s including compile; a design of 10
+runs under 60 s; on 2 cores.
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+
+import jax.numpy as jnp  # noqa: E402
+
+import granjax as gj  # noqa: E402
+from granjax.inference import build_problem, design_runs, negative_log_likelihood, sample_posterior  # noqa: E402
+
+SHIPPED = "data/seed_N3_simulated.csv"
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--draws", type=int, default=1000)
+    parser.add_argument("--chains", type=int, default=4)
+    parser.add_argument("--warmup", type=int, default=300)
+    parser.add_argument("--no-design", action="store_true")
+    args = parser.parse_args()
+    ds = gj.load_counts(SHIPPED)
+    t_start = time.perf_counter()
+    post = sample_posterior(ds, chains=args.chains, draws=args.draws, warmup=args.warmup, check=False)
+    total_s = time.perf_counter() - t_start
+    # Baseline: the batched value and gradient the chains need per leapfrog step.
+    problem = build_problem(ds)
+    thetas = jnp.asarray(post.flat_theta()[: args.chains])
+    batched = jax.jit(jax.vmap(jax.value_and_grad(negative_log_likelihood), in_axes=(0, None)))
+    jax.block_until_ready(batched(thetas, problem))
+    t0 = time.perf_counter()
+    for _ in range(5):
+        out = batched(thetas + 1e-3, problem)
+    jax.block_until_ready(out)
+    evaluation_s = (time.perf_counter() - t0) / 5
+    t = post.timings
+    report = {
+        "dataset": SHIPPED, "chains": args.chains, "draws": args.draws, "warmup": args.warmup,
+        "total_s": total_s, **{k: t[k] for k in sorted(t)},
+        "batched_gradient_s": evaluation_s,
+        "sampling_in_gradients": t["sampling_s"] / evaluation_s,
+        "mean_leapfrog_steps": post.diagnostics["mean_leapfrog_steps"],
+        "r_hat_max": post.diagnostics["r_hat_max"], "ess_min": post.diagnostics["ess_min"],
+        "divergences": post.diagnostics["divergences"], "passed": post.passed,
+        "target_s": 300.0, "within_target": total_s < 300.0,
+    }
+    if not args.no_design and post.passed:
+        t0 = time.perf_counter()
+        design = design_runs(post, runs=10, target="beta")
+        report["design_s"] = time.perf_counter() - t0
+        report["design_target_s"] = 60.0
+        report["design_expected_sd_beta"] = design.expected_sd["beta"]
+    print(json.dumps(report, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,383 @@
+r"""Posterior calibration: NUTS over the fit's free coordinates, with checked diagnostics.
+
+The target is $\log p(\theta \mid \text{counts}) = -\mathrm{NLL}(\theta) + \log\pi(\theta)$
++ const, with NLL the fit's likelihood (`negative_log_likelihood`, one law per condition)
+and θ the fit's unconstrained coordinates (log κ, γ, the law's shape parameters, log A,
+sqrt t_off). The priors are independent normals *in those coordinates* (`default_prior`),
+weakly informative:
+
+| coordinate | prior | meaning |
+|---|---|---|
+| log κ | N(log κ₀, 1) | κ₀ where the dots begin to cluster (B ≈ B_bif), a factor e either way |
+| γ | N(2, 0.5) | the seed's B ∝ 1/f² |
+| α, β (power law) | N(2, 1) | Eggers' law is α = β = 2 |
+| a user law's field | N(start, max(\|start\|, 1)) | centred on the law's own value |
+| log A | N(0, 2) | the flux rate within e^±4 of 1/s |
+| sqrt t_off | N(0, 1.5) | t_off (s) mostly below ~9 s |
+
+Sampling (`sample_posterior`): the chains run in whitened coordinates z, θ = θ̂ + L z, with
+θ̂ and L L^T the maximum-likelihood fit's optimum and covariance (so the target is close
+to a standard normal and NUTS needs short trajectories), vmapped side by side; blackjax's
+window adaptation (step size and a diagonal mass matrix in z) per chain, then NUTS in
+chunks of steps with progress between them. Diagnostics (`MIN_ESS_PER_CHAIN`,
+`MAX_R_HAT`): split R-hat and the multi-chain effective sample size of every coordinate,
+and the divergent transitions; a posterior that fails any of them raises
+`PosteriorCheckError` unless `check=False`.
+
+Derived quantities (`derived_draws`): B_bif (`bifurcation_B`), B_sn (the single-peak fold,
+`single_peak_fold` at the posterior mean and `locate_fold` from it for each draw; N = 2:
+B_bif), f_sn_hz and f_bif_hz from B = κ/f^γ, and B_sn/B_bif. A draw whose solve fails is
+counted (`derived_failed`), never reported as a number.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._bifurcation import bifurcation_B, locate_fold, single_peak_fold
+from .._model import PowerFlux, equal_walls
+from ._fit import (DRIVE_PARAMETERS, SQRT_SCALED, FitResult, Problem, build_problem, fit, negative_log_likelihood,
+                   run_log_likelihoods, to_internal)
+
+
+MAX_R_HAT = 1.01  # split R-hat of every coordinate must stay below this
+MIN_ESS_PER_CHAIN = 100  # effective draws per chain (Vehtari et al. 2021: 100 per chain, 400 for 4)
+DERIVED = ("B_sn", "B_bif", "f_sn_hz", "f_bif_hz", "ratio")
+
+
+class PosteriorCheckError(RuntimeError):
+    """The sampler's diagnostics failed (divergences, R-hat, effective sample size):
+    the posterior is not reported. `.posterior` holds the failed run for inspection."""
+
+    def __init__(self, message, posterior=None):
+        super().__init__(message)
+        self.posterior = posterior
+
+
+class Prior(eqx.Module):
+    """Independent normal priors in the fit's internal coordinates (order `names`)."""
+
+    loc: jax.Array
+    scale: jax.Array
+    names: tuple[str, ...] = eqx.field(static=True)
+
+    def log_density(self, theta):
+        """Σ log N(θ_i; loc_i, scale_i²)."""
+        z = (theta - self.loc) / self.scale
+        return jnp.sum(-0.5 * z**2 - jnp.log(self.scale) - 0.5 * jnp.log(2 * jnp.pi))
+
+
+PRIOR_SCALES = {"kappa": 1.0, "gamma": 0.5, "alpha": 1.0, "beta": 1.0, "rate": 2.0, "spin_down": 1.5}
+PRIOR_CENTRES = {"gamma": 2.0, "alpha": 2.0, "beta": 2.0, "rate": 0.0, "spin_down": 0.0}
+
+
+def default_prior(problem: Problem) -> Prior:
+    """The documented weakly informative priors (module docstring) over `problem.free`."""
+    power = type(problem.flux) is PowerFlux
+    loc, scale = [], []
+    for name in problem.free:
+        start = float(problem.fixed[problem.names.index(name)])
+        own = name in DRIVE_PARAMETERS or name in ("rate", "spin_down") or power
+        loc.append(PRIOR_CENTRES.get(name, start) if own and name != "kappa" else start)
+        scale.append(PRIOR_SCALES[name] if own else max(abs(start), 1.0))
+    return Prior(jnp.asarray(loc), jnp.asarray(scale), tuple(problem.free))
+
+
+@dataclasses.dataclass(frozen=True)
+class Posterior:
+    """Draws and checks of `sample_posterior`.
+
+    `theta`: (chains, draws, p) internal coordinates of `free`; `parameters`: name ->
+    physical draws (chains × draws, flattened); `derived`: name -> draws of the derived
+    quantities (a thinned subset, NaN where a solve failed), `derived_failed`: how many
+    failed; `diagnostics`: r_hat and ess per coordinate, r_hat_max, ess_min,
+    divergences, step sizes, mean leapfrog steps; `passed` and `problems` (why not)."""
+
+    free: tuple
+    theta: np.ndarray
+    parameters: dict
+    derived: dict
+    derived_theta: np.ndarray | None  # the thinned draws (internal) the derived ones were computed at
+    derived_failed: dict
+    derived_notes: tuple
+    diagnostics: dict
+    passed: bool
+    problems: tuple
+    prior: Prior
+    problem: Problem
+    timings: dict
+
+    def summary(self) -> dict:
+        """{"parameters": {name: {mean, sd, interval_95}}, "derived": {...}} (JSON-ready)."""
+        return {"parameters": {k: summarize(v) for k, v in self.parameters.items()},
+                "derived": {k: summarize(v) for k, v in self.derived.items()}}
+
+    def flat_theta(self) -> np.ndarray:
+        return self.theta.reshape(-1, self.theta.shape[-1])
+
+
+def summarize(draws) -> dict:
+    """mean, sd and the central 95% interval of the finite draws (None where there are none)."""
+    x = np.asarray(draws, dtype=float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {"mean": None, "sd": None, "interval_95": [None, None]}
+    lo, hi = np.quantile(x, [0.025, 0.975])
+    return {"mean": float(x.mean()), "sd": float(x.std(ddof=1)) if x.size > 1 else 0.0,
+            "interval_95": [float(lo), float(hi)]}
+
+
+def split_r_hat(x) -> np.ndarray:
+    """Split R-hat per coordinate of (chains, draws, p): each chain's halves as chains."""
+    from blackjax.diagnostics import potential_scale_reduction
+
+    x = np.asarray(x)
+    half = x.shape[1] // 2
+    halves = np.concatenate([x[:, :half], x[:, half:2 * half]], axis=0)
+    return np.atleast_1d(np.asarray(potential_scale_reduction(jnp.asarray(halves), chain_axis=0, sample_axis=1)))
+
+
+def effective_sample_size(x) -> np.ndarray:
+    """Multi-chain effective sample size per coordinate of (chains, draws, p)."""
+    from blackjax.diagnostics import effective_sample_size as ess
+
+    return np.atleast_1d(np.asarray(ess(jnp.asarray(np.asarray(x)), chain_axis=0, sample_axis=1)))
+
+
+def check_diagnostics(r_hat, ess, divergences, chains, names) -> tuple[str, ...]:
+    """Why the draws cannot be reported (empty when they pass)."""
+    problems = []
+    if divergences:
+        problems.append(f"{divergences} divergent transition(s): the sampler's step size does not resolve "
+                        "the posterior (raise the warm-up, or check the data for runs the model cannot explain)")
+    bad = [f"{n} {r:.4f}" for n, r in zip(names, r_hat) if not r < MAX_R_HAT]
+    if bad:
+        problems.append(f"split R-hat >= {MAX_R_HAT} for {', '.join(bad)}: the chains disagree (more draws "
+                        "or warm-up)")
+    need = MIN_ESS_PER_CHAIN * chains
+    low = [f"{n} {e:.0f}" for n, e in zip(names, ess) if not e >= need]
+    if low:
+        problems.append(f"effective sample size below {need} ({MIN_ESS_PER_CHAIN} per chain) for "
+                        f"{', '.join(low)}: ask for more draws")
+    return tuple(problems)
+
+
+def _whitening(problem, fit_result, prior):
+    """(θ̂, L): the fit's optimum and the Cholesky factor of its covariance (internal
+    coordinates); a diagonal of a tenth of the prior scales where the covariance is not
+    usable (a non-identifiable direction)."""
+    theta_hat = np.array([to_internal(n, fit_result.parameters[n]) for n in problem.free])
+    cov = np.asarray(fit_result.covariance, dtype=float)
+    try:
+        if not np.all(np.isfinite(cov)):
+            raise np.linalg.LinAlgError("not finite")
+        L = np.linalg.cholesky(0.5 * (cov + cov.T))
+    except np.linalg.LinAlgError:
+        L = np.diag(0.1 * np.asarray(prior.scale))
+    return theta_hat, L
+
+
+def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_down=True,
+                     default_shake_time_s=60.0, chains: int = 4, draws: int = 1000, warmup: int = 300,
+                     seed: int = 0, prior: Prior | None = None, step_size: float | None = None,
+                     fit_result: FitResult | None = None, derived_draws_max: int = 400,
+                     max_tree_depth: int = 8, chunk: int = 50, progress: bool = True,
+                     check: bool = True) -> Posterior:
+    """NUTS posterior of the fit's free parameters (see the module docstring).
+
+    The data, law, topology and free parameters are as in `fit`; `fit_result` (a `fit` of
+    the same problem) saves the maximum-likelihood fit that places the chains. `step_size`
+    fixes NUTS's step size (no adaptation; identity mass matrix in the whitened
+    coordinates) — for checks of the diagnostics, not for use. `derived_draws_max`: the
+    derived quantities are computed on that many evenly thinned draws. **Raises**
+    `PosteriorCheckError` when the diagnostics fail (unless `check=False`)."""
+    for name, value, low in (("chains", chains, 1), ("draws", draws, 4), ("warmup", warmup, 0), ("chunk", chunk, 1)):
+        if int(value) != value or value < low:
+            raise ValueError(f"sample_posterior({name}={value!r}): need an integer >= {low}")
+    say = (lambda msg: print(msg, file=sys.stderr, flush=True)) if progress else (lambda msg: None)
+    problem = build_problem(dataset, free=free, fixed=fixed, use_spin_down=use_spin_down,
+                            default_shake_time_s=default_shake_time_s, flux=flux, topology=topology)
+    prior = default_prior(problem) if prior is None else prior
+    if tuple(prior.names) != tuple(problem.free):
+        raise ValueError(f"the prior is over {prior.names}, the free parameters are {problem.free}")
+    timings = {}
+    t0 = time.perf_counter()
+    if fit_result is None:
+        say("granjax posterior: maximum-likelihood fit to place the chains")
+        fit_result = fit(dataset, flux=flux, topology=topology, free=problem.free, fixed=fixed,
+                         use_spin_down=use_spin_down, default_shake_time_s=default_shake_time_s, progress=progress)
+    timings["fit_s"] = time.perf_counter() - t0
+    theta_hat, L = _whitening(problem, fit_result, prior)
+    centre, factor = jnp.asarray(theta_hat), jnp.asarray(L)
+    p = len(problem.free)
+
+    def log_density(z):
+        theta = centre + factor @ z
+        value = -negative_log_likelihood(theta, problem) + prior.log_density(theta)
+        return jnp.where(jnp.isfinite(value), value, -jnp.inf)
+
+    z, run_info = run_nuts(log_density, p, chains=chains, draws=draws, warmup=warmup, seed=seed,
+                           step_size=step_size, max_tree_depth=max_tree_depth, chunk=chunk, say=say)
+    timings.update(run_info.pop("timings"))
+    theta = theta_hat + z @ np.asarray(L).T
+    divergences = run_info["divergences"]
+    # Diagnostics on coordinates that are one-to-one with the physical parameters: the
+    # likelihood depends on sqrt(t_off) = u only through u², so its chains may sit at +u
+    # or -u (both correct), which R-hat on u would call disagreement.
+    folded = theta.copy()
+    for i, name in enumerate(problem.free):
+        if name in SQRT_SCALED:
+            folded[..., i] = np.abs(folded[..., i])
+    r_hat, ess = split_r_hat(folded), effective_sample_size(folded)
+    problems = check_diagnostics(r_hat, ess, divergences, chains, problem.free)
+    diagnostics = {
+        "r_hat": dict(zip(problem.free, map(float, r_hat))), "ess": dict(zip(problem.free, map(float, ess))),
+        "r_hat_max": float(np.max(r_hat)), "ess_min": float(np.min(ess)), "divergences": divergences,
+        "step_size": run_info["step_size"], "mean_leapfrog_steps": run_info["mean_leapfrog_steps"],
+        "chains": chains, "draws": draws, "warmup": warmup if step_size is None else 0,
+    }
+    flat = theta.reshape(-1, p)
+    physical = jax.vmap(problem.parameters)(jnp.asarray(flat))
+    parameters = {n: np.asarray(physical[n]) for n in problem.free}
+    t0 = time.perf_counter()
+    derived_theta = _thin(flat, derived_draws_max)
+    derived, failed, notes = ({}, {}, ()) if problems and check else derived_draws(problem, derived_theta)
+    timings["derived_s"] = time.perf_counter() - t0
+    posterior = Posterior(free=problem.free, theta=theta, parameters=parameters, derived=derived, derived_theta=derived_theta,
+                          derived_failed=failed, derived_notes=notes, diagnostics=diagnostics,
+                          passed=not problems, problems=problems, prior=prior, problem=problem, timings=timings)
+    if problems and check:
+        raise PosteriorCheckError("the posterior failed its checks: " + "; ".join(problems), posterior)
+    return posterior
+
+
+def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0, step_size=None,
+             max_tree_depth=8, chunk=50, say=lambda msg: None):
+    """NUTS on `log_density` (a function of a (dimension,) array), `chains` chains side by
+    side (vmap), started from N(0, 0.5²): blackjax's window adaptation (`warmup` steps;
+    step size and diagonal mass matrix per chain) or, with `step_size`, that step size and
+    a unit mass matrix; then `draws` steps in jitted chunks of `chunk`, with progress lines
+    through `say`. Returns ((chains, draws, dimension) positions, info) with info's
+    divergences, step sizes, mean leapfrog steps and timings."""
+    import blackjax
+    from blackjax.adaptation.base import get_filter_adapt_info_fn
+
+    p = int(dimension)
+    timings = {}
+    key = jax.random.key(seed)
+    key, k_init, k_warm = jax.random.split(key, 3)
+    z0 = 0.5 * jax.random.normal(k_init, (chains, p))
+    t0 = time.perf_counter()
+    if step_size is None and warmup > 0:
+        say(f"granjax posterior: warm-up, {warmup} adaptation steps x {chains} chains (compiles first)")
+        adapt = blackjax.window_adaptation(blackjax.nuts, log_density, is_mass_matrix_diagonal=True,
+                                           initial_step_size=0.5, adaptation_info_fn=get_filter_adapt_info_fn(),
+                                           max_num_doublings=max_tree_depth)
+        run = jax.jit(jax.vmap(lambda k, z: adapt.run(k, z, num_steps=warmup)[0]))
+        keys = jax.random.split(k_warm, chains)
+        t1 = time.perf_counter()
+        run = run.lower(keys, z0).compile()  # ahead of time, so that compiling is timed on its own
+        timings["compile_warmup_s"] = time.perf_counter() - t1
+        result = run(keys, z0)
+        states = result.state
+        step_sizes = jnp.asarray(result.parameters["step_size"])
+        inverse_mass = jnp.asarray(result.parameters["inverse_mass_matrix"])
+    else:
+        init = jax.vmap(lambda z: blackjax.nuts(log_density, step_size=1.0, inverse_mass_matrix=jnp.ones(p)).init(z))
+        states = init(z0)
+        step_sizes = jnp.full((chains,), 1.0 if step_size is None else float(step_size))
+        inverse_mass = jnp.ones((chains, p))
+    jax.block_until_ready(states)
+    timings["warmup_s"] = time.perf_counter() - t0 - timings.get("compile_warmup_s", 0.0)
+    say(f"granjax posterior: warm-up done ({timings['warmup_s']:.1f} s); step sizes "
+        f"{', '.join(f'{float(s):.3g}' for s in step_sizes)}")
+
+    def one_step(state, k, eps, imm):
+        kernel = blackjax.nuts(log_density, step_size=eps, inverse_mass_matrix=imm, max_num_doublings=max_tree_depth)
+        return kernel.step(k, state)
+
+    @jax.jit
+    def run_chunk(states, keys):
+        def body(states, k):
+            new, info = jax.vmap(one_step)(states, k, step_sizes, inverse_mass)
+            return new, (new.position, info.is_divergent, info.num_integration_steps)
+
+        return jax.lax.scan(body, states, keys)
+
+    positions, divergent, steps = [], [], []
+    t0 = time.perf_counter()
+    compiled = run_chunk.lower(states, jax.random.split(key, (chunk, chains))).compile()
+    timings["compile_sampling_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    done = 0
+    while done < draws:
+        key, sub = jax.random.split(key)
+        states, (z, div, n_steps) = compiled(states, jax.random.split(sub, (chunk, chains)))
+        take = min(chunk, draws - done)
+        positions.append(np.asarray(z)[:take])
+        divergent.append(np.asarray(div)[:take])
+        steps.append(np.asarray(n_steps)[:take])
+        done += take
+        say(f"granjax posterior: {done}/{draws} draws x {chains} chains, "
+            f"{int(np.sum(np.concatenate(divergent)))} divergent ({time.perf_counter() - t0:.1f} s)")
+    timings["sampling_s"] = time.perf_counter() - t0
+    z = np.transpose(np.concatenate(positions), (1, 0, 2))  # (chains, draws, p)
+    return z, {"divergences": int(np.sum(np.concatenate(divergent))),
+               "step_size": [float(s) for s in step_sizes],
+               "mean_leapfrog_steps": float(np.mean(np.concatenate(steps))), "timings": timings}
+
+
+def _thin(flat, count):
+    if flat.shape[0] <= count:
+        return flat
+    return flat[np.linspace(0, flat.shape[0] - 1, count).round().astype(int)]
+
+
+def derived_draws(problem: Problem, thetas) -> tuple[dict, dict, tuple]:
+    """(draws, failures, notes) of B_sn, B_bif, f_sn_hz, f_bif_hz and B_sn/B_bif at the
+    rows of `thetas` (internal coordinates of `problem.free`); NaN where a solve failed."""
+    thetas = jnp.asarray(np.atleast_2d(np.asarray(thetas, dtype=float)))
+    S = thetas.shape[0]
+    nan = np.full(S, np.nan)
+    if not equal_walls(problem.topology):
+        note = "unequal walls: B_sn and B_bif are not computed (bifurcation_B needs equal walls)"
+        return {k: nan for k in DERIVED}, {k: S for k in DERIVED}, (note,)
+    physical = jax.vmap(problem.parameters)(thetas)
+    model_of = lambda th: problem.model(problem.parameters(th))  # noqa: E731
+    guess = float(problem.model(problem.parameters(jnp.mean(thetas, axis=0))).flux.uniform_instability_B(problem.n_boxes))
+    B_bif, ok_bif = jax.jit(jax.vmap(lambda th: bifurcation_B(model_of(th), B_guess=guess)))(thetas)
+    B_bif = np.where(np.asarray(ok_bif), np.asarray(B_bif), np.nan)
+    notes = []
+    if problem.n_boxes == 2:
+        B_sn = B_bif.copy()  # the pair's pitchfork: one transition
+    else:
+        try:
+            reference = single_peak_fold(model_of(jnp.mean(thetas, axis=0)))
+            if not bool(reference.converged):
+                raise RuntimeError("the reference fold did not converge")
+            folds = jax.jit(jax.vmap(lambda th: locate_fold(model_of(th), reference.B, reference.n, reference.v)))(thetas)
+            B_sn = np.where(np.asarray(folds.converged), np.asarray(folds.B), np.nan)
+        except (RuntimeError, ValueError) as err:
+            notes.append(f"no single-peak fold at the posterior mean ({err}); B_sn not computed")
+            B_sn = nan.copy()
+    kappa, gamma = np.asarray(physical["kappa"]), np.asarray(physical["gamma"])
+    with np.errstate(all="ignore"):
+        out = {"B_sn": B_sn, "B_bif": B_bif, "f_sn_hz": (kappa / B_sn) ** (1 / gamma),
+               "f_bif_hz": (kappa / B_bif) ** (1 / gamma), "ratio": B_sn / B_bif}
+    failed = {k: int(np.sum(~np.isfinite(v))) for k, v in out.items()}
+    return out, failed, tuple(notes)
+
+
+def pointwise_log_likelihood(posterior: Posterior, *, draws_max: int = 400) -> np.ndarray:
+    """(draws, runs) log p(counts_i | θ_s) on evenly thinned posterior draws (for LOO,
+    WAIC and the per-run surprise)."""
+    thetas = _thin(posterior.flat_theta(), draws_max)
+    f = jax.jit(jax.vmap(run_log_likelihoods, in_axes=(0, None)))
+    return np.asarray(f(jnp.asarray(thetas), posterior.problem))

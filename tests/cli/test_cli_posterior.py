@@ -1,0 +1,69 @@
+"""`granjax posterior` and `granjax design` from the shell: argument errors in one line
+(fast), a broken sampler refused with exit status 3, and the JSON of a real run (slow)."""
+
+import json
+import os
+import sys
+
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+import hostile_cli  # noqa: E402
+
+SHIPPED = "data/seed_N3_simulated.csv"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["design", SHIPPED, "--runs", "3", "--frequencies", "30"], "--frequencies '30': expected LO:HI in Hz"),
+    (["design", SHIPPED, "--runs", "3", "--frequencies", "30:20"], "--frequencies '30:20': need 0 < LO < HI"),
+    (["design", SHIPPED, "--runs", "3", "--free", "kappa,rate"], "--target beta: beta is not free"),
+    (["posterior", SHIPPED, "--free", "kappa,nope"], "--free has unknown parameter(s) ['nope']"),
+    (["posterior", SHIPPED, "--compare", "nonsense"], "--flux expects power, eggers, MODULE:NAME or FILE.py:NAME"),
+    (["posterior", "missing.csv"], "missing.csv"),
+])
+def test_posterior_and_design_errors_are_one_line(argv, message):
+    status, out, err = hostile_cli.run_case(argv)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert status == 2 and out == "" and len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith(f"granjax {argv[0]}: error: ")
+    assert message in lines[0], lines[0]
+
+
+def test_design_needs_runs():
+    status, _, err = hostile_cli.run_case(["design", SHIPPED])
+    assert status == 2 and "--runs" in err
+
+
+@pytest.mark.slow
+def test_a_step_size_far_too_large_is_refused_with_status_3():
+    status, out, err = hostile_cli.run_case(["posterior", SHIPPED, "--json", "--quiet", "--step-size", "50",
+                                             "--warmup", "0", "--draws", "20", "--chains", "2"])
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert status == 3 and out == "", (status, err)
+    assert len(lines) == 1 and lines[0].startswith("granjax posterior: error: the posterior failed its checks: ")
+    assert "divergent transition" in lines[0]
+
+
+@pytest.mark.slow
+def test_posterior_json_and_plot(tmp_path):
+    plot = tmp_path / "ppc.png"
+    status, out, err = hostile_cli.run_case(["posterior", SHIPPED, "--json", "--quiet", "--draws", "250",
+                                             "--warmup", "120", "--chains", "1", "--seed", "1",
+                                             "--plot", str(plot)])
+    if status == 3:  # the checks refused this short run: say so rather than pass silently
+        pytest.fail(f"the short posterior failed its checks: {err}")
+    assert status == 0, err
+    payload = json.loads(out)
+    assert set(payload["parameters"]) == {"kappa", "beta", "rate", "spin_down"}
+    assert set(payload["derived"]) == {"B_sn", "B_bif", "f_sn_hz", "f_bif_hz", "ratio"}
+    for entry in list(payload["parameters"].values()) + list(payload["derived"].values()):
+        assert set(entry) == {"mean", "sd", "interval_95"}
+        lo, hi = entry["interval_95"]
+        assert lo <= entry["mean"] <= hi and entry["sd"] > 0
+    d = payload["diagnostics"]
+    assert d["r_hat_max"] < 1.01 and d["divergences"] == 0 and d["ess_min"] >= 100
+    # The truth of the shipped simulation (kappa 625, Eggers beta = 2) is inside the intervals.
+    assert payload["parameters"]["kappa"]["interval_95"][0] < 625 < payload["parameters"]["kappa"]["interval_95"][1]
+    assert payload["parameters"]["beta"]["interval_95"][0] < 2 < payload["parameters"]["beta"]["interval_95"][1]
+    assert len(payload["surprise"]) == 5 and payload["loo"]["method"] == "psis-loo"
+    assert plot.stat().st_size > 10_000

@@ -1,0 +1,88 @@
+"""The posterior's sampler and its checks on targets with known answers: a correlated
+Gaussian (exact mean and covariance), chains that disagree by construction, and a step
+size far too large (divergences)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from granjax.inference import (MAX_R_HAT, Prior, check_diagnostics, effective_sample_size, run_nuts,
+                               split_r_hat)
+
+MEAN = np.array([1.0, -2.0, 0.5])
+COV = np.array([[1.0, 0.6, 0.0], [0.6, 2.0, -0.3], [0.0, -0.3, 0.5]])
+
+
+def _gaussian(z):
+    d = z - jnp.asarray(MEAN)
+    return -0.5 * d @ jnp.linalg.solve(jnp.asarray(COV), d)
+
+
+@pytest.fixture(scope="module")
+def gaussian_draws():
+    z, info = run_nuts(_gaussian, 3, chains=4, draws=600, warmup=300, seed=1)
+    return z, info
+
+
+def test_nuts_recovers_a_known_gaussian(gaussian_draws):
+    z, info = gaussian_draws
+    assert z.shape == (4, 600, 3)
+    flat = z.reshape(-1, 3)
+    ess = effective_sample_size(z)
+    # Monte Carlo error of a mean: sd / sqrt(ESS); allow 4 of them.
+    se = np.sqrt(np.diag(COV) / ess)
+    assert np.all(np.abs(flat.mean(axis=0) - MEAN) < 4 * se), (flat.mean(axis=0), se)
+    np.testing.assert_allclose(np.cov(flat, rowvar=False), COV, atol=0.25)
+    assert info["divergences"] == 0
+    r_hat = split_r_hat(z)
+    assert np.all(r_hat < MAX_R_HAT), r_hat
+    assert check_diagnostics(r_hat, ess, info["divergences"], 4, ("a", "b", "c")) == ()
+
+
+def test_split_r_hat_sees_chains_that_disagree():
+    # Independent normal chains, one shifted by 1 sd: R-hat must exceed the threshold; the
+    # same draws without the shift must not (a check that cannot be passed by accident).
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(4, 500, 1))
+    assert split_r_hat(x)[0] < MAX_R_HAT
+    x[0] += 1.0
+    r = split_r_hat(x)[0]
+    assert r > 1.05, r
+    # Classical R-hat by hand: sqrt(((n-1)/n W + B/n) / W) over the 8 half-chains.
+    halves = np.concatenate([x[:, :250], x[:, 250:]], axis=0)[..., 0]
+    n = halves.shape[1]
+    W = halves.var(axis=1, ddof=1).mean()
+    B = n * halves.mean(axis=1).var(ddof=1)
+    assert abs(r - np.sqrt(((n - 1) / n * W + B / n) / W)) < 1e-6
+
+
+def test_effective_sample_size_of_an_ar1_chain():
+    # AR(1) with coefficient phi: ESS / draws -> (1 - phi) / (1 + phi).
+    rng = np.random.default_rng(1)
+    phi, n = 0.8, 20_000
+    x = np.zeros((2, n, 1))
+    for c in range(2):
+        e = rng.normal(size=n)
+        for t in range(1, n):
+            x[c, t, 0] = phi * x[c, t - 1, 0] + e[t]
+    ratio = effective_sample_size(x)[0] / (2 * n)
+    assert abs(ratio / ((1 - phi) / (1 + phi)) - 1) < 0.15, ratio
+
+
+def test_a_step_size_far_too_large_is_caught():
+    z, info = run_nuts(_gaussian, 3, chains=2, draws=40, warmup=0, step_size=50.0, seed=2)
+    assert info["divergences"] > 0
+    problems = check_diagnostics(split_r_hat(z), effective_sample_size(z), info["divergences"], 2, ("a", "b", "c"))
+    assert problems and "divergent transition" in problems[0]
+
+
+def test_prior_log_density_is_a_normal():
+    prior = Prior(jnp.asarray([0.0, 2.0]), jnp.asarray([1.0, 0.5]), ("kappa", "beta"))
+    theta = jnp.asarray([0.3, 1.4])
+    from scipy.stats import norm
+
+    expected = norm.logpdf(0.3, 0, 1) + norm.logpdf(1.4, 2.0, 0.5)
+    assert abs(float(prior.log_density(theta)) - expected) < 1e-12
+    g = jax.grad(prior.log_density)(theta)
+    np.testing.assert_allclose(np.asarray(g), [-0.3, (2.0 - 1.4) / 0.25], rtol=1e-12)
