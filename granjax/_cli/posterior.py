@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from ._common import emit_json, integer, positive, seed
+from ._common import emit_json, integer, positive, real, seed
 from .fit import add_calibration_options, calibration_setup, load_flux_law
 
 # Exit status when the sampler's diagnostics fail: no numbers are reported.
@@ -21,6 +21,9 @@ def add_sampler_options(p) -> None:
     p.add_argument("--chains", type=integer(low=1, high=64), default=4, help="chains, run side by side (vmap)")
     p.add_argument("--warmup", type=integer(low=0, high=100_000), default=300,
                    help="window-adaptation steps per chain (step size and diagonal mass matrix)")
+    p.add_argument("--target-acceptance", type=real(low=0.5, high=0.99), default=0.8, metavar="A",
+                   help="mean acceptance the warm-up tunes the step size for (raise towards 0.95 if "
+                   "divergences are reported)")
     p.add_argument("--step-size", type=positive, default=None,
                    help="fix NUTS's step size and skip the adaptation (to check the diagnostics; not for use)")
     p.add_argument("--seed", type=seed, default=0, help="seed of the chains")
@@ -54,7 +57,8 @@ def sample(args, dataset, law, free, topology):
         return sample_posterior(dataset, flux=law, topology=topology, free=free,
                                 use_spin_down=not args.no_spin_down, default_shake_time_s=args.shake_time,
                                 chains=args.chains, draws=args.draws, warmup=args.warmup, seed=args.seed,
-                                step_size=args.step_size, progress=not args.quiet)
+                                step_size=args.step_size, target_acceptance=args.target_acceptance,
+                                progress=not args.quiet)
     except PosteriorCheckError as err:
         print(f"granjax {args.action}: error: {err}", file=sys.stderr)
         return None

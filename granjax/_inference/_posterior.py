@@ -188,8 +188,8 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
                      default_shake_time_s=60.0, chains: int = 4, draws: int = 1000, warmup: int = 300,
                      seed: int = 0, prior: Prior | None = None, step_size: float | None = None,
                      fit_result: FitResult | None = None, derived_draws_max: int = 400,
-                     max_tree_depth: int = 8, chunk: int = 50, progress: bool = True,
-                     check: bool = True) -> Posterior:
+                     max_tree_depth: int = 8, chunk: int = 50, target_acceptance: float = 0.8,
+                     progress: bool = True, check: bool = True) -> Posterior:
     """NUTS posterior of the fit's free parameters (see the module docstring).
 
     The data, law, topology and free parameters are as in `fit`; `fit_result` (a `fit` of
@@ -224,10 +224,14 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
         return jnp.where(jnp.isfinite(value), value, -jnp.inf)
 
     z, run_info = run_nuts(log_density, p, chains=chains, draws=draws, warmup=warmup, seed=seed,
-                           step_size=step_size, max_tree_depth=max_tree_depth, chunk=chunk, say=say)
+                           step_size=step_size, max_tree_depth=max_tree_depth, chunk=chunk,
+                           target_acceptance=target_acceptance, say=say)
     timings.update(run_info.pop("timings"))
     theta = theta_hat + z @ np.asarray(L).T
     divergences = run_info["divergences"]
+    # Where the chains were when a transition diverged (internal coordinates): the place to
+    # look for a kink or a cliff in the likelihood.
+    divergent_at = theta[run_info["divergent"]]
     # Diagnostics on coordinates that are one-to-one with the physical parameters: the
     # likelihood depends on sqrt(t_off) = u only through u², so its chains may sit at +u
     # or -u (both correct), which R-hat on u would call disagreement.
@@ -242,6 +246,7 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
         "r_hat_max": float(np.max(r_hat)), "ess_min": float(np.min(ess)), "divergences": divergences,
         "step_size": run_info["step_size"], "mean_leapfrog_steps": run_info["mean_leapfrog_steps"],
         "chains": chains, "draws": draws, "warmup": warmup if step_size is None else 0,
+        "divergent_at": divergent_at,
     }
     flat = theta.reshape(-1, p)
     physical = jax.vmap(problem.parameters)(jnp.asarray(flat))
@@ -259,10 +264,11 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
 
 
 def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0, step_size=None,
-             max_tree_depth=8, chunk=50, say=lambda msg: None):
+             max_tree_depth=8, chunk=50, target_acceptance=0.8, say=lambda msg: None):
     """NUTS on `log_density` (a function of a (dimension,) array), `chains` chains side by
     side (vmap), started from N(0, 0.5²): blackjax's window adaptation (`warmup` steps;
-    step size and diagonal mass matrix per chain) or, with `step_size`, that step size and
+    step size for a mean acceptance of `target_acceptance`, and a diagonal mass matrix,
+    per chain) or, with `step_size`, that step size and
     a unit mass matrix; then `draws` steps in jitted chunks of `chunk`, with progress lines
     through `say`. Returns ((chains, draws, dimension) positions, info) with info's
     divergences, step sizes, mean leapfrog steps and timings."""
@@ -278,7 +284,8 @@ def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0
     if step_size is None and warmup > 0:
         say(f"granjax posterior: warm-up, {warmup} adaptation steps x {chains} chains (compiles first)")
         adapt = blackjax.window_adaptation(blackjax.nuts, log_density, is_mass_matrix_diagonal=True,
-                                           initial_step_size=0.5, adaptation_info_fn=get_filter_adapt_info_fn(),
+                                           initial_step_size=0.5, target_acceptance_rate=target_acceptance,
+                                           adaptation_info_fn=get_filter_adapt_info_fn(),
                                            max_num_doublings=max_tree_depth)
         run = jax.jit(jax.vmap(lambda k, z: adapt.run(k, z, num_steps=warmup)[0]))
         keys = jax.random.split(k_warm, chains)
@@ -329,7 +336,8 @@ def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0
             f"{int(np.sum(np.concatenate(divergent)))} divergent ({time.perf_counter() - t0:.1f} s)")
     timings["sampling_s"] = time.perf_counter() - t0
     z = np.transpose(np.concatenate(positions), (1, 0, 2))  # (chains, draws, p)
-    return z, {"divergences": int(np.sum(np.concatenate(divergent))),
+    divergent = np.transpose(np.concatenate(divergent), (1, 0))  # (chains, draws)
+    return z, {"divergences": int(np.sum(divergent)), "divergent": divergent,
                "step_size": [float(s) for s in step_sizes],
                "mean_leapfrog_steps": float(np.mean(np.concatenate(steps))), "timings": timings}
 
