@@ -21,7 +21,7 @@ def add_sampler_options(p) -> None:
     p.add_argument("--chains", type=integer(low=1, high=64), default=4, help="chains, run side by side (vmap)")
     p.add_argument("--warmup", type=integer(low=0, high=100_000), default=300,
                    help="window-adaptation steps per chain (step size and diagonal mass matrix)")
-    p.add_argument("--target-acceptance", type=real(low=0.5, high=0.99), default=0.8, metavar="A",
+    p.add_argument("--target-acceptance", type=real(low=0.5, high=0.99), default=0.9, metavar="A",
                    help="mean acceptance the warm-up tunes the step size for (raise towards 0.95 if "
                    "divergences are reported)")
     p.add_argument("--step-size", type=positive, default=None,

@@ -18,8 +18,11 @@ weakly informative:
 Sampling (`sample_posterior`): the chains run in whitened coordinates z, θ = θ̂ + L z, with
 θ̂ and L L^T the maximum-likelihood fit's optimum and covariance (so the target is close
 to a standard normal and NUTS needs short trajectories), vmapped side by side; blackjax's
-window adaptation (step size and a diagonal mass matrix in z) per chain, then NUTS in
-chunks of steps with progress between them. Diagnostics (`MIN_ESS_PER_CHAIN`,
+window adaptation (step size for a mean acceptance of 0.9, and a diagonal mass matrix in
+z) per chain, then NUTS in chunks of steps with progress between them. (0.9, not blackjax's
+0.8: on the shipped ring of 3, 0.8 gave 40 divergent transitions in 4 x 1000 draws, 0.9
+none in 4 x 300; the likelihood is steep where a condition's outcome turns
+near-deterministic.) Diagnostics (`MIN_ESS_PER_CHAIN`,
 `MAX_R_HAT`): split R-hat and the multi-chain effective sample size of every coordinate,
 and the divergent transitions; a posterior that fails any of them raises
 `PosteriorCheckError` unless `check=False`.
@@ -188,7 +191,7 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
                      default_shake_time_s=60.0, chains: int = 4, draws: int = 1000, warmup: int = 300,
                      seed: int = 0, prior: Prior | None = None, step_size: float | None = None,
                      fit_result: FitResult | None = None, derived_draws_max: int = 400,
-                     max_tree_depth: int = 8, chunk: int = 50, target_acceptance: float = 0.8,
+                     max_tree_depth: int = 8, chunk: int = 50, target_acceptance: float = 0.9,
                      progress: bool = True, check: bool = True) -> Posterior:
     """NUTS posterior of the fit's free parameters (see the module docstring).
 
@@ -264,7 +267,7 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
 
 
 def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0, step_size=None,
-             max_tree_depth=8, chunk=50, target_acceptance=0.8, say=lambda msg: None):
+             max_tree_depth=8, chunk=50, target_acceptance=0.9, say=lambda msg: None):
     """NUTS on `log_density` (a function of a (dimension,) array), `chains` chains side by
     side (vmap), started from N(0, 0.5²): blackjax's window adaptation (`warmup` steps;
     step size for a mean acceptance of `target_acceptance`, and a diagonal mass matrix,
