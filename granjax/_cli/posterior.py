@@ -185,6 +185,11 @@ def _plot(path, dataset, post, worst):
                 jnp.where(below, 1.0 / N, jnp.nan))
 
     stable, saddle, uniform = (np.asarray(a) for a in jax.jit(jax.vmap(branches))(jnp.asarray(thetas)))
+    import warnings
+
+    # Columns where no draw has the branch are NaN by design: numpy's all-NaN warnings
+    # are not news to the user.
+    warnings.filterwarnings("ignore", message="All-NaN slice encountered", category=RuntimeWarning)
     fig, ax = gp.figure(figsize=(6.8, 4.6))
     for curves, colour, label in ((stable, "k", "stable cluster"), (saddle, "tab:orange", "saddle (unstable)"),
                                   (uniform, "tab:green", "uniform (stable)")):

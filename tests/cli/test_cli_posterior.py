@@ -46,9 +46,11 @@ def test_a_step_size_far_too_large_is_refused_with_status_3():
 
 @pytest.mark.slow
 def test_posterior_json_and_plot(tmp_path):
+    # 4 chains x 300 draws after 200 warm-up steps: the shortest run measured to pass the
+    # checks on the shipped data (1 chain x 250 failed them: one divergence, ESS 38).
     plot = tmp_path / "ppc.png"
-    status, out, err = hostile_cli.run_case(["posterior", SHIPPED, "--json", "--quiet", "--draws", "250",
-                                             "--warmup", "120", "--chains", "1", "--seed", "1",
+    status, out, err = hostile_cli.run_case(["posterior", SHIPPED, "--json", "--quiet", "--draws", "300",
+                                             "--warmup", "200", "--chains", "4", "--seed", "0",
                                              "--plot", str(plot)])
     if status == 3:  # the checks refused this short run: say so rather than pass silently
         pytest.fail(f"the short posterior failed its checks: {err}")
@@ -61,7 +63,7 @@ def test_posterior_json_and_plot(tmp_path):
         lo, hi = entry["interval_95"]
         assert lo <= entry["mean"] <= hi and entry["sd"] > 0
     d = payload["diagnostics"]
-    assert d["r_hat_max"] < 1.01 and d["divergences"] == 0 and d["ess_min"] >= 100
+    assert d["r_hat_max"] < 1.01 and d["divergences"] == 0 and d["ess_min"] >= 400
     # The truth of the shipped simulation (kappa 625, Eggers beta = 2) is inside the intervals.
     assert payload["parameters"]["kappa"]["interval_95"][0] < 625 < payload["parameters"]["kappa"]["interval_95"][1]
     assert payload["parameters"]["beta"]["interval_95"][0] < 2 < payload["parameters"]["beta"]["interval_95"][1]
