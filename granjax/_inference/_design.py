@@ -59,13 +59,7 @@ def problem_with_runs(problem: Problem, frequency_hz, counts, clustered, shake_t
     counts = np.asarray(counts)
     shake_time_s = np.asarray(shake_time_s, dtype=float)
     clustered = np.asarray(clustered, dtype=bool)
-
-    class _Runs:  # what `run_conditions` reads
-        pass
-
-    runs = _Runs()
-    runs.frequency_hz, runs.counts, runs.start_clustered = frequency_hz, counts, clustered
-    first, inverse = run_conditions(runs, shake_time_s)
+    first, inverse = run_conditions(frequency_hz, clustered, shake_time_s, counts)
     return eqx.tree_at(
         lambda p: (p.frequency_hz, p.counts, p.clustered, p.start_box, p.shake_time_s, p.condition_run,
                    p.run_condition),

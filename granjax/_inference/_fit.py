@@ -382,7 +382,8 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
         values["kappa"] = guess_kappa(dataset, values["gamma"], B_bif)
     shake = np.asarray(dataset.shake_time_s, dtype=float)
     shake = np.where(np.isnan(shake), default_shake_time_s, shake)
-    condition_run, run_condition = run_conditions(dataset, shake)
+    condition_run, run_condition = run_conditions(dataset.frequency_hz, dataset.start_clustered, shake,
+                                                  dataset.counts)
     return Problem(
         frequency_hz=jnp.asarray(dataset.frequency_hz, dtype=jnp.float64),
         counts=jnp.asarray(dataset.counts),
@@ -402,12 +403,11 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
     )
 
 
-def run_conditions(dataset, shake_time_s):
+def run_conditions(frequency_hz, start_clustered, shake_time_s, counts):
     """(one run per distinct condition, each run's condition): runs agree in a condition
     when their frequency, start, shaking time and bead total are equal."""
-    counts = np.asarray(dataset.counts)
-    keys = np.stack([np.asarray(dataset.frequency_hz, dtype=float), np.asarray(dataset.start_clustered, dtype=float),
-                     np.asarray(shake_time_s, dtype=float), counts.sum(axis=1).astype(float)], axis=1)
+    keys = np.stack([np.asarray(frequency_hz, dtype=float), np.asarray(start_clustered, dtype=float),
+                     np.asarray(shake_time_s, dtype=float), np.asarray(counts).sum(axis=1).astype(float)], axis=1)
     _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
     return first.astype(np.int64), inverse.reshape(-1).astype(np.int64)
 
