@@ -3,8 +3,9 @@
 Timed, in one process:
 - `granjax.sweep` (persistent lanes, `granjax/_lanes.py`): compile time of its one chunk
   shape, warm time (best of `--repeats`, range printed), lane utilisation;
-- the baseline it replaced: a vmapped `settle` over chunks of 256 (`_settle_batch`), which
-  runs each chunk until its slowest element is done (compile and warm);
+- the baseline it replaced: a vmapped `settle` over chunks of 256 (jit of vmap of the
+  public `settle`), which runs each chunk until its slowest element is done (compile and
+  warm);
 - a scipy.integrate.solve_ivp (RK45) loop with the same tolerances (rtol 1e-8, atol 1e-10)
   and the same rest test (Newton step < 1e-7, as a terminal event), on an evenly spaced
   subset, scaled to the full batch.
@@ -32,8 +33,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax.dynamics import default_lanes  # noqa: E402
-from granjax._dynamics._sweep import _settle_batch, _settle_chunk, default_chunk_size  # noqa: E402
+from granjax.dynamics import default_chunk_size, default_lanes, settle, settle_many  # noqa: E402
 
 
 BASELINE_CHUNK = 256
@@ -87,18 +87,23 @@ def rhs_eval_seconds(model, n0, B, width, reps=2000):
     return best
 
 
-def baseline_sweep(model, B, n0, options):
+def pad_to(x, rows):
+    """`x` with its last row repeated up to `rows` rows (one compiled shape per chunk)."""
+    return x if x.shape[0] == rows else jnp.concatenate([x, jnp.repeat(x[-1:], rows - x.shape[0], axis=0)])
+
+
+def settle_batch(model, tolerances):
+    """The pre-lanes engine: `settle` vmapped over one chunk, compiled."""
+    return jax.jit(jax.vmap(lambda b, y: settle(model, b, y, **tolerances)))
+
+
+def baseline_sweep(batch, B, n0):
     """The pre-lanes sweep: vmapped settle over padded chunks of BASELINE_CHUNK."""
     pieces = []
     M = B.shape[0]
     for start in range(0, M, BASELINE_CHUNK):
         stop = min(start + BASELINE_CHUNK, M)
-        Bc, nc = B[start:stop], n0[start:stop]
-        pad = BASELINE_CHUNK - (stop - start)
-        if pad:
-            Bc = jnp.concatenate([Bc, jnp.repeat(Bc[-1:], pad)])
-            nc = jnp.concatenate([nc, jnp.repeat(nc[-1:], pad, axis=0)])
-        out = _settle_batch(model, Bc, nc, options)
+        out = batch(pad_to(B[start:stop], BASELINE_CHUNK), pad_to(n0[start:stop], BASELINE_CHUNK))
         pieces.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[: stop - start], out))
     return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *pieces)
 
@@ -121,27 +126,24 @@ def main():
     all_B = jnp.asarray(np.concatenate([B, B]))
     n0 = jnp.asarray(np.concatenate([np.repeat(u[None], args.count, 0), np.repeat(c[None], args.count, 0)]))
     tolerances = dict(rtol=1e-8, atol=1e-10)
-    options = tuple(sorted(tolerances.items()))
 
     # --- persistent lanes (granjax.sweep) ---
     chunk = min(default_chunk_size(), M)
     lanes = min(args.lanes or default_lanes(), chunk)
     count = jnp.asarray(chunk)
     t0 = time.perf_counter()
-    # Compile once, ahead of time, for the chunk shape every call of the sweep uses.
-    # (`_settle_chunk` is a granjax `compiled` program: its plain function under jax.jit.)
-    chunk_program = jax.jit(_settle_chunk.__wrapped__, static_argnames=("options", "lanes", "n_devices"))
-    compiled = chunk_program.lower(model, all_B[:chunk], n0[:chunk], count, options, lanes).compile()
+    # Compile once, ahead of time, for the chunk shape every call of the sweep uses: the
+    # engine `sweep` runs per chunk (`settle_many` on a fixed shape, `count` real rows).
+    chunk_program = jax.jit(lambda b, y, k: settle_many(model, b, y, count=k, lanes=lanes, with_stats=True,
+                                                        **tolerances))
+    compiled = chunk_program.lower(all_B[:chunk], n0[:chunk], count).compile()
     compile_s = time.perf_counter() - t0
     # The engine's counters, summed over the sweep's chunks (same compiled call).
     stats = {}
     for start in range(0, M, chunk):
-        Bc, nc = all_B[start:start + chunk], n0[start:start + chunk]
-        real = Bc.shape[0]
-        if real < chunk:
-            Bc = jnp.concatenate([Bc, jnp.repeat(Bc[-1:], chunk - real)])
-            nc = jnp.concatenate([nc, jnp.repeat(nc[-1:], chunk - real, axis=0)])
-        _, st = compiled(model, Bc, nc, jnp.asarray(real))
+        real = min(chunk, M - start)
+        _, st = compiled(pad_to(all_B[start:start + chunk], chunk), pad_to(n0[start:start + chunk], chunk),
+                         jnp.asarray(real))
         for k, v in st.items():
             stats[k] = stats.get(k, 0) + int(v) if k != "lanes" else int(v)
     t0 = time.perf_counter()
@@ -187,13 +189,14 @@ def main():
     # --- baseline: vmapped settle over chunks of 256 ---
     if not args.no_baseline:
         t0 = time.perf_counter()
-        _settle_batch.lower(model, all_B[:BASELINE_CHUNK], n0[:BASELINE_CHUNK], options).compile()
+        batch = settle_batch(model, tolerances)
+        batch.lower(all_B[:BASELINE_CHUNK], n0[:BASELINE_CHUNK]).compile()
         base_compile_s = time.perf_counter() - t0
-        base = baseline_sweep(model, all_B, n0, options)
+        base = baseline_sweep(batch, all_B, n0)
         base_warm, base_cpu = [], []
         for _ in range(max(1, args.repeats - 1)):
             t0, c0 = time.perf_counter(), time.process_time()
-            baseline_sweep(model, all_B, n0, options)
+            baseline_sweep(batch, all_B, n0)
             base_warm.append(time.perf_counter() - t0)
             base_cpu.append(time.process_time() - c0)
         bsteps = np.asarray(base.steps)

@@ -19,7 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._core import as_float64, check_positive_B, eigvals, require_x64
+from .._core import as_float64, check_positive_B, classify_eigenvalues, eigvals, require_x64
 from .._model import GranularModel, mass_residual, tangent_jacobian
 
 
@@ -63,7 +63,8 @@ class Branch(eqx.Module):
     """Fixed buffers of one continuation run (leading axis: `max_points`; batch axes under vmap).
 
     **Fields:** `B` [S]; `n` [S, N]; `tangent` [S, N+1] (unit, oriented along the run);
-    `n_unstable` [S] — eigenvalues of the tangent-space Jacobian with Re > 1e-9;
+    `n_unstable` [S] — eigenvalues of the tangent-space Jacobian with Re > `UNSTABLE_TOL`
+    (`classify_eigenvalues`, the rule `stability` uses);
     `eigenvalue_near_zero` [S] — the real part of the eigenvalue closest to 0;
     `sigma_min` [S] — the smallest singular value of $H_z$ (zero exactly at branch points,
     the test function detection refines); `residual` [S] — max|dn/dt|; `valid` [S]; `n_valid`;
@@ -146,7 +147,7 @@ def _sigma_min(z, model):
 def _point_data(model, z):
     n, B = z[:-1], z[-1]
     eig = eigvals(tangent_jacobian(model, B, n)).real
-    n_unstable = jnp.sum(eig > 1e-9)
+    n_unstable, _ = classify_eigenvalues(eig)
     near_zero = eig[jnp.argmin(jnp.abs(eig))]
     residual = jnp.max(jnp.abs(model.vector_field(n, B)))
     return n_unstable, near_zero, _sigma_min(z, model), residual

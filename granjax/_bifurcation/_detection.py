@@ -18,13 +18,12 @@ along the branch (it vanishes there like $|s - s^*|$, so no derivative is needed
 
 from __future__ import annotations
 
-import math
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._core import as_float64, check_positive_B, require_x64
+from .._core import GOLDEN, as_float64, check_positive_B, golden_best, golden_start, golden_steps, require_x64
 from ._continuation import Branch, _H, _sigma_min, _solve_equilibrated, correct
 from .._model import GranularModel, mass_residual
 
@@ -151,9 +150,6 @@ class SpecialPoints(eqx.Module):
     index: jax.Array
 
 
-_GOLDEN = 0.5 * (math.sqrt(5.0) - 1.0)  # a Python float: no device work at import
-
-
 def _minimise_sigma(model, z_a, t_a, s_hi, guess_of, *, tol, max_steps):
     """(start, resume) of a golden-section search of σ_min(H_z) over the branch points z(s) on the hyperplanes
     t_aᵀ(z - z_a) = s, s in [0, s_hi].
@@ -167,32 +163,19 @@ def _minimise_sigma(model, z_a, t_a, s_hi, guess_of, *, tol, max_steps):
     def point(s, guess):
         guess = guess + (s - jnp.dot(t_a, guess - z_a)) * t_a
         z, _, _ = correct(model, guess, t_a, tol=tol, max_steps=max_steps)
-        return z, sigma_min(model, z[-1], z[:-1])
-
-    def body(_, carry):
-        a, b, c, d, fc, fd, zc, zd = carry
-        left = fc < fd  # the minimum lies in [a, d]: c becomes the new d
-        a, b = jnp.where(left, a, c), jnp.where(left, d, b)
-        new = jnp.where(left, b - _GOLDEN * (b - a), a + _GOLDEN * (b - a))
-        z_new, f_new = point(new, jnp.where(left, zc, zd))
-        c, d = jnp.where(left, new, d), jnp.where(left, c, new)
-        zc, zd = jnp.where(left, z_new, zd), jnp.where(left, zc, z_new)
-        fc, fd = jnp.where(left, f_new, fd), jnp.where(left, fc, f_new)
-        return a, b, c, d, fc, fd, zc, zd
+        return sigma_min(model, z[-1], z[:-1]), z
 
     def start():
         a, b = 0.0 * s_hi, s_hi
-        c, d = b - _GOLDEN * (b - a), a + _GOLDEN * (b - a)
-        zc, fc = point(c, guess_of(c))
-        zd, fd = point(d, guess_of(d))
-        return a, b, c, d, fc, fd, zc, zd
+        c, d = b - GOLDEN * (b - a), a + GOLDEN * (b - a)
+        return golden_start(point, a, b, guess_of(c), guess_of(d))
 
-    def resume(carry, n):
-        # Returns (best z, best σ, carry to resume from): a coarse search first, refined
+    def resume(state, n):
+        # Returns (best z, best σ, state to resume from): a coarse search first, refined
         # further only where the extended-system polish cannot take over.
-        carry = jax.lax.fori_loop(0, n, body, carry)
-        _, _, _, _, fc, fd, zc, zd = carry
-        return jnp.where(fc < fd, zc, zd), jnp.minimum(fc, fd), carry
+        state = golden_steps(point, state, n)
+        _, sigma, z = golden_best(state)
+        return z, sigma, state
 
     return start, resume
 

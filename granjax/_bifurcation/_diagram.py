@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._detection import detect_special_points
-from .._core import compiled, require_x64
+from .._core import classify_eigenvalues, compiled, pad_rows, require_x64
 from ._continuation import _H, Branch, ContinuationSettings, _continuation, _point_data, correct
 from .._model import (
     automorphisms,
@@ -93,7 +93,7 @@ def _run(model, n0, B0, tangents, settings):
     k = n0.shape[0]
     size = max(2, 1 << (k - 1).bit_length())
     # Numpy, not eager jnp (each eager op is a dispatch of its own).
-    pad = lambda x: np.concatenate([np.asarray(x, np.float64), np.repeat(np.asarray(x[:1], np.float64), size - k, axis=0)])
+    pad = lambda x: pad_rows(np.asarray(x, np.float64), size)  # noqa: E731
     # One transfer to host numpy: indexing device arrays element by element is slow.
     return jax.device_get(_run_padded(model, pad(n0), pad(B0), pad(tangents), _traced_floats(settings)))
 
@@ -202,7 +202,7 @@ def _switch_starts(model, z_bp, directions, eps):
 
 def _unstable_count(model, z):
     J = np.asarray(_jacobian_at(model, np.asarray(z[:-1], np.float64), np.asarray(z[-1], np.float64)))
-    return int(np.sum(np.linalg.eigvals(J).real > 1e-9))
+    return int(classify_eigenvalues(np.linalg.eigvals(J))[0])
 
 
 def _multiplicity(fam, group) -> int:
@@ -266,7 +266,7 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
     for bp in bps:
         z_bp = np.concatenate([bp["n"], [bp["B"]]])
         Jt = np.asarray(_jacobian_at(model, np.asarray(bp["n"], np.float64), np.asarray(bp["B"], np.float64)))
-        bp["unstable"] = int(np.sum(np.linalg.eigvals(Jt).real > 1e-9))
+        bp["unstable"] = int(classify_eigenvalues(np.linalg.eigvals(Jt))[0])
         s = np.linalg.svd(Jt, compute_uv=False)
         _, _, Vt = np.linalg.svd(Jt)
         kernel = Q @ Vt[s < 1e-6 * max(1.0, s.max()) + 1e-9].T  # N x k, orthonormal columns

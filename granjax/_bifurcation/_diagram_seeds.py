@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from ._continuation import correct
-from .._core import compiled
+from .._core import bisect_sign_change, compiled
 
 
 _GRID = 480          # points of the log-x grid
@@ -41,17 +41,9 @@ def _two_level_roots(model, k, B):
     idx = jnp.nonzero(change, size=_ROOTS, fill_value=0)[0]
     ok = jnp.arange(_ROOTS) < jnp.sum(change)
 
-    def bisect(i):
-        def body(_, ab):
-            a, b = ab
-            m = 0.5 * (a + b)
-            left = jnp.sign(g(m)) == jnp.sign(g(a))
-            return jnp.where(left, m, a), jnp.where(left, b, m)
-
-        a, b = jax.lax.fori_loop(0, 32, body, (L[i], L[i + 1]))
-        return jnp.exp(0.5 * (a + b))
-
-    return jnp.where(ok, jax.vmap(bisect)(idx), jnp.nan)
+    # 32 halvings of a grid cell in ln x: seeds for Newton, not roots.
+    root = lambda i: jnp.exp(bisect_sign_change(g, L[i], L[i + 1], 32))  # noqa: E731
+    return jnp.where(ok, jax.vmap(root)(idx), jnp.nan)
 
 
 @compiled

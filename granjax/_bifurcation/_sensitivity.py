@@ -20,7 +20,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from ._detection import Fold, _fold_residual, _locate_fold, detect_special_points, locate_fold
 from .._core import compiled, require_x64
@@ -35,12 +34,17 @@ def _elasticity(B, model):
     return x * dF / F
 
 
-def bifurcation_B(model: GranularModel, *, B_guess=1.0):
-    r"""$B_{bif}$, where the uniform state loses stability: the root of $F'(1/N; B) = 0$.
+def bifurcation_B(model: GranularModel):
+    r"""$B_{bif}$, where the uniform state loses stability: the root of $F'(1/N; B) = 0$,
+    divided by the (equal) wall factor.
 
-    **Returns:** `(B_bif, converged)`. Differentiable in the flux parameters (implicit
-    adjoint); jit/vmap safe. **Raises:** `ValueError` for unequal walls (the uniform
-    state then destabilises through one wall first; not covered here).
+    The root is the flux law's own `uniform_instability_B` (closed forms for the power
+    and Eggers families; bisection in ln B with an implicit-function Newton step for any
+    other law), the one implementation the likelihood uses too. **Returns:**
+    `(B_bif, converged)`, converged where the root is finite and the elasticity
+    $nF'/F$ there is below 1e-12. Differentiable in the flux parameters; jit/vmap safe.
+    **Raises:** `ValueError` for unequal walls (the uniform state then destabilises
+    through one wall first; not covered here).
     """
     require_x64("bifurcation_B")
     f = model.topology.wall_factors
@@ -48,17 +52,14 @@ def bifurcation_B(model: GranularModel, *, B_guess=1.0):
         raise ValueError(
             f"`bifurcation_B` needs equal wall factors, got {np.asarray(f).tolist()}."
         )
-    return _bifurcation_B(model, jnp.asarray(B_guess, float))
+    return _bifurcation_B(model)
 
 
 @compiled
-def _bifurcation_B(model, B_guess):
-    # Compiled (and, on the command line, exported): run eagerly, the optimistix Newton
-    # loop dispatches op by op and takes about a second.
-    sol = optx.root_find(_elasticity, optx.Newton(rtol=1e-14, atol=1e-15), B_guess,
-                         args=model, max_steps=50, adjoint=optx.ImplicitAdjoint(), throw=False)
-    B = sol.value * 1.0
-    converged = (sol.result == optx.RESULTS.successful) & (jnp.abs(_elasticity(B, model)) < 1e-12)
+def _bifurcation_B(model):
+    B = model.flux.uniform_instability_B(model.n_boxes)
+    safe = jnp.where(jnp.isfinite(B), B, 1.0)
+    converged = jnp.isfinite(B) & (jnp.abs(_elasticity(safe, model)) < 1e-12)
     # Per-wall factors multiply B, so with equal factors c the root is B/c.
     return B / model.topology.wall_factors[0], converged
 
@@ -75,10 +76,9 @@ def single_peak_fold(model: GranularModel, *, settings: ContinuationSettings | N
     **Raises:** `RuntimeError` if no fold is found.
     """
     require_x64("single_peak_fold")
-    N = model.n_boxes
     B_bif, ok = bifurcation_B(model)
     if not bool(ok):
-        raise RuntimeError(f"`single_peak_fold`: no B_bif found (F'(1/N; B) = 0 did not converge).")
+        raise RuntimeError("`single_peak_fold`: no B_bif found (F'(1/N; B) = 0 did not converge).")
     B_bif = float(B_bif)
     if settings is None:
         settings = ContinuationSettings(B_min=B_bif / 60, B_max=1.5 * B_bif, ds_max=B_bif / 30)
@@ -155,13 +155,13 @@ def power_fold_sensitivity(model: GranularModel, fold: Fold):
     The Jacobian is the implicit-function theorem written out, $dy/d\theta =
     -(\partial_y G)^{-1}\partial_\theta G$, for the Moore–Spence system G at the fold
     and for $F'(1/N; B) = 0$ at B_bif: the same numbers as differentiating
-    `locate_fold` and `bifurcation_B` (optimistix's implicit adjoint), but with no host
+    `locate_fold` (optimistix's implicit adjoint) and `bifurcation_B`, but with no host
     callback in the program (lineax's error checks), so that the command line can store
     it as an exported program that a repeat call neither traces nor compiles.
     """
     N = model.n_boxes
     f = _locate_fold(model, fold.n, fold.B, fold.v)
-    B_bif, ok = _bifurcation_B(model, jnp.asarray(1.0))
+    B_bif, ok = _bifurcation_B(model)
     p = jnp.stack([model.flux.alpha, model.flux.beta])
     with_p = lambda q: eqx.tree_at(lambda m: (m.flux.alpha, m.flux.beta), model, (q[0], q[1]))
 

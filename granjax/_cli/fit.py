@@ -162,11 +162,10 @@ def run(args) -> int:
     p = result.parameters
     model = gj.GranularModel(topology, result.flux)
     line = line_of(model)
-    # The transitions at the fitted law, by the full model's bifurcation analysis (Newton
-    # from the line's own B_bif); a solver failure is reported (null, flag), not a number.
-    guess = float(line.B_bif())
+    # The transitions at the fitted law, by the full model's bifurcation analysis; a
+    # solver failure is reported (null, flag), not a number.
     try:
-        B_bif, bif_ok = gj.bifurcation_B(model, B_guess=guess if np.isfinite(guess) else 1.0)
+        B_bif, bif_ok = gj.bifurcation_B(model)
     except ValueError as err:  # unequal walls: the transitions are not computed (null, flag)
         print(f"granjax fit: note: {err} The fit stands; B_sn and B_bif are reported as null.", file=sys.stderr)
         B_bif, bif_ok = float("nan"), False

@@ -13,7 +13,23 @@ from ._checks import (
     require_float64 as require_float64,
     require_x64 as require_x64,
 )
+from ._batching import pad_rows as pad_rows, round_up as round_up
 from ._guards import refuse_derivatives as refuse_derivatives
 from ._lazy import lazy_exports as lazy_exports
-from ._linalg import eig as eig, eigvals as eigvals
+from ._linalg import (
+    UNSTABLE_TOL as UNSTABLE_TOL,
+    classify_eigenvalues as classify_eigenvalues,
+    eig as eig,
+    eigvals as eigvals,
+)
+from ._roots import (
+    GOLDEN as GOLDEN,
+    bisect as bisect,
+    bisect_sign_change as bisect_sign_change,
+    golden_best as golden_best,
+    golden_minimum as golden_minimum,
+    golden_start as golden_start,
+    golden_steps as golden_steps,
+    newton_polish as newton_polish,
+)
 from ._programs import compiled as compiled, set_program_compiler as set_program_compiler

@@ -37,3 +37,23 @@ def eig(J, *, host: bool | None = None):
         return w.astype(np.complex128), v.astype(np.complex128)
 
     return jax.pure_callback(host_eig, out, J, vmap_method="broadcast_all")
+
+
+# Re(lambda) above this counts as an unstable direction. Absolute, not relative: at a
+# located branch point or fold the critical eigenvalue is the location's error (about
+# 1e-10 and below), which must not count, while a saddle's growth rate is far above it.
+UNSTABLE_TOL = 1e-9
+
+
+def classify_eigenvalues(eigenvalues, tol: float = UNSTABLE_TOL):
+    r"""(n_unstable, stable) from a state's tangent-space eigenvalues λ (leading axes batched).
+
+    $n_{unstable} = \#\{\mathrm{Re}\,λ > tol\}$; `stable` — every Re λ < 0. The two sides
+    differ on purpose: a small negative eigenvalue of a deep cluster is real (it is
+    proportional to the nearly empty box's fraction, ~exp(-N²B/2), and is computed to full
+    relative accuracy down to 1e-16), while 0 < Re λ <= tol is the noise of a state at a
+    bifurcation, which is then neither stable nor counted as unstable. The one rule that
+    `stability`, continuation's `Branch.n_unstable` and the diagram use.
+    """
+    re = jnp.real(jnp.asarray(eigenvalues))
+    return jnp.sum(re > tol, axis=-1), jnp.all(re < 0, axis=-1)

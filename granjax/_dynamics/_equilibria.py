@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from .._core import as_float64, check_fractions, check_positive_B, eigvals, is_concrete, require_x64
+from .._core import (UNSTABLE_TOL, as_float64, check_fractions, check_positive_B, classify_eigenvalues, eigvals,
+                     is_concrete, require_x64)
 from .._model import GranularModel, mass_residual, tangent_jacobian
 
 
@@ -87,7 +88,7 @@ class Stability(eqx.Module):
     **Fields:** `eigenvalues` — the N-1 eigenvalues of the Jacobian restricted to the
     tangent space sum(dn) = 0 (the structural zero of mass conservation is removed),
     sorted by decreasing real part; `n_unstable` — how many have real part > `tol`;
-    `stable` — all have real part < -`tol`.
+    `stable` — all have negative real part (`classify_eigenvalues`).
     """
 
     eigenvalues: jax.Array
@@ -95,19 +96,20 @@ class Stability(eqx.Module):
     stable: jax.Array
 
 
-def stability(model: GranularModel, B, n, *, tol: float = 1e-12) -> Stability:
+def stability(model: GranularModel, B, n, *, tol: float = UNSTABLE_TOL) -> Stability:
     """Eigenvalues of the tangent-space Jacobian at `n`; see `Stability`. jit/vmap safe.
 
-    A marginal eigenvalue (|Re| <= tol, e.g. the uniform state at exactly B = 1) makes
-    the state neither `stable` nor counted as unstable.
+    A marginal eigenvalue (0 < Re <= tol, e.g. the uniform state at B = 1 up to rounding)
+    makes the state neither `stable` nor counted as unstable. A small negative one (a
+    deep cluster's nearly empty box) is stable. The same rule gives continuation's
+    `Branch.n_unstable`, so the two always agree.
     """
     require_x64("stability")
     n = check_fractions("stability", "n", n, model.n_boxes, atol=1e-9, traced=False)
     Jt = tangent_jacobian(model, B, n)
     eig = eigvals(Jt)
     eig = eig[jnp.argsort(-eig.real)]
-    n_unstable = jnp.sum(eig.real > tol)
-    stable = jnp.all(eig.real < -tol)
+    n_unstable, stable = classify_eigenvalues(eig, tol)
     return Stability(eigenvalues=eig, n_unstable=n_unstable, stable=stable)
 
 

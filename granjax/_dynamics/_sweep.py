@@ -11,7 +11,6 @@ assumes a CPU.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 
 import jax
@@ -19,8 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .._core import as_float64, check_fractions, check_positive_B, compiled, require_x64
-from ._integrate import Settled, check_settle_options, settle
+from .._core import as_float64, check_fractions, check_positive_B, compiled, pad_rows, require_x64, round_up
+from ._integrate import Settled, check_settle_options
 from ._lanes import _settle_groups, default_lanes
 from .._model import GranularModel, STARTS
 
@@ -61,13 +60,6 @@ def default_chunk_size() -> int:
     much longer than the lanes waste least.
     """
     return 32 * default_lanes()
-
-
-@functools.partial(jax.jit, static_argnames=("options",))
-def _settle_batch(model, B, n0, options):
-    """The vmapped `settle` on one chunk (the implementation before persistent lanes; kept
-    as the baseline of experiments/bench_sweep.py and as a reference in the tests)."""
-    return jax.vmap(lambda b, y: settle(model, b, y, **dict(options)))(B, n0)
 
 
 def _shard(batch_arrays, n_devices):
@@ -137,18 +129,15 @@ def sweep(
     options = tuple(sorted(settle_options.items()))
     n_devices = jax.device_count()
     chunk = min(chunk_size or default_chunk_size(), M)
-    chunk = -(-chunk // n_devices) * n_devices  # a multiple of the device count
+    chunk = round_up(chunk, n_devices)
     lanes = min(lanes or default_lanes(), chunk // n_devices)
     pieces = []
     for start in range(0, M, chunk):
         stop = min(start + chunk, M)
         Bc, nc = B[start:stop], n0[start:stop]
-        pad = chunk - (stop - start)
-        if pad:
-            # Pad with copies of the last element so every chunk has one compiled shape;
-            # only the first `count` elements are settled.
-            Bc = jnp.concatenate([Bc, jnp.repeat(Bc[-1:], pad)])
-            nc = jnp.concatenate([nc, jnp.repeat(nc[-1:], pad, axis=0)])
+        # Padded with copies of the last element so every chunk has one compiled shape;
+        # only the first `count` elements are settled.
+        Bc, nc = pad_rows(Bc, chunk), pad_rows(nc, chunk)
         if n_devices > 1:
             Bc, nc = _shard([Bc, nc], n_devices)
         out, _ = _settle_chunk(model, Bc, nc, jnp.asarray(stop - start), options, lanes, n_devices)

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._core import check_tolerance, refuse_derivatives, require_x64
+from .._core import check_tolerance, pad_rows, refuse_derivatives, require_x64, round_up
 from .._model import AbstractFlux, GranularModel, PowerFlux, Topology, equal_walls
 from ._likelihood import log_counts_under, run_law
 from ._reaction import Channels
@@ -443,8 +443,8 @@ class Evaluator:
     def __call__(self, thetas):
         thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
         k = thetas.shape[0]
-        rows = -(-k // self.batch) * self.batch
-        padded = np.concatenate([thetas, np.repeat(thetas[-1:], rows - k, axis=0)])
+        rows = round_up(k, self.batch)
+        padded = pad_rows(thetas, rows)
         values, grads = [], []
         for i in range(0, rows, self.batch):
             v, g = _batched_value_and_grad(jnp.asarray(padded[i:i + self.batch]), self.problem)

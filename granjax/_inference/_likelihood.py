@@ -67,33 +67,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import logsumexp
 
+from .._core import bisect_sign_change, golden_minimum, newton_polish
 from .._model import tangent_basis
 from ._reaction import MIN_FRACTION, Channels, ReactionLine, cholesky_small, solve_spd_small
 
 
-def _bisect(f, lo, hi, iterations=56):
-    """Root of f on [lo, hi] with f(lo) > 0 > f(hi) (or the reverse), fixed iterations."""
-    f_lo = f(lo)
-
-    def body(_, bounds):
-        a, b = bounds
-        m = 0.5 * (a + b)
-        same = jnp.sign(f(m)) == jnp.sign(f_lo)
-        return jnp.where(same, m, a), jnp.where(same, b, m)
-
-    a, b = jax.lax.fori_loop(0, iterations, body, (lo, hi))
-    return 0.5 * (a + b)
-
-
-def _polish(h, x0):
-    # One Newton step from a root found without gradients: exact first derivatives of the
-    # root by the implicit function theorem (dx/dθ = -h_θ / h_x), value unchanged.
-    x0 = jax.lax.stop_gradient(x0)
-    slope = jax.lax.stop_gradient(jax.grad(h)(x0))
-    # (A double root — the saddle passing through the uniform state at B_bif — has zero
-    # slope; keep the value there rather than divide by zero.)
-    slope = jnp.where(jnp.abs(slope) > 1e-300, slope, 1.0)
-    return x0 - h(x0) / slope
+# Bracket halvings of the line's roots: from width <= 1/2 to below a double's resolution.
+BISECTIONS = 56
 
 
 def line_equilibria(line: ReactionLine, B):
@@ -101,24 +81,16 @@ def line_equilibria(line: ReactionLine, B):
     N = line.N
     top = 1.0 / N
     h = lambda x: line.root_function(x, B)  # noqa: E731
-    # The minimum of h on (0, 1/N) separates the two roots (golden-section, no gradient).
-    def golden(_, ab):
-        a, b = ab
-        c = b - 0.6180339887 * (b - a)
-        d = a + 0.6180339887 * (b - a)
-        left = h(c) < h(d)
-        return jnp.where(left, a, c), jnp.where(left, d, b)
-
-    # 60 steps shrink the bracket 0.618^60 ~ 3e-13 times: x_min only separates the roots.
-    a, b = jax.lax.fori_loop(0, 60, golden, (jnp.asarray(1e-14), jnp.asarray(top)))
-    x_min = jax.lax.stop_gradient(0.5 * (a + b))
+    # The minimum of h on (0, 1/N) separates the two roots (golden section, no gradient);
+    # 60 steps shrink the bracket 0.618^60 ~ 3e-13 times.
+    x_min = jax.lax.stop_gradient(golden_minimum(h, jnp.asarray(1e-14), jnp.asarray(top), 60))
     exists = h(x_min) < 0
-    x_c = _polish(h, _bisect(h, jnp.asarray(1e-300), x_min))
+    x_c = newton_polish(h, bisect_sign_change(h, jnp.asarray(1e-300), x_min, BISECTIONS))
     below_bif = B < line.B_bif()
-    x_s = _polish(h, _bisect(h, x_min, top * (1 - 1e-12)))
+    x_s = newton_polish(h, bisect_sign_change(h, x_min, top * (1 - 1e-12), BISECTIONS))
     # Below the fold x_min is the ghost's bottleneck, which the likelihood uses: polished
     # as the root of h' so that its derivatives are exact too.
-    x_c = jnp.where(exists, x_c, _polish(jax.grad(h), x_min))
+    x_c = jnp.where(exists, x_c, newton_polish(jax.grad(h), x_min))
     x_s = jnp.where(exists & below_bif, x_s, top)
     return x_c, x_s, exists
 
@@ -138,7 +110,8 @@ def uniform_exit(line: ReactionLine, B, x_s, delta):
     saddle = x_s
     if N >= 3:
         h = lambda x: line.root_function(x, B)  # noqa: E731
-        two_high = _polish(h, _bisect(h, top * (1 + 1e-12), (1.0 / (N - 1)) * (1 - 1e-12)))
+        two_high = newton_polish(h, bisect_sign_change(h, top * (1 + 1e-12), (1.0 / (N - 1)) * (1 - 1e-12),
+                                                        BISECTIONS))
         saddle = jnp.where(B <= line.B_bif(), x_s, two_high)  # x_s = 1/N at B_bif itself
         # Within ~1e-3 of the uniform state h is too flat there to bracket the saddle in
         # double precision (h ~ y (B - B_bif) sits below rounding): take the

@@ -362,8 +362,7 @@ def derived_draws(problem: Problem, thetas) -> tuple[dict, dict, tuple]:
         return {k: nan for k in DERIVED}, {k: S for k in DERIVED}, (note,)
     physical = jax.vmap(problem.parameters)(thetas)
     model_of = lambda th: problem.model(problem.parameters(th))  # noqa: E731
-    guess = float(problem.model(problem.parameters(jnp.mean(thetas, axis=0))).flux.uniform_instability_B(problem.n_boxes))
-    B_bif, ok_bif = jax.jit(jax.vmap(lambda th: bifurcation_B(model_of(th), B_guess=guess)))(thetas)
+    B_bif, ok_bif = jax.jit(jax.vmap(lambda th: bifurcation_B(model_of(th))))(thetas)
     B_bif = np.where(np.asarray(ok_bif), np.asarray(B_bif), np.nan)
     notes = []
     if problem.n_boxes == 2:

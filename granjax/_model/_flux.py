@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._core import as_float64
+from .._core import as_float64, bisect, newton_polish
 
 
 # Gauss–Legendre nodes on [0, 1] for `AbstractFlux.log_integral`: its integrand is smooth
@@ -81,16 +81,7 @@ class AbstractFlux(eqx.Module):
         lo, hi = jnp.asarray(-20.0), jnp.asarray(5.0)
         ok = (slope(lo) > 0) & ~(slope(hi) > 0)
 
-        def body(_, ab):
-            a, b = ab
-            m = 0.5 * (a + b)
-            right = slope(m) > 0
-            return jnp.where(right, m, a), jnp.where(right, b, m)
-
-        a, b = jax.lax.fori_loop(0, 80, body, (lo, hi))
-        root = jax.lax.stop_gradient(0.5 * (a + b))
-        d = jax.lax.stop_gradient(jax.grad(slope)(root))
-        root = root - slope(root) / jnp.where(d != 0, d, 1.0)
+        root = newton_polish(slope, bisect(lambda m: slope(m) > 0, lo, hi, 80))
         return jnp.where(ok, jnp.exp(root), jnp.nan)
 
 

@@ -36,12 +36,18 @@ class GranularModel(eqx.Module):
         net = out_src - out_dst
         return -jnp.asarray(self.topology.incidence) @ net
 
+    def hop_fluxes(self, n, B):
+        r"""$F(n_{src};\ c_w B, N)$ over every directed hop of `topology.hops` (2W,): the one
+        place the flux meets the walls, for the ODE, the jump process, the master equation
+        and the Langevin noise alike. `n` may carry leading batch axes (..., N)."""
+        src, _, wall = self.topology.hops
+        return self.flux(n[..., src], B * self.topology.wall_factors[wall], self.topology.n_boxes)
+
     def wall_fluxes(self, n, B):
         """(F over each wall out of its first box, F out of its second box), shape (W,) each."""
-        N = self.topology.n_boxes
-        walls = np.asarray(self.topology.walls)
-        B_wall = B * self.topology.wall_factors
-        return self.flux(n[walls[:, 0]], B_wall, N), self.flux(n[walls[:, 1]], B_wall, N)
+        out = self.hop_fluxes(n, B)
+        W = out.shape[-1] // 2
+        return out[..., :W], out[..., W:]
 
     def uniform_state(self):
         N = self.topology.n_boxes

@@ -129,6 +129,17 @@ class Topology(eqx.Module):
         return D
 
     @property
+    def hops(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(src, dst, wall), int64 arrays of length 2W: every wall crossed in both
+        directions, first each wall (i, j) as i -> j, then as j -> i."""
+        walls = np.asarray(self.walls, dtype=np.int64).reshape(-1, 2)
+        W = len(walls)
+        src = np.concatenate([walls[:, 0], walls[:, 1]])
+        dst = np.concatenate([walls[:, 1], walls[:, 0]])
+        wall = np.concatenate([np.arange(W), np.arange(W)])
+        return src, dst, wall
+
+    @property
     def laplacian(self) -> np.ndarray:
         """Graph Laplacian (unit weights) of the wall graph."""
         D = self.incidence

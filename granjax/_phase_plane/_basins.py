@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._core import check_positive_B, compiled, require_x64
+from .._core import check_positive_B, compiled, pad_rows, require_x64, round_up
 from .._model import GranularModel
 from ._lines import from_cartesian, to_cartesian
 from .._dynamics import sweep
@@ -68,8 +68,7 @@ def settle_labels(model: GranularModel, B, starts, *, chunk_size: int | None = N
     M = starts.shape[0]
     if M == 0:
         return np.zeros(0, dtype=int)
-    pad = (-M) % chunk_size
-    padded = np.concatenate([starts, np.repeat(starts[-1:], pad, axis=0)]) if pad else starts
+    padded = pad_rows(starts, round_up(M, chunk_size))
     out = sweep(model, np.full(padded.shape[0], float(B)), padded, chunk_size=chunk_size,
                 **settle_options)
     labels = _classify(out.final, out.converged & out.stable, tol)

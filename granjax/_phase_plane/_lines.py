@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from .._core import as_float64, check_positive_B, compiled, is_concrete, require_x64
+from .._core import as_float64, bisect_sign_change, check_positive_B, compiled, is_concrete, require_x64
 from .._dynamics import equilibrium, stability
 from .._model import GranularModel
 
@@ -151,14 +151,7 @@ def _line_zeros(model, B, peak, points, max_zeros, bisections):
     found = index >= 0
     lo, hi = grid[jnp.maximum(index, 0)], grid[jnp.maximum(index, 0) + 1]
 
-    def bisect(_, bounds):
-        lo, hi = bounds
-        mid = 0.5 * (lo + hi)
-        left = jnp.sign(g(mid)) == jnp.sign(g(lo))
-        return jnp.where(left, mid, lo), jnp.where(left, hi, mid)
-
-    lo, hi = jax.lax.fori_loop(0, bisections, bisect, (lo, hi))
-    roots = 0.5 * (lo + hi)
+    roots = bisect_sign_change(g, lo, hi, bisections)
     # At B = 1 the crossing zero sits on n = 1/3 itself: merge zeros that close with it.
     found = found & (jnp.abs(roots - third) > 1e-8)
     roots = jnp.where(found, roots, jnp.nan)

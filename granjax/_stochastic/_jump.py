@@ -23,22 +23,15 @@ from .._core import as_float64, compiled, is_concrete, require_x64
 
 
 def hop_tables(model):
-    """Static hop arrays `(src, dst, wall)` of length H = 2W: both directions of every wall."""
-    walls = np.asarray(model.topology.walls, dtype=np.int64)
-    W = len(walls)
-    src = np.concatenate([walls[:, 0], walls[:, 1]])
-    dst = np.concatenate([walls[:, 1], walls[:, 0]])
-    wall = np.concatenate([np.arange(W), np.arange(W)])
-    return src, dst, wall
+    """Static hop arrays `(src, dst, wall)` of length H = 2W (`Topology.hops`)."""
+    return model.topology.hops
 
 
 def hop_rates(model, B, counts, P):
     r"""Rate of every directed hop, $P\,F(m_{src}/P;\,c_w B, N)$ (0 from an empty box). Shape (H,)."""
-    src, _, wall = hop_tables(model)
-    m = counts[..., src]
-    B_hop = B * model.topology.wall_factors[wall]
-    rate = P * model.flux(m / P, B_hop, model.n_boxes)
-    return jnp.where(m > 0, rate, 0.0)
+    src, _, _ = hop_tables(model)
+    rate = P * model.hop_fluxes(counts / P, B)
+    return jnp.where(counts[..., src] > 0, rate, 0.0)
 
 
 def check_counts(where: str, counts, N: int):

@@ -40,7 +40,7 @@ class LangevinPath(eqx.Module):
 
 
 def _terms(model, P):
-    src, dst, wall = hop_tables(model)
+    src, dst, _ = hop_tables(model)
     E = np.zeros((model.n_boxes, len(src)))
     E[dst, np.arange(len(src))] += 1.0
     E[src, np.arange(len(src))] -= 1.0
@@ -50,8 +50,7 @@ def _terms(model, P):
         return model.vector_field(n, B)
 
     def diffusion(t, n, B):
-        B_hop = B * model.topology.wall_factors[wall]
-        F = model.flux(n[src], B_hop, model.n_boxes)
+        F = model.hop_fluxes(n, B)
         return E * jnp.sqrt(jnp.maximum(F, 0.0) / P)[None, :]
 
     return drift, diffusion, len(src)

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._core import as_float64, is_concrete, require_x64
-from ._jump import hop_tables
+from ._jump import hop_rates, hop_tables
 
 
 MAX_STATES = 400_000
@@ -148,11 +148,8 @@ class MasterEquation:
 
 
 def _exit_rates(model, P, arrays, B):
-    states, _, src, wall = arrays
-    m = states[:, src].astype(jnp.float64)
-    B_hop = B * model.topology.wall_factors[wall]
-    rate = P * model.flux(m / P, B_hop, model.n_boxes)
-    return jnp.where(m > 0, rate, 0.0)
+    states = arrays[0]
+    return hop_rates(model, B, states.astype(jnp.float64), P)
 
 
 def _operator(model, P, arrays, B, absorbing):

@@ -416,3 +416,15 @@ def test_large_N_discovery(N):
     for fam in diagram.families:
         f = np.asarray(jax.vmap(model.vector_field)(jnp.asarray(fam.n), jnp.asarray(fam.B)))
         assert np.max(np.abs(f)) < 1e-12
+
+
+def test_branch_and_stability_count_unstable_directions_alike(diagram3):
+    # One rule (classify_eigenvalues): every 5th point of every family has the n_unstable
+    # that stability() gives for that state, evaluated afresh.
+    model = gj.GranularModel(gj.Topology.cyclic(3))
+    B = np.concatenate([fam.B[::5] for fam in diagram3.families])
+    n = np.concatenate([fam.n[::5] for fam in diagram3.families])
+    u = np.concatenate([fam.unstable[::5] for fam in diagram3.families])
+    direct = jax.jit(jax.vmap(lambda b, y: gj.stability(model, b, y).n_unstable))(B, n)
+    assert len(B) > 30 and set(u.tolist()) >= {0, 1}
+    np.testing.assert_array_equal(np.asarray(direct), u)

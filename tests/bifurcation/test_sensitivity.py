@@ -21,7 +21,8 @@ def _power_model(topology, alpha, beta):
 ])
 def test_written_out_implicit_jacobian_matches_optimistix_adjoint(topology, alpha, beta):
     # Two routes to the same derivative: the Jacobian written out by the implicit-function
-    # theorem, and jacfwd through locate_fold / bifurcation_B (optimistix's ImplicitAdjoint).
+    # theorem, and jacfwd through locate_fold (optimistix's ImplicitAdjoint) and
+    # bifurcation_B (the power law's closed form).
     model = _power_model(topology, alpha, beta)
     fold = gj.single_peak_fold(model)
     values, jac, f, ok = power_fold_sensitivity(model, fold)
@@ -61,12 +62,12 @@ def test_exported_call_inside_a_trace_runs_inline(tmp_path, monkeypatch):
     from granjax._bifurcation._sensitivity import _bifurcation_B
 
     model = _power_model(gj.Topology.cyclic(3), 2.0, 2.5)
-    g = lambda b: _bifurcation_B(_power_model(gj.Topology.cyclic(3), 2.0, b), jnp.asarray(1.0))[0]
+    g = lambda b: _bifurcation_B(_power_model(gj.Topology.cyclic(3), 2.0, b))[0]
     reference = jax.jacfwd(g)(jnp.asarray(2.5))
     monkeypatch.setattr(_exported, "_MEMORY", {})
     _exported.enable(str(tmp_path))
     try:
-        exported = _bifurcation_B(model, jnp.asarray(1.0))[0]
+        exported = _bifurcation_B(model)[0]
         inline = jax.jacfwd(g)(jnp.asarray(2.5))
     finally:
         _exported.disable()

@@ -134,3 +134,47 @@ def test_host_eigen_path_matches_native():
     np.testing.assert_allclose(np.sort_complex(np.asarray(host)), np.sort_complex(np.asarray(native)), rtol=1e-12)
     w, v = eig(J[0], host=True)
     np.testing.assert_allclose(J[0] @ v, v * w[None, :], atol=1e-12)
+
+
+def _mp_eigenvalues_of_cluster(L, n64, B, digits=50):
+    """Tangent-space eigenvalues of J = -L diag(F'(n)) at the cluster, F = n² exp(-N²Bn²),
+    with the equilibrium refined by Newton at `digits` digits (mpmath): independent of
+    granjax's float64 Jacobian and LAPACK."""
+    import mpmath as mp
+
+    mp.mp.dps = digits
+    N = len(n64)
+    Bm = mp.mpf(B)
+    F = lambda x: x**2 * mp.exp(-N**2 * Bm * x**2)  # noqa: E731
+    dF = lambda x: mp.diff(F, x)  # noqa: E731
+    Lm = mp.matrix([[int(v) for v in row] for row in np.asarray(L)])
+    n = mp.matrix([mp.mpf(float(v)) for v in n64])
+    for _ in range(60):  # dn/dt = -L F(n) with the mass row replacing the first equation
+        r = -(Lm * mp.matrix([F(x) for x in n]))
+        r[0] = sum(n) - 1
+        J = -(Lm * mp.diag([dF(x) for x in n]))
+        for j in range(N):
+            J[0, j] = 1
+        n = n - mp.lu_solve(J, r)
+    J = -(Lm * mp.diag([dF(x) for x in n]))
+    lam = [complex(v).real for v in mp.eig(J, left=False, right=False)]
+    lam.sort(key=abs)
+    return np.sort(lam[1:])  # drop the structural zero of mass conservation
+
+
+@pytest.mark.parametrize("N, B", [(4, 4.0), (5, 2.0), (6, 1.5)])
+def test_deep_cluster_is_stable_and_counts_agree_with_high_precision(N, B):
+    # Deep in the clustered regime the nearly empty boxes' eigenvalues are tiny (-1e-11 to
+    # -1e-14 here) but resolved: 50-digit arithmetic agrees with float64, and the state
+    # is stable under the one classification rule (an absolute margin, as before, called
+    # it marginal).
+    model = gj.GranularModel(gj.Topology.cyclic(N))
+    eq = gj.equilibrium(model, B, jnp.full(N, 0.02 / (N - 1)).at[0].set(0.98))
+    assert bool(eq.converged)
+    st = gj.stability(model, B, eq.n)
+    reference = _mp_eigenvalues_of_cluster(model.topology.laplacian, np.asarray(eq.n), B)
+    assert np.all(reference < 0) and reference.max() > -1e-10
+    # To 3 digits at -1e-14 (the float64 state's nearly empty boxes carry the Newton
+    # solve's absolute tolerance, 1e-15): the sign is resolved, not noise.
+    np.testing.assert_allclose(np.sort(np.asarray(st.eigenvalues.real)), reference, rtol=1e-3)
+    assert bool(st.stable) and int(st.n_unstable) == 0

@@ -97,15 +97,13 @@ def test_vmap_over_sweeps_equals_loop(three_cyclic):
 
 @pytest.mark.slow
 def test_sweep_lanes_agree_with_vmapped_settle_on_seed_grid(three_cyclic):
-    from granjax._dynamics._sweep import _settle_batch
-
     B = np.linspace(0.5, 1.5, 256)
     u = np.asarray(gj.initial_state(three_cyclic, "uniform", key=jax.random.key(0)))
     c = np.asarray(three_cyclic.clustered_state())
     BB = np.concatenate([B, B])
     n0 = np.concatenate([np.repeat(u[None], 256, 0), np.repeat(c[None], 256, 0)])
     lanes = gj.sweep(three_cyclic, BB, n0, lanes=16, chunk_size=200)  # 3 chunks, the last one padded
-    ref = _settle_batch(three_cyclic, jnp.asarray(BB), jnp.asarray(n0), ())
+    ref = jax.jit(jax.vmap(lambda b, y: gj.settle(three_cyclic, b, y)))(jnp.asarray(BB), jnp.asarray(n0))
     np.testing.assert_allclose(lanes.final, np.asarray(ref.final), atol=1e-9)
     np.testing.assert_array_equal(lanes.status, np.asarray(ref.status))
     np.testing.assert_array_equal(lanes.stable, np.asarray(ref.stable))
