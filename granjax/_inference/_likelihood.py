@@ -1,62 +1,11 @@
 r"""Likelihood of measured end counts under the N-box flux model with finite-P switching.
 
 One likelihood for every wall graph the fit supports (rings and rows of N = 2..8, any
-wall factors), built on `GranularModel` itself (`run_log_likelihood`).
-
-**States and channels.** The boxes are grouped by the wall graph's symmetry
-(`Channels`): a ring has one class, a row of 3 two (end and middle box), unequal walls
-may make every box its own. Each class has a reaction line through the uniform state,
-its one-high cluster and the index-1 saddle between them (`ReactionLine`; with equal
-walls these are exact equilibria of the full model on any graph — tests check them, and
-their stability, against `granjax.stability`).
-
-**Switching, from the stochastic model.** With P beads hopping at rate $P F(m_k/P)$
-over each wall (a zero-range process), the stationary law has product form,
-$\pi(m) \propto \prod_k \prod_{i \le m_k} 1/(P F(i/P))$, so for large P
-$-\ln\pi \approx P\,\Phi(n)$ with the quasi-potential
-
-$$\Phi(n) = \sum_k G(n_k),\qquad G(n) = \int_0^n \ln F(x)\,dx ,$$
-
-on any connected graph with equal walls (detailed balance across every wall). Wall
-factors on B break it (`granjax.stochastic.master_stationary` has the exact law); the
-lines then use the line integral of the constrained force. Along each line the reduced
-diffusion $dx = h\,dt + \sqrt{2D/P}\,dW$ (drift and mobility from the full model,
-stationary law $e^{-P\Phi}$) gives the first two moments of the first-passage time
-(`passage_time_moments`, exact for a 1-D diffusion) and from them a Weibull law
-(`passage_time_law`). That one formula covers Kramers' escape over a high barrier, the
-marginal cases where Kramers' prefactor vanishes (near $B_\mathrm{sn}$ and
-$B_\mathrm{bif}$) and passages with no barrier left. Over a barrier the rate is brought to
-Langer's N-1 dimensional formula (`_channel_law`): the saddle's growth rate from the
-Jacobian $-M H$ (`growth_rate_ratio`) and the transverse curvatures of Φ at well and
-saddle, phased in with $1 - e^{-P\Delta\Phi}$ so that the marginal regimes stay the 1-D
-passage's. A uniform start's channels compete (total hazard, each box's share); without a
-barrier (near and past $B_\mathrm{bif}$) the uniform state's instability picks the box
-(`instability_shares`). The probability of having passed in shaking time T is the law's
-distribution function at $A T$, with A the flux rate per second (parameter `rate`).
-
-**Finite shaking time.** A clustered start that has not left is where the full
-mean-field flow from its box (all beads there; `start_box`, or averaged over the boxes)
-has got in time $A T$. A uniform start that clustered left at a random time $s$ (that
-law, conditioned on $s < A T$) and has since drained along the full flow from just past
-its channel's saddle for $A T - s$: the end state is a mixture over nodes along the
-stored drain (`drain_nodes`; on an invariant line, the pair and the ring of 3, the same
-on the 1-D line, `switch_time_nodes`).
-
-**Spin-down.** Counting happens at rest after the shaker stops over $t_\mathrm{off}$
-(f falls linearly, so $B(t) = B_0 (1 - t/t_\mathrm{off})^{-\gamma}$): the full mean-field
-flow under that drive carries beads from the nearly empty boxes into the full one, the
-seed's bias towards {1, 0} (`spin_down_state`, `spin_down` on a line). A run still at the
-uniform state spreads out instead, mode by mode of the wall graph's Laplacian
-(`uniform_precision`, `uniform_spin_down_variance`), the N = 2 pitchfork's bias. The
-fit's parameter is `spin_down` = t_off in seconds; switch it off with
-`build_problem(..., use_spin_down=False)`.
-
-**Counts.** Gaussian around each state with the width of the product-form law
-(`log_counts_gaussian`, `log_counts_gaussian_tangent`), mixed over the states'
-probabilities and over which box holds the cluster. For the pair the exact product-form
-law is used instead (`pair_uniform_spread`, `pair_cluster_log_density`). Not modelled
-beyond what the full-ODE drains give: runs caught in a multi-peak transient (the seed's
-two-high state at B >> 1, the row's ends-high state past B_bif).
+wall factors), built on `GranularModel` itself: `run_law` covers what a run's
+conditions fix (states, escape laws, drains, spin-down, widths), `log_counts_under` the
+density of its counts, `run_log_likelihood` both. The derivation (product-form
+quasi-potential, Langer's rate, the passage-time law, drains, spin-down, count widths)
+and what is not modelled: docs/likelihood.md.
 """
 
 from __future__ import annotations

@@ -46,24 +46,28 @@ def test_a_step_size_far_too_large_is_refused_with_status_3():
 
 @pytest.mark.slow
 def test_posterior_json_and_plot(tmp_path):
-    # 4 chains x 300 draws after 200 warm-up steps: the shortest run measured to pass the
-    # checks on the shipped data (1 chain x 250 failed them: one divergence, ESS 38).
+    # The command line's wiring (JSON, plot, exit status) on a short run of kappa and beta
+    # only (rate and spin-down at their start values): 2 chains x 600 draws after 150
+    # warm-up steps, measured to pass the checks in 5 min (R-hat 0.9992, ESS 530, no
+    # divergences; 2 x 200 failed them: ESS 167). The four-parameter posterior itself is
+    # tested in tests/inference/test_posterior.py.
     plot = tmp_path / "ppc.png"
-    status, out, err = hostile_cli.run_case(["posterior", SHIPPED, "--json", "--quiet", "--draws", "300",
-                                             "--warmup", "200", "--chains", "4", "--seed", "0",
+    status, out, err = hostile_cli.run_case(["posterior", SHIPPED, "--json", "--quiet", "--free", "kappa,beta",
+                                             "--draws", "600", "--warmup", "150", "--chains", "2", "--seed", "0",
                                              "--plot", str(plot)])
     if status == 3:  # the checks refused this short run: say so rather than pass silently
         pytest.fail(f"the short posterior failed its checks: {err}")
     assert status == 0, err
     payload = json.loads(out)
-    assert set(payload["parameters"]) == {"kappa", "beta", "rate", "spin_down"}
+    assert set(payload["parameters"]) == {"kappa", "beta"} and payload["free"] == ["kappa", "beta"]
     assert set(payload["derived"]) == {"B_sn", "B_bif", "f_sn_hz", "f_bif_hz", "ratio"}
     for entry in list(payload["parameters"].values()) + list(payload["derived"].values()):
         assert set(entry) == {"mean", "sd", "interval_95"}
         lo, hi = entry["interval_95"]
         assert lo <= entry["mean"] <= hi and entry["sd"] > 0
     d = payload["diagnostics"]
-    assert d["r_hat_max"] < 1.01 and d["divergences"] == 0 and d["ess_min"] >= 400
+    assert d["r_hat_max"] < 1.01 and d["divergences"] == 0 and d["ess_min"] >= 200
+    assert d["chains"] == 2 and d["draws"] == 600
     # The truth of the shipped simulation (kappa 625, Eggers beta = 2) is inside the intervals.
     assert payload["parameters"]["kappa"]["interval_95"][0] < 625 < payload["parameters"]["kappa"]["interval_95"][1]
     assert payload["parameters"]["beta"]["interval_95"][0] < 2 < payload["parameters"]["beta"]["interval_95"][1]
