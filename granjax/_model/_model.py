@@ -36,18 +36,21 @@ class GranularModel(eqx.Module):
         net = out_src - out_dst
         return -jnp.asarray(self.topology.incidence) @ net
 
-    def hop_fluxes(self, n, B):
-        r"""$F(n_{src};\ c_w B, N)$ over every directed hop of `topology.hops` (2W,): the one
-        place the flux meets the walls, for the ODE, the jump process, the master equation
-        and the Langevin noise alike. `n` may carry leading batch axes (..., N)."""
-        src, _, wall = self.topology.hops
-        return self.flux(n[..., src], B * self.topology.wall_factors[wall], self.topology.n_boxes)
-
     def wall_fluxes(self, n, B):
-        """(F over each wall out of its first box, F out of its second box), shape (W,) each."""
-        out = self.hop_fluxes(n, B)
-        W = out.shape[-1] // 2
-        return out[..., :W], out[..., W:]
+        r"""(F out of each wall's first box, F out of its second box), (..., W) each:
+        $F(n_i;\ c_w B, N)$ and $F(n_j;\ c_w B, N)$ for wall w = (i, j). The one place the
+        flux meets the walls (`hop_fluxes` stacks the two for the stochastic layer).
+        `n` may carry leading batch axes (..., N)."""
+        N = self.topology.n_boxes
+        walls = np.asarray(self.topology.walls)
+        B_wall = B * self.topology.wall_factors
+        return self.flux(n[..., walls[:, 0]], B_wall, N), self.flux(n[..., walls[:, 1]], B_wall, N)
+
+    def hop_fluxes(self, n, B):
+        r"""$F(n_{src};\ c_w B, N)$ over every directed hop of `topology.hops` (..., 2W): the
+        walls crossed forwards, then backwards, for the jump process, the master equation
+        and the Langevin noise."""
+        return jnp.concatenate(self.wall_fluxes(n, B), axis=-1)
 
     def uniform_state(self):
         N = self.topology.n_boxes
