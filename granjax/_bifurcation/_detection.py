@@ -18,12 +18,11 @@ along the branch (it vanishes there like $|s - s^*|$, so no derivative is needed
 
 from __future__ import annotations
 
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._core import GOLDEN, as_float64, check_positive_B, golden_best, golden_start, golden_steps, require_x64
+from .._core import as_float64, check_positive_B, golden_best, golden_start, golden_steps, require_x64
 from ._continuation import Branch, _H, _sigma_min, _solve_equilibrated, correct
 from .._model import GranularModel, mass_residual
 
@@ -166,9 +165,7 @@ def _minimise_sigma(model, z_a, t_a, s_hi, guess_of, *, tol, max_steps):
         return sigma_min(model, z[-1], z[:-1]), z
 
     def start():
-        a, b = 0.0 * s_hi, s_hi
-        c, d = b - GOLDEN * (b - a), a + GOLDEN * (b - a)
-        return golden_start(point, a, b, guess_of(c), guess_of(d))
+        return golden_start(point, 0.0 * s_hi, s_hi, guess_of)
 
     def resume(state, n):
         # Returns (best z, best σ, state to resume from): a coarse search first, refined

@@ -23,7 +23,6 @@ from ._linalg import (
     eigvals as eigvals,
 )
 from ._roots import (
-    GOLDEN as GOLDEN,
     bisect as bisect,
     bisect_sign_change as bisect_sign_change,
     golden_best as golden_best,

@@ -50,8 +50,8 @@ def classify_eigenvalues(eigenvalues, tol: float = UNSTABLE_TOL):
 
     $n_{unstable} = \#\{\mathrm{Re}\,λ > tol\}$; `stable` — every Re λ < 0. The two sides
     differ on purpose: a small negative eigenvalue of a deep cluster is real (it is
-    proportional to the nearly empty box's fraction, ~exp(-N²B/2), and is computed to full
-    relative accuracy down to 1e-16), while 0 < Re λ <= tol is the noise of a state at a
+    proportional to the nearly empty box's fraction, ~exp(-N²B/2); at -1e-14 it agrees
+    with 50-digit arithmetic to 3 digits), while 0 < Re λ <= tol is the noise of a state at a
     bifurcation, which is then neither stable nor counted as unstable. The one rule that
     `stability`, continuation's `Branch.n_unstable` and the diagram use.
     """

@@ -61,17 +61,18 @@ def _where(flag, x, y):
     return jax.tree_util.tree_map(lambda u, v: jnp.where(flag, u, v), x, y)
 
 
-def golden_start(point, a, b, guess_c, guess_d):
+def golden_start(point, a, b, guess_of):
     r"""The state of a golden-section search for a minimum of a unimodal f on [a, b].
 
     `point(s, guess) -> (f(s), aux)`: `aux` is any pytree the caller keeps per interior
     point (for instance a solver's solution there) and `guess` the aux of the interior
-    point that stays, handed to the next evaluation as a warm start. Advance with
-    `golden_steps`, read with `golden_best`; the state is a pytree (resumable).
+    point that stays, handed to the next evaluation as a warm start; the first two
+    interior points get `guess_of(s)`. Advance with `golden_steps`, read with
+    `golden_best`; the state is a pytree (resumable).
     """
     c, d = b - GOLDEN * (b - a), a + GOLDEN * (b - a)
-    fc, aux_c = point(c, guess_c)
-    fd, aux_d = point(d, guess_d)
+    fc, aux_c = point(c, guess_of(c))
+    fd, aux_d = point(d, guess_of(d))
     return a, b, c, d, fc, fd, aux_c, aux_d
 
 
@@ -107,9 +108,11 @@ def golden_minimum(f, a, b, iterations: int):
     differentiated (stop_gradient): in reverse mode a zero cotangent times an infinite
     derivative of f at a trial point would be NaN. Both interior points are evaluated
     afresh each step (twice the evaluations of `golden_steps`, which reuses one): this
-    is the scheme the likelihood's line roots were calibrated and tested with, and the
-    reused point's rounding moves the result by up to 1e-12 (enough to move the fits'
-    optima within their tolerance).
+    is the scheme the likelihood's line roots were tested with. Built on `golden_steps`,
+    its result moved (by 1e-12, and by 6e-7 at the flat minimum of the pair's pitchfork),
+    which shifted the fits' optima within their tolerance and, at runs exactly at
+    B = B_bif, made the likelihood's gradient NaN (a degeneracy of the pitchfork that
+    this scheme does not hit at the shipped data's start, not one it removes).
     """
     f = lambda s, _f=f: jax.lax.stop_gradient(_f(s))  # noqa: E731
 

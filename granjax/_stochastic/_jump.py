@@ -22,14 +22,9 @@ import numpy as np
 from .._core import as_float64, compiled, is_concrete, require_x64
 
 
-def hop_tables(model):
-    """Static hop arrays `(src, dst, wall)` of length H = 2W (`Topology.hops`)."""
-    return model.topology.hops
-
-
 def hop_rates(model, B, counts, P):
     r"""Rate of every directed hop, $P\,F(m_{src}/P;\,c_w B, N)$ (0 from an empty box). Shape (H,)."""
-    src, _, _ = hop_tables(model)
+    src, _, _ = model.topology.hops
     rate = P * model.hop_fluxes(counts / P, B)
     return jnp.where(counts[..., src] > 0, rate, 0.0)
 
@@ -259,7 +254,7 @@ def simulate_jump(model, B, counts0, ts, *, key, method: str = "exact", epsilon:
     if is_concrete(m0):
         check_model_rates(where, model, B, int(np.asarray(m0).sum()))
     P = jnp.sum(m0).astype(jnp.float64)
-    src, dst, wall = hop_tables(model)
+    src, dst, wall = model.topology.hops
     delta = np.zeros((len(src), N), dtype=np.int64)
     delta[np.arange(len(src)), src] -= 1
     delta[np.arange(len(src)), dst] += 1

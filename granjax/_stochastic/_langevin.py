@@ -20,7 +20,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._core import as_float64, check_fractions, is_concrete, require_x64
-from ._jump import hop_tables
 
 
 class LangevinPath(eqx.Module):
@@ -40,7 +39,7 @@ class LangevinPath(eqx.Module):
 
 
 def _terms(model, P):
-    src, dst, _ = hop_tables(model)
+    src, dst, _ = model.topology.hops
     E = np.zeros((model.n_boxes, len(src)))
     E[dst, np.arange(len(src))] += 1.0
     E[src, np.arange(len(src))] -= 1.0

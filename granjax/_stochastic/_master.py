@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._core import as_float64, is_concrete, require_x64
-from ._jump import hop_rates, hop_tables
+from ._jump import hop_rates
 
 
 MAX_STATES = 400_000
@@ -111,7 +111,7 @@ class MasterEquation:
         self.model = model
         self.P = _check_P("MasterEquation", P)
         self.states, self.incoming = _incoming(tuple(model.topology.walls), model.n_boxes, self.P)
-        self.src, self.dst, self.wall = hop_tables(model)
+        self.src, self.dst, self.wall = model.topology.hops
 
     @property
     def n_states(self) -> int:
@@ -130,8 +130,8 @@ class MasterEquation:
 
     @property
     def arrays(self):
-        """(states, incoming, src, wall) as JAX arrays, for compiled kernels."""
-        return tuple(jnp.asarray(a) for a in (self.states, self.incoming, self.src, self.wall))
+        """(states, incoming) as JAX arrays, for compiled kernels."""
+        return jnp.asarray(self.states), jnp.asarray(self.incoming)
 
     def operator(self, B, absorbing=None):
         """(apply, exit_total): `apply(p)` = Q^T p. `absorbing` (S,) bool: those states get no
@@ -148,8 +148,7 @@ class MasterEquation:
 
 
 def _exit_rates(model, P, arrays, B):
-    states = arrays[0]
-    return hop_rates(model, B, states.astype(jnp.float64), P)
+    return hop_rates(model, B, arrays[0].astype(jnp.float64), P)
 
 
 def _operator(model, P, arrays, B, absorbing):

@@ -40,7 +40,7 @@ def test_golden_section_finds_the_minimum_and_carries_its_solution():
     # The resumable form keeps an aux per interior point: here cos on [2, 4], min at pi,
     # with the aux the point's sine (zero at the minimum), in two resumed halves.
     point = lambda s, _: (jnp.cos(s), jnp.sin(s))  # noqa: E731
-    state = golden_start(point, jnp.asarray(2.0), jnp.asarray(4.0), jnp.asarray(0.0), jnp.asarray(0.0))
+    state = golden_start(point, jnp.asarray(2.0), jnp.asarray(4.0), lambda s: jnp.zeros_like(s))
     state = golden_steps(point, golden_steps(point, state, 30), 30)
     s, value, aux = golden_best(state)
     assert abs(float(s) - np.pi) < 1e-7 and abs(float(value) + 1.0) < 1e-14 and abs(float(aux)) < 1e-7
