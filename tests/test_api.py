@@ -25,7 +25,7 @@ NAMESPACES = {
               "mass_residual", "orbit_states", "subset_orbits", "tangent_basis", "tangent_jacobian"},
     "dynamics": {"Equilibrium", "Ramp", "STARTS", "STATUS_NAMES", "Settled", "Stability", "default_chunk_size",
                  "default_direction", "default_lanes", "default_ramp_threshold", "equilibrium", "first_crossing", "initial_state",
-                 "largest_fraction", "ramp", "settle", "settle_many", "stability", "stability_label", "sweep",
+                 "largest_fraction", "LineRoots", "line_roots", "ramp", "settle", "settle_many", "stability", "stability_label", "sweep",
                  "trajectory"},
     "bifurcation": {"Branch", "ContinuationSettings", "Diagram", "Family", "Fold", "SpecialPoints",
                     "bifurcation_B", "bifurcation_diagram", "continuation", "correct", "detect_special_points",

@@ -11,8 +11,9 @@ With $H(n, B)$ = `mass_residual` and $H_z = [H_n \mid H_B]$ (N x (N+1)):
 
 The rank of $H_z$ is what separates them, so a fold is never reported as a branch point
 or the other way round, whatever the test function that flagged the interval. Folds are
-polished by Newton on the Moore–Spence system (`locate_fold`), differentiable by implicit
-differentiation; branch points by golden-section minimisation of $\sigma_{\min}(H_z)$
+polished by Newton on the Moore–Spence system (`locate_fold`, the one fold refinement:
+detection, `single_peak_fold`, `fold_curve`, the sensitivities and the N = 3 phase
+plane's `symmetry_line_fold` all call it), differentiable by implicit differentiation; branch points by golden-section minimisation of $\sigma_{\min}(H_z)$
 along the branch (it vanishes there like $|s - s^*|$, so no derivative is needed).
 """
 
@@ -22,7 +23,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._core import as_float64, check_positive_B, golden_best, golden_start, golden_steps, require_x64
+from .._core import (as_float64, check_positive_B, golden_best, golden_start, golden_steps, newton_polish,
+                     newton_system, require_x64)
 from ._continuation import Branch, _H, _sigma_min, _solve_equilibrated, correct
 from .._model import GranularModel, mass_residual
 
@@ -67,9 +69,11 @@ def locate_fold(model: GranularModel, B_guess, n_guess, v_guess, *, max_steps: i
     r"""Refine a fold by Newton on the Moore–Spence system (see `_fold_residual`).
 
     Differentiable (forward and reverse mode) in every array leaf of `model`, e.g. the
-    flux parameters, through `optimistix.ImplicitAdjoint`:
-    $dy^*/d\theta = -(\partial_y G)^{-1}\partial_\theta G$. The guesses come from a
-    branch (`Branch.tangent[:N]` near the fold is a good `v_guess`). Pure; jit/vmap safe;
+    flux parameters, by the implicit function theorem
+    $dy^*/d\theta = -(\partial_y G)^{-1}\partial_\theta G$ (one Newton step at the
+    solution with the Jacobian held constant, `newton_polish`). The guesses come from a
+    branch (`Branch.tangent[:N]` near the fold is a good `v_guess`). Newton stops when
+    its step is below `atol + rtol * max|y|` or after `max_steps`. Pure; jit/vmap safe;
     failures show as `converged=False`.
     """
     require_x64("locate_fold")
@@ -84,44 +88,17 @@ def locate_fold(model: GranularModel, B_guess, n_guess, v_guess, *, max_steps: i
 
 
 def _locate_fold(model, n_guess, B_guess, v_guess, *, max_steps=50, rtol=1e-14, atol=1e-15) -> Fold:
-    # Unchecked core of `locate_fold` (no traced checks: see `_continuation._continuation`).
-    # Imported here, not at module level: the command line's diagram never calls this,
-    # and importing optimistix (with lineax) costs ~0.2 s of its 3 s start-up budget.
-    import optimistix as optx
-
+    # Unchecked core of `locate_fold`, for detection and the sensitivity programs, whose
+    # inputs are checked on entry (a traced check would be a host callback: see
+    # `_continuation._continuation`).
     N = model.n_boxes
     v0 = v_guess - jnp.mean(v_guess)
     # The normalisation row is fixed data, not a function of the parameters.
     ell = jax.lax.stop_gradient(v0 / jnp.dot(v0, v0))
-    y0 = jnp.concatenate([n_guess, B_guess[None], v0 / jnp.dot(ell, v0)])
-    sol = optx.root_find(_fold_residual, optx.Newton(rtol=rtol, atol=atol), y0, args=(model, ell),
-                         max_steps=max_steps, adjoint=optx.ImplicitAdjoint(), throw=False)
-    y = sol.value
-    residual = jnp.max(jnp.abs(_fold_residual(y, (model, ell))))
-    converged = (sol.result == optx.RESULTS.successful) & (residual < 1e-12)
-    return Fold(B=y[N], n=y[:N], v=y[N + 1:], converged=converged, residual=residual)
-
-
-def _polish_fold(model, n_guess, B_guess, v_guess, *, max_steps=30):
-    """Plain Newton on the Moore–Spence system (same solution as `locate_fold`).
-
-    Used inside detection, where no gradient is needed: a small while loop compiles in a
-    fraction of the time of the optimistix solver that `locate_fold` uses for its adjoint.
-    """
-    N = model.n_boxes
-    v0 = v_guess - jnp.mean(v_guess)
-    ell = v0 / jnp.dot(v0, v0)
     args = (model, ell)
-
-    def body(carry):
-        y, _, k = carry
-        g = _fold_residual(y, args)
-        dy = jnp.linalg.solve(jax.jacfwd(_fold_residual)(y, args), -g)
-        dy = jnp.where(jnp.all(jnp.isfinite(dy)), dy, 0.0)
-        return y + dy, jnp.max(jnp.abs(dy)) < 1e-14, k + 1
-
     y0 = jnp.concatenate([n_guess, B_guess[None], v0 / jnp.dot(ell, v0)])
-    y, small, _ = jax.lax.while_loop(lambda c: ~c[1] & (c[2] < max_steps), body, (y0, jnp.array(False), 0))
+    y = newton_system(_fold_residual, y0, args, max_steps=max_steps, rtol=rtol, atol=atol)
+    y = newton_polish(lambda x: _fold_residual(x, args), y)
     residual = jnp.max(jnp.abs(_fold_residual(y, args)))
     converged = jnp.all(jnp.isfinite(y)) & (residual < 1e-12)
     return Fold(B=y[N], n=y[:N], v=y[N + 1:], converged=converged, residual=residual)
@@ -301,7 +278,7 @@ def detect_special_points(model: GranularModel, branch: Branch, *, max_points: i
             return z_bp, jnp.zeros(N), sig_bp, jnp.array(True)
 
         def as_fold(_):
-            fold = _polish_fold(model, z_f[:-1], z_f[-1], t_f[:-1])
+            fold = _locate_fold(model, z_f[:-1], z_f[-1], t_f[:-1], max_steps=30)
             z = jnp.concatenate([fold.n, fold.B[None]])
             sigma = sigma_min(model, fold.B, fold.n)
             return z, fold.v, sigma, fold.converged & (sigma >= bp_tol * sig_scale)

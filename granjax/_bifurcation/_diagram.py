@@ -143,7 +143,7 @@ def _traced_floats(settings):
 
 @compiled
 def _jacobian_at(model, n, B):
-    # Jitted: an eager jacfwd dispatches dozens of tiny programs (~0.1 s per call).
+    # Jitted: an eager jacfwd dispatches dozens of tiny programs per call.
     return tangent_jacobian(model, B, n)
 
 
@@ -404,7 +404,11 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
     families = unique
     for fam in families:
         folds += [dict(f, family=fam.label, multiplicity=fam.multiplicity) for f in fam.folds]
-    return Diagram(N=N, topology=model.topology.name, families=families, folds=sorted(folds, key=lambda f: f["B"]),
+    # Sorted by B; folds at the same B to 10 digits (one low-box root shared by families
+    # that differ only in which box is high, as in a row) by family label, so that their
+    # order does not hang on the last bit of B.
+    folds = sorted(folds, key=lambda f: (float(f"{float(f['B']):.10g}"), f["family"]))
+    return Diagram(N=N, topology=model.topology.name, families=families, folds=folds,
                    branch_points=_dedupe(bps, group), converged=converged)
 
 

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._detection import Fold, _fold_residual, _locate_fold, detect_special_points, locate_fold
+from ._detection import Fold, _locate_fold, detect_special_points, locate_fold
 from .._core import compiled, require_x64
 from ._continuation import ContinuationSettings, _continuation, correct
 from .._model import equal_walls, GranularModel
@@ -150,34 +150,19 @@ def power_fold_sensitivity(model: GranularModel, fold: Fold):
     For a `PowerFlux` model ($F = A n^\alpha e^{-N^2 B n^\beta}$) and a fold of it
     (e.g. from `single_peak_fold`, used as the Newton guess): returns
     `(values[3], jacobian[3, 2], fold, B_bif_converged)`, the Jacobian columns being
-    d/d alpha and d/d beta.
-
-    The Jacobian is the implicit-function theorem written out, $dy/d\theta =
-    -(\partial_y G)^{-1}\partial_\theta G$, for the Moore–Spence system G at the fold
-    and for $F'(1/N; B) = 0$ at B_bif: the same numbers as differentiating
-    `locate_fold` (optimistix's implicit adjoint) and `bifurcation_B`, but with no host
-    callback in the program (lineax's error checks), so that the command line can store
-    it as an exported program that a repeat call neither traces nor compiles.
+    d/d alpha and d/d beta: forward mode through `locate_fold` (implicit
+    differentiation of the Moore–Spence system) and `bifurcation_B` (the power law's
+    closed form).
     """
-    N = model.n_boxes
-    f = _locate_fold(model, fold.n, fold.B, fold.v)
-    B_bif, ok = _bifurcation_B(model)
+    guess = jax.lax.stop_gradient((fold.n, fold.B, fold.v))
+
+    def values(p):
+        m = eqx.tree_at(lambda m: (m.flux.alpha, m.flux.beta), model, (p[0], p[1]))
+        f = _locate_fold(m, *guess)
+        B_bif, ok = _bifurcation_B(m)
+        out = jnp.stack([f.B, B_bif, f.B / B_bif])
+        return out, (out, f, ok)
+
     p = jnp.stack([model.flux.alpha, model.flux.beta])
-    with_p = lambda q: eqx.tree_at(lambda m: (m.flux.alpha, m.flux.beta), model, (q[0], q[1]))
-
-    # Fold: any normalisation row with ell . v = 1 gives the same dB/dtheta and dn/dtheta.
-    ell = f.v / jnp.dot(f.v, f.v)
-    y = jnp.concatenate([f.n, f.B[None], f.v])
-    G = lambda y, q: _fold_residual(y, (with_p(q), ell))
-    dy = -jnp.linalg.solve(jax.jacfwd(G, 0)(y, p), jax.jacfwd(G, 1)(y, p))
-    dB_sn = dy[N]
-
-    # B_bif: the root B* of the elasticity, divided by the (equal) wall factor c.
-    c = model.topology.wall_factors[0]
-    E = lambda B, q: _elasticity(B, with_p(q))
-    B_root = B_bif * c
-    dB_bif = -jax.grad(E, 1)(B_root, p) / jax.grad(E, 0)(B_root, p) / c
-
-    values = jnp.stack([f.B, B_bif, f.B / B_bif])
-    d_ratio = (dB_sn * B_bif - f.B * dB_bif) / B_bif**2
-    return values, jnp.stack([dB_sn, dB_bif, d_ratio]), f, ok
+    jacobian, (out, f, ok) = jax.jacfwd(values, has_aux=True)(p)
+    return out, jacobian, f, ok

@@ -25,10 +25,12 @@ from ._linalg import (
 from ._roots import (
     bisect as bisect,
     bisect_sign_change as bisect_sign_change,
+    first_crossing as first_crossing,
     golden_best as golden_best,
     golden_minimum as golden_minimum,
     golden_start as golden_start,
     golden_steps as golden_steps,
     newton_polish as newton_polish,
+    newton_system as newton_system,
 )
 from ._programs import compiled as compiled, set_program_compiler as set_program_compiler

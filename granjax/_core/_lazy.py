@@ -2,7 +2,7 @@
 
 A front door lists `{module: names}`; a name's module is imported on first use, so that
 importing a package (and each command-line action) loads only the solver libraries it
-uses (diffrax, optimistix and scipy cost 0.3-1 s each to import on a 2-core machine).
+uses (the solver libraries are the larger part of an import's cost).
 Every front door mirrors its table in an `if TYPE_CHECKING:` block of explicit imports,
 so type checkers and IDEs see the same names (tests/test_api.py checks the two agree).
 """

@@ -1,17 +1,24 @@
-r"""Scalar roots and minima in fixed iterations (jit/vmap safe, no data-dependent loops):
-bisection, golden-section search and the implicit-function Newton polish.
+r"""Roots, minima and level crossings, in plain JAX (jit/vmap safe):
 
-Fixed iteration counts, not tolerances: every caller runs under vmap, where a
-while-loop would run all lanes as long as the slowest, and the counts are set by the
-precision each caller needs (bisection halves its bracket per step, so 53 steps reach
-the resolution of a double on a bracket of width ~1; golden section shrinks it by
-0.618 per step).
+* scalar bisection and golden-section search in fixed iterations;
+* Newton's method on a small square system (`newton_system`);
+* the implicit-function Newton polish (`newton_polish`), which makes a root found
+  without gradients differentiable;
+* the first crossing of a level by sampled data (`first_crossing`).
+
+The scalar searches take fixed iteration counts, not tolerances: their callers run
+under vmap, where a while-loop would run all lanes as long as the slowest, and the
+counts are set by the precision each caller needs (bisection halves its bracket per
+step, so 53 steps reach the resolution of a double on a bracket of width ~1; golden
+section shrinks it by 0.618 per step). Newton on a system converges quadratically from
+the good guesses its callers have, so it stops on a step tolerance instead.
 """
 
 from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -45,16 +52,67 @@ def bisect_sign_change(f, lo, hi, iterations: int):
 
 
 def newton_polish(h, x0):
-    r"""One Newton step $x_0 - h(x_0)/h'(x_0)$ from a root found without gradients.
+    r"""One Newton step $x_0 - h_x(x_0)^{-1} h(x_0)$ from a root found without gradients.
 
-    The value is unchanged to rounding (x0 is a root already); the point is the
-    derivatives: with x0 and h'(x0) held constant, $dx/dθ = -h_θ/h_x$, the implicit
-    function theorem's first derivative. A double root (zero slope) keeps x0.
+    `h` maps a scalar to a scalar or a vector of shape (m,) to one of shape (m,); it may
+    close over the parameters θ to differentiate in. The value is unchanged to rounding
+    (x0 is a root already); the point is the derivatives: with x0 and $h_x(x_0)$ held
+    constant, $dx/dθ = -h_x^{-1} h_θ$, the implicit function theorem's first derivative,
+    in forward and reverse mode. A double root (zero slope) or a singular Jacobian
+    keeps x0 (with zero derivative; callers flag such points by their residual).
     """
     x0 = jax.lax.stop_gradient(x0)
-    slope = jax.lax.stop_gradient(jax.grad(h)(x0))
-    slope = jnp.where(jnp.abs(slope) > 1e-300, slope, 1.0)
-    return x0 - h(x0) / slope
+    if jnp.ndim(x0) == 0:
+        slope = jax.lax.stop_gradient(jax.grad(h)(x0))
+        slope = jnp.where(jnp.abs(slope) > 1e-300, slope, 1.0)
+        return x0 - h(x0) / slope
+    jacobian = jax.lax.stop_gradient(jax.jacfwd(h)(x0))
+    step = jnp.linalg.solve(jacobian, h(x0))
+    return x0 - jnp.where(jnp.all(jnp.isfinite(jax.lax.stop_gradient(step))), step, 0.0)
+
+
+def newton_system(G, y0, args, *, max_steps: int, rtol: float, atol: float):
+    r"""Newton's method on a small square system $G(y, \mathrm{args}) = 0$ from `y0`.
+
+    Steps $y \leftarrow y - G_y^{-1} G$ (dense Jacobian by forward mode, LU solve) until
+    the step is below `atol + rtol * max|y|` or after `max_steps`; a non-finite step
+    (singular Jacobian) stops the iteration where it is. **Returns** y, not
+    differentiable (`args` is held constant inside the loop): follow it with
+    `newton_polish` for derivatives. Convergence is the caller's to judge, by the
+    residual at y.
+    """
+    dynamic, static = eqx.partition(args, eqx.is_inexact_array)
+    args = eqx.combine(jax.lax.stop_gradient(dynamic), static)
+
+    def body(carry):
+        y, _, k = carry
+        step = jnp.linalg.solve(jax.jacfwd(G)(y, args), G(y, args))
+        finite = jnp.all(jnp.isfinite(step))
+        y_new = jnp.where(finite, y - step, y)
+        done = ~finite | (jnp.max(jnp.abs(step)) <= atol + rtol * jnp.max(jnp.abs(y_new)))
+        return y_new, done, k + 1
+
+    y0 = jax.lax.stop_gradient(y0)
+    y, _, _ = jax.lax.while_loop(lambda c: ~c[1] & (c[2] < max_steps), body,
+                                 (y0, jnp.array(False), jnp.array(0)))
+    return y
+
+
+def first_crossing(x, y, level):
+    r"""Where the sampled curve y(x) first rises through `level`: $x_{i-1} + w (x_i -
+    x_{i-1})$, $w = (\mathrm{level} - y_{i-1})/(y_i - y_{i-1})$, for the first i with
+    $y_{i-1} < \mathrm{level} \le y_i$; NaN if there is none (a curve that starts at
+    or above the level has not crossed it there). For a falling crossing pass -y and
+    -level. `x`, `y` of shape (K,); pure, jit/vmap safe (NumPy arrays welcome).
+    """
+    x, y = jnp.asarray(x), jnp.asarray(y)
+    if y.shape[0] < 2:  # one sample (or none) crosses nothing
+        return jnp.full((), jnp.nan, dtype=jnp.result_type(x, float))
+    rises = (y[:-1] < level) & (y[1:] >= level)
+    i = jnp.argmax(rises)  # the crossing lies between samples i and i + 1
+    y0, y1 = y[i], y[i + 1]
+    w = (level - y0) / jnp.where(y1 == y0, 1.0, y1 - y0)
+    return jnp.where(jnp.any(rises), x[i] + w * (x[i + 1] - x[i]), jnp.nan)
 
 
 def _where(flag, x, y):

@@ -1,4 +1,5 @@
-"""Dynamics layer: equilibria and their stability, integration to the attractor, sweeps, ramps."""
+"""Dynamics layer: equilibria and their stability (also on a symmetry line), integration to the
+attractor, sweeps, ramps."""
 
 from typing import TYPE_CHECKING
 
@@ -9,6 +10,7 @@ EXPORTS = {  # module -> names; granjax.dynamics re-exports them all
     "._equilibria": ("Equilibrium", "equilibrium", "Stability", "stability", "stability_label",),
     "._integrate": ("STATUS_NAMES", "Settled", "settle", "trajectory",),
     "._lanes": ("default_lanes", "settle_many",),
+    "._line_roots": ("LineRoots", "line_roots",),
     "._ramp": ("Ramp", "first_crossing", "ramp", "default_direction", "default_ramp_threshold",),
     "._sweep": ("STARTS", "initial_state", "default_chunk_size", "sweep", "largest_fraction",),
 }
@@ -30,6 +32,10 @@ if TYPE_CHECKING:
     from ._lanes import (
         default_lanes as default_lanes,
         settle_many as settle_many,
+    )
+    from ._line_roots import (
+        LineRoots as LineRoots,
+        line_roots as line_roots,
     )
     from ._ramp import (
         Ramp as Ramp,

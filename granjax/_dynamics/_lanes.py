@@ -68,10 +68,10 @@ _ERROR_ORDER = diffrax.Tsit5().error_order(diffrax.ODETerm(_field))
 def default_lanes() -> int:
     """Lanes per device: 128 on CPUs, 16384 on accelerators.
 
-    On a CPU a step costs about c0 + c1·lanes (measured with experiments/bench_sweep.py:
-    c0 ~ 20 us, c1 ~ 0.25 us), so idle lanes cost nearly in full and few lanes keep the
-    tail (the last, slowest elements) cheap; 128 beat 64 and 256 on the seed sweep. On a
-    GPU a step costs about the same for any batch up to many thousands."""
+    On a CPU a step costs a fixed overhead plus a part proportional to the lanes
+    (experiments/bench_sweep.py measures both), so idle lanes cost nearly in full and few
+    lanes keep the tail (the last, slowest elements) cheap; 128 beat 64 and 256 on the
+    seed sweep. On a GPU a step costs about the same for any batch up to many thousands."""
     return 128 if jax.default_backend() == "cpu" else 16384
 
 

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._core import as_float64, check_fractions, check_positive_B, is_concrete, require_x64
+from .._core import first_crossing as core_first_crossing
 from .._model import GranularModel
 
 
@@ -75,13 +76,11 @@ def _ramp_field(t, y, args):
 
 def first_crossing(B, order, threshold, *, upward: bool):
     """B where `order` first crosses `threshold` (upward or downward), linearly
-    interpolated between samples; NaN if it never does. Pure; jit/vmap safe."""
-    above = order > threshold if upward else order < threshold
-    hit = jnp.any(above[1:] & ~above[:-1])
-    i = jnp.argmax(above[1:] & ~above[:-1])  # crossing between samples i and i+1
-    o0, o1 = order[i], order[i + 1]
-    w = (threshold - o0) / jnp.where(o1 == o0, 1.0, o1 - o0)
-    return jnp.where(hit, B[i] + w * (B[i + 1] - B[i]), jnp.nan)
+    interpolated between samples; NaN if it never does (a leg that starts past the
+    threshold has not crossed it). Pure; jit/vmap safe."""
+    if upward:
+        return core_first_crossing(B, order, threshold)
+    return core_first_crossing(B, -jnp.asarray(order), -jnp.asarray(threshold))
 
 
 def ramp(model: GranularModel, B_low, B_high, rate, *, perturbation=1e-10, direction=None,

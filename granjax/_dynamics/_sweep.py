@@ -52,14 +52,17 @@ def initial_state(model: GranularModel, start, *, key=None, perturbation: float 
     return check_fractions("initial_state", "start", start, N, atol=1e-9)
 
 
-def default_chunk_size() -> int:
-    """Elements per compiled call: 32 x `default_lanes()` (4096 on CPU, 524288 on accelerators).
+def default_chunk_size(lanes_per_call: int = 32) -> int:
+    """Elements per compiled call: `lanes_per_call` x `default_lanes()` (the default 32
+    gives 4096 on CPU, 524288 on accelerators), the one chunking policy of every batch.
 
     With persistent lanes a bigger chunk costs nothing but progress granularity (the lanes
     refill within the call); each call ends with a tail where lanes run empty, so chunks
-    much longer than the lanes waste least.
+    much longer than the lanes waste least. Drivers that settle many small batches, each
+    padded to a whole chunk (the basin maps: one batch per bisection pass or refinement
+    level), ask for 2 lanes' worth instead, so that padding stays cheap.
     """
-    return 32 * default_lanes()
+    return lanes_per_call * default_lanes()
 
 
 def _shard(batch_arrays, n_devices):

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._core import check_tolerance, pad_rows, refuse_derivatives, require_x64, round_up
+from .._core import check_tolerance, first_crossing, pad_rows, refuse_derivatives, require_x64, round_up
 from .._model import AbstractFlux, GranularModel, PowerFlux, Topology, equal_walls
 from ._likelihood import log_counts_under, run_law
 from ._reaction import Channels
@@ -786,12 +786,9 @@ def profile_intervals(evaluate, free, theta_hat, loss_hat, indices, hessian, cov
     target_root = np.sqrt(level)
 
     def crossing(offs, roots):
-        prev_o, prev_r = 0.0, 0.0
-        for o, r in zip(offs, roots):
-            if r >= target_root:
-                return prev_o + (target_root - prev_r) * (o - prev_o) / (r - prev_r)
-            prev_o, prev_r = o, r
-        return np.nan
+        # The signed root of the likelihood ratio rises from 0 at the optimum (offset 0).
+        return float(first_crossing(np.concatenate([[0.0], offs]), np.concatenate([[0.0], roots]),
+                                    target_root))
 
     out = {}
     for index in indices:

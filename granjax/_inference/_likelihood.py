@@ -16,65 +16,35 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import logsumexp
 
-from .._core import bisect_sign_change, golden_minimum, newton_polish
+from .._dynamics import LineRoots, line_roots
 from .._model import tangent_basis
 from ._reaction import MIN_FRACTION, Channels, ReactionLine, cholesky_small, solve_spd_small
 
 
-# Bracket halvings of the line's roots: from width <= 1/2 to below a double's resolution.
-BISECTIONS = 56
-
-
 def line_equilibria(line: ReactionLine, B):
-    """Cluster root x_c, saddle root x_s of h on (0, 1/N), and whether they exist."""
-    N = line.N
-    top = 1.0 / N
-    h = lambda x: line.root_function(x, B)  # noqa: E731
-    # The minimum of h on (0, 1/N) separates the two roots (golden section, no gradient);
-    # 60 steps shrink the bracket 0.618^60 ~ 3e-13 times.
-    x_min = jax.lax.stop_gradient(golden_minimum(h, jnp.asarray(1e-14), jnp.asarray(top), 60))
-    exists = h(x_min) < 0
-    x_c = newton_polish(h, bisect_sign_change(h, jnp.asarray(1e-300), x_min, BISECTIONS))
-    below_bif = B < line.B_bif()
-    x_s = newton_polish(h, bisect_sign_change(h, x_min, top * (1 - 1e-12), BISECTIONS))
-    # Below the fold x_min is the ghost's bottleneck, which the likelihood uses: polished
-    # as the root of h' so that its derivatives are exact too.
-    x_c = jnp.where(exists, x_c, newton_polish(jax.grad(h), x_min))
-    x_s = jnp.where(exists & below_bif, x_s, top)
-    return x_c, x_s, exists
+    """Cluster root x_c, saddle root x_s of h on (0, 1/N), and whether they exist
+    (`line_roots` on the line's root function; x_c is the ghost's bottleneck where there
+    is no cluster, x_s = 1/N from B_bif on)."""
+    roots = _line_roots(line, B)
+    return roots.cluster, roots.saddle_below, roots.exists
 
 
-def uniform_exit(line: ReactionLine, B, x_s, delta):
+def _line_roots(line: ReactionLine, B) -> LineRoots:
+    return line_roots(lambda x: line.root_function(x, B), line.N, B < line.B_bif())
+
+
+def uniform_exit(line: ReactionLine, B, saddle, delta):
     r"""Where a run from the uniform state counts as having left it: `delta` past the
     saddle, $x_\mathrm{exit} = 1/N - \delta - w\,\mathrm{softplus}(y/w)$ with
-    $y = 1/N - x_s$ and $w = \delta/2$.
+    $y = 1/N - x_s$, $x_s$ the `saddle` on either side of the uniform state
+    (`LineRoots.saddle`) and $w = \delta/2$.
 
     For N >= 3 the saddle passes through the uniform state at $B_\mathrm{bif}$
     (transcritically, onto the two-high side $x_s > 1/N$), so y changes sign smoothly
     and so does the exit: $x_s - \delta$ below $B_\mathrm{bif}$, $1/N - \delta$ above.
     A plain min(x_s, 1/N) would put a kink in the likelihood at $B_\mathrm{bif}$.
     """
-    N = line.N
-    top = 1.0 / N
-    saddle = x_s
-    if N >= 3:
-        h = lambda x: line.root_function(x, B)  # noqa: E731
-        two_high = newton_polish(h, bisect_sign_change(h, top * (1 + 1e-12), (1.0 / (N - 1)) * (1 - 1e-12),
-                                                        BISECTIONS))
-        saddle = jnp.where(B <= line.B_bif(), x_s, two_high)  # x_s = 1/N at B_bif itself
-        # Within ~1e-3 of the uniform state h is too flat there to bracket the saddle in
-        # double precision (h ~ y (B - B_bif) sits below rounding): take the
-        # transcritical normal form y = -2 h'/h'' at 1/N and Newton on h(1/N + y)/y,
-        # which has the saddle, not the uniform state, as its root.
-        hy = lambda y: line.root_function(top + y, B)  # noqa: E731
-        y = -2 * jax.grad(hy)(0.0) / jax.grad(jax.grad(hy))(0.0)
-        near = jnp.abs(y) < 1e-3
-        q = lambda y: hy(y) / y  # noqa: E731
-        for _ in range(3):
-            moving = jnp.abs(y) > 1e-9
-            y_safe = jnp.where(moving, y, 1e-9)
-            y = jnp.where(moving, y_safe - q(y_safe) / jax.grad(q)(y_safe), y)
-        saddle = jnp.where(near, top + y, saddle)
+    top = 1.0 / line.N
     w = delta / 2
     return top - delta - w * jax.nn.softplus((top - saddle) / w)
 
@@ -632,9 +602,10 @@ def _channel_law(line, counts_P, B, clustered_start, langer):
     N = line.N
     P = counts_P
     uniform = 1.0 / N
-    x_c, x_s, exists = line_equilibria(line, B)
+    roots = _line_roots(line, B)
+    x_c, x_s, exists = roots.cluster, roots.saddle_below, roots.exists
     delta = 0.5 / jnp.sqrt(P)
-    x_exit = uniform_exit(line, B, x_s, delta)
+    x_exit = uniform_exit(line, B, roots.saddle, delta)
     x_return = jnp.where(exists, jnp.minimum(x_s + delta, uniform), jnp.minimum(x_c + delta, uniform))
     x_from = jnp.where(clustered_start, 0.5 / P, uniform)
     x_to = jnp.where(clustered_start, x_return, x_exit)

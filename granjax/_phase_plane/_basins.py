@@ -27,21 +27,17 @@ import numpy as np
 from .._core import check_positive_B, compiled, pad_rows, require_x64, round_up
 from .._model import GranularModel
 from ._lines import from_cartesian, to_cartesian
-from .._dynamics import sweep
+from .._dynamics import default_chunk_size, sweep
 
 
 UNIFORM = 0
 UNSETTLED = -1
 
 
-def basin_chunk_size() -> int:
-    """Default starts per compiled call here: 256 on CPUs, 16384 on accelerators.
-
-    The drivers settle many small batches (one per bisection pass or refinement level),
-    each padded to a whole chunk, so the chunk is kept small where a vmapped step costs
-    in proportion to the batch (CPUs), and large where it does not.
-    """
-    return 256 if jax.default_backend() == "cpu" else 16384
+# Starts per compiled call in the basin drivers: they settle many small batches (one per
+# bisection pass or refinement level), each padded to a whole chunk, so 2 lanes' worth
+# (256 on a CPU) rather than the sweep's 32.
+BASIN_LANES_PER_CALL = 2
 
 
 def classify_attractor(final, settled, *, tol: float = 1e-3):
@@ -60,10 +56,10 @@ def settle_labels(model: GranularModel, B, starts, *, chunk_size: int | None = N
                   **settle_options) -> np.ndarray:
     """Settle each start (M, N) at one `B` and return its label (M,).
 
-    The batch is padded to a multiple of `chunk_size` (default `basin_chunk_size()`), so
+    The batch is padded to a multiple of `chunk_size` (default `default_chunk_size(BASIN_LANES_PER_CALL)`, 256 on a CPU), so
     calls with different M reuse one compilation.
     """
-    chunk_size = chunk_size or basin_chunk_size()
+    chunk_size = chunk_size or default_chunk_size(BASIN_LANES_PER_CALL)
     starts = np.asarray(starts, dtype=np.float64)
     M = starts.shape[0]
     if M == 0:

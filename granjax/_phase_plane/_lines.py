@@ -19,11 +19,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
-from .._core import as_float64, bisect_sign_change, check_positive_B, compiled, is_concrete, require_x64
-from .._dynamics import equilibrium, stability
-from .._model import GranularModel
+from .._core import as_float64, check_positive_B, compiled, is_concrete, require_x64
+from .._bifurcation import locate_fold
+from .._dynamics import equilibrium, line_roots, stability
+from .._model import GranularModel, Topology
 
 
 def _require_three_boxes(where: str, model: GranularModel) -> None:
@@ -107,58 +107,39 @@ class LineZeros(eqx.Module):
     n_unstable: jax.Array
 
 
-def symmetry_line_zeros(model: GranularModel, B, *, peak: int = 0, points: int = 400,
-                        max_zeros: int = 6, bisections: int = 80) -> LineZeros:
-    r"""All zeros of seed eq. (6) on $0 < n < 1/2$, with their stability.
+def symmetry_line_zeros(model: GranularModel, B, *, peak: int = 0, bisections: int = 80) -> LineZeros:
+    r"""The zeros of seed eq. (6) on $0 < n < 1/2$, with their stability: the cluster,
+    the saddle (on either side of the uniform state) and the uniform state $n = 1/3$.
 
-    The uniform zero $n = 1/3$ is always present (symmetry), so it is divided out,
-    $g(n) = (dn/dt)/(n - 1/3)$, before bracketing sign changes of $g$ on `points` + 1
-    grid intervals: the zeros that cross $n = 1/3$ at $B = 1$ stay bracketed however close
-    they come. Each bracket is bisected `bisections` times (reaching ~1e-20 even for the
-    peaked state's tiny n at large B), then $n = 1/3$ is added. A double zero (the fold
-    itself) has no sign change and is not reported; a zero within 1e-8 of 1/3 is merged
-    with the uniform one. Pure; jit/vmap safe.
+    Found by `granjax.dynamics.line_roots` (the likelihood's line roots too), whose
+    brackets are bisected `bisections` times (80 reach ~1e-25, enough for the peaked
+    state's tiny n at large B); which side the saddle lies on follows from the sign of
+    the rate's slope at 1/3. A double zero (the fold itself) is reported as no zero, and
+    a saddle within 1e-8 of 1/3 (at B_bif) is merged with the uniform state. Assumes a
+    flux law with one hump (at most these three zeros; see `line_roots`). Pure; jit/vmap
+    safe; a buffer of 3 slots sorted by n.
     """
     require_x64("symmetry_line_zeros")
     _require_three_boxes("symmetry_line_zeros", model)
     _check_invariant_line("symmetry_line_zeros", model, peak)
     B = check_positive_B("symmetry_line_zeros", B)
     # Compiled once per model structure and settings; B stays a traced array.
-    return _line_zeros(model, B, peak, points, max_zeros, bisections)
+    return _line_zeros(model, B, peak, bisections)
 
 
 @compiled
-def _line_zeros(model, B, peak, points, max_zeros, bisections):
+def _line_zeros(model, B, peak, bisections):
     third = 1.0 / 3.0
-    rate = lambda x: _line_rate(model, B, x, peak)
-
-    def g(x):
-        # The secant slope from the uniform zero. Within 1e-6 of 1/3 the quotient is
-        # rounding noise (0/0 at 1/3 itself, which for points = 400 is exactly the first
-        # bisection midpoint of its grid interval), so there use the derivative at the
-        # secant's midpoint: the same slope up to O(δ²).
-        near = jnp.abs(x - third) < 1e-6
-        safe = jnp.where(near, x + 1.0, x)
-        slope = jax.vmap(jax.grad(rate))(jnp.ravel(0.5 * (x + third))).reshape(jnp.shape(x))
-        return jnp.where(near, slope, rate(safe) / (safe - third))
-
-    # Grid with both ends (rate(0) = F(1) > 0, rate(1/2) = -F(1/2) < 0) and no point at 1/3.
-    grid = jnp.concatenate([jnp.zeros(1), (jnp.arange(points - 1) + 0.5) * 0.5 / (points - 1),
-                            jnp.full(1, 0.5)])
-    values = g(grid)
-    change = jnp.sign(values[:-1]) * jnp.sign(values[1:]) <= 0
-    (index,) = jnp.nonzero(change, size=max_zeros - 1, fill_value=-1)
-    found = index >= 0
-    lo, hi = grid[jnp.maximum(index, 0)], grid[jnp.maximum(index, 0) + 1]
-
-    roots = bisect_sign_change(g, lo, hi, bisections)
-    # At B = 1 the crossing zero sits on n = 1/3 itself: merge zeros that close with it.
-    found = found & (jnp.abs(roots - third) > 1e-8)
-    roots = jnp.where(found, roots, jnp.nan)
-    n_all = jnp.concatenate([roots, jnp.full(1, third)])
-    valid = jnp.concatenate([found, jnp.ones(1, bool)])
+    rate = lambda x: _line_rate(model, B, x, peak)  # noqa: E731
+    uniform_stable = jax.grad(rate)(jnp.asarray(third)) < 0
+    roots = line_roots(rate, 3, uniform_stable, bisections=bisections)
+    saddle_found = jnp.where(uniform_stable, roots.exists, True)
+    # At B = B_bif the saddle sits on n = 1/3 itself: merge a saddle that close with it.
+    saddle_found = saddle_found & (jnp.abs(roots.saddle - third) > 1e-8)
+    n_all = jnp.stack([roots.cluster, roots.saddle, jnp.asarray(third)])
+    valid = jnp.stack([roots.exists, saddle_found, jnp.asarray(True)])
     order = jnp.argsort(jnp.where(valid, n_all, jnp.inf))
-    n_all, valid = n_all[order], valid[order]
+    n_all, valid = jnp.where(valid, n_all, jnp.nan)[order], valid[order]
     safe = jnp.where(valid, n_all, third)
     slope = jax.vmap(jax.grad(rate))(safe)
     state = line_state(safe, peak=peak)
@@ -168,38 +149,32 @@ def _line_zeros(model, B, peak, points, max_zeros, bisections):
                      n_unstable=jnp.where(valid, stab.n_unstable, 0))
 
 
-def _fold_residual(y, args):
-    model, peak = args
-    n, B = y[0], y[1]
-    rate = lambda x: _line_rate(model, B, x, peak)
-    return jnp.stack([rate(n), jax.grad(rate)(n)])
-
-
 def symmetry_line_fold(model: GranularModel, *, n_guess=0.13, B_guess=0.73, peak: int = 0):
     r"""The saddle-node on the symmetry line: $dn/dt = 0$ and $\partial_n(dn/dt) = 0$.
 
-    Newton on the 2-vector residual in $(n, B)$ (for the Eggers flux this is the seed's
-    $B_{sn} \approx 0.728$, $n \approx 0.1255$). Returns `(n, B, converged)`. jit safe.
+    The fold of the full model (`locate_fold`) from the line state at `n_guess` with the
+    line's direction as the null-vector guess; on an invariant line Newton keeps the
+    symmetry, so the fold found lies on the line (for the Eggers flux the seed's
+    $B_{sn} \approx 0.728$, $n \approx 0.1255$). Returns `(n, B, converged)`, n the
+    position on the line. jit safe; differentiable in the model's arrays.
     """
     require_x64("symmetry_line_fold")
     _require_three_boxes("symmetry_line_fold", model)
     _check_invariant_line("symmetry_line_fold", model, peak)
-    y0 = jnp.stack([as_float64("symmetry_line_fold", "n_guess", n_guess),
-                    as_float64("symmetry_line_fold", "B_guess", B_guess)])
-    return _fold(model, y0, peak)
+    n_guess = as_float64("symmetry_line_fold", "n_guess", n_guess)
+    B_guess = check_positive_B("symmetry_line_fold", B_guess)
+    return _line_fold(model, n_guess, B_guess, peak)
 
 
 @compiled
-def _fold(model, y0, peak):
-    sol = optx.root_find(_fold_residual, optx.Newton(rtol=1e-14, atol=1e-15), y0,
-                         args=(model, peak), max_steps=100, throw=False)
-    ok = (sol.result == optx.RESULTS.successful) & jnp.all(
-        jnp.abs(_fold_residual(sol.value, (model, peak))) < 1e-12)
-    return sol.value[0], sol.value[1], ok
+def _line_fold(model, n_guess, B_guess, peak):
+    direction = jnp.ones(3).at[peak].set(-2.0)
+    fold = locate_fold(model, B_guess, line_state(n_guess, peak=peak), direction)
+    return fold.n[_others(peak)[0]], fold.B, fold.converged
 
 
 class TriangleEquilibria(eqx.Module):
-    """Every equilibrium of the N = 3 triangle (fixed buffer of 1 + 3·(K-1) slots).
+    """Every equilibrium of the N = 3 triangle (a fixed buffer of 1 + 3 x 3 slots).
 
     **Fields:** `n` (M, 3) Newton-polished states; `valid`; `residual` max|dn/dt|;
     `eigenvalues` (M, 2); `stable`; `n_unstable` (0 stable, 1 saddle, 2 unstable node).
@@ -213,8 +188,7 @@ class TriangleEquilibria(eqx.Module):
     n_unstable: jax.Array
 
 
-def triangle_equilibria(model: GranularModel, B, *, points: int = 400,
-                        max_zeros: int = 6) -> TriangleEquilibria:
+def triangle_equilibria(model: GranularModel, B) -> TriangleEquilibria:
     """All equilibria of the N = 3 model at `B`: the uniform state plus the non-uniform
     zeros of seed eq. (6) placed on each of the three symmetry lines, Newton-polished with
     `equilibrium` in the model itself and classified by `stability`. Pure; jit/vmap safe.
@@ -228,19 +202,17 @@ def triangle_equilibria(model: GranularModel, B, *, points: int = 400,
         raise ValueError("`triangle_equilibria` needs equal wall factors, got "
                          f"{np.asarray(factors).tolist()}.")
     B = check_positive_B("triangle_equilibria", B)
-    return _triangle_equilibria(model, B, points, max_zeros)
+    return _triangle_equilibria(model, B)
 
 
 @compiled
-def _triangle_equilibria(model, B, points, max_zeros):
+def _triangle_equilibria(model, B):
     # Zeros of eq. (6) do not depend on the topology; compute them on the ring, whose
     # lines are all invariant (a row has only one).
-    from .._model import Topology
-
     ring = GranularModel(Topology.cyclic(3), model.flux)
     # The unchecked core (B was checked by the caller): a traced check would be a host
     # callback, which neither XLA's cache nor an exported program can store.
-    zeros = _line_zeros(ring, B, 0, points, max_zeros, 80)
+    zeros = _line_zeros(ring, B, 0, 80)
     non_uniform = zeros.valid & (jnp.abs(zeros.n - 1.0 / 3.0) > 1e-9)
     guesses = jnp.concatenate([line_state(jnp.where(non_uniform, zeros.n, 0.2), peak=p) for p in range(3)])
     valid = jnp.concatenate([jnp.ones(1, bool), jnp.tile(non_uniform, 3)])

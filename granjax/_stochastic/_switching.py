@@ -22,7 +22,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from .._core import require_x64
+from .._core import first_crossing, require_x64
 from ._master import MasterEquation, evolve
 from ._protocols import start_counts
 
@@ -115,19 +115,16 @@ def crossing(B_grid, p, level: float = 0.5, *, increasing: bool = True):
 
     `increasing=True` scans B upwards for p rising through `level` (B_bif from a uniform
     start); `increasing=False` scans B downwards for p rising through `level` as B falls
-    (B_sn: p = probability the cluster dissolved).
+    (B_sn: p = probability the cluster dissolved). A grid whose first value (in scan
+    order) already has p >= `level` starts past the transition: that value is what an
+    experiment on this grid reads, and is returned.
     """
     B_grid, p = np.asarray(B_grid, dtype=np.float64), np.asarray(p, dtype=np.float64)
     if not increasing:
         B_grid, p = B_grid[::-1], p[::-1]
-    above = np.flatnonzero(p >= level)
-    if len(above) == 0:
-        return float("nan")
-    i = int(above[0])
-    if i == 0:
+    if p.size and p[0] >= level:
         return float(B_grid[0])
-    w = (level - p[i - 1]) / (p[i] - p[i - 1])
-    return float(B_grid[i - 1] + w * (B_grid[i] - B_grid[i - 1]))
+    return float(first_crossing(B_grid, p, level)) if p.size > 1 else float("nan")
 
 
 def apparent_transition(B_grid, p, repetitions: int | None = None, *, increasing: bool = True):

@@ -19,31 +19,39 @@ def _power_model(topology, alpha, beta):
     # Another N compiles everything again (20 s): with the slow tests.
     pytest.param(gj.Topology.cyclic(4), 1.7, 2.6, marks=pytest.mark.slow),
 ])
-def test_written_out_implicit_jacobian_matches_optimistix_adjoint(topology, alpha, beta):
-    # Two routes to the same derivative: the Jacobian written out by the implicit-function
-    # theorem, and jacfwd through locate_fold (optimistix's ImplicitAdjoint) and
-    # bifurcation_B (the power law's closed form).
+def test_fold_jacobian_matches_central_differences_and_closed_forms(topology, alpha, beta):
+    # The Jacobian comes from implicit differentiation of the Moore-Spence system; check
+    # it against central differences of converged folds (values only, no derivatives)
+    # and B_bif's against the power law's closed form alpha N^(beta-2) / beta.
     model = _power_model(topology, alpha, beta)
     fold = gj.single_peak_fold(model)
     values, jac, f, ok = power_fold_sensitivity(model, fold)
     assert bool(f.converged) and bool(ok)
 
     @jax.jit
-    def through_optimistix(p):
+    def refined(p):
         m = _power_model(topology, p[0], p[1])
-        B_sn = gj.locate_fold(m, fold.B, fold.n, fold.v).B
+        g = gj.locate_fold(m, fold.B, fold.n, fold.v)
         B_bif = gj.bifurcation_B(m)[0]
-        return jnp.stack([B_sn, B_bif, B_sn / B_bif])
+        return jnp.stack([g.B, B_bif, g.B / B_bif]), g.residual
 
     p = jnp.array([alpha, beta])
-    np.testing.assert_allclose(values, through_optimistix(p), rtol=1e-13)
-    np.testing.assert_allclose(jac, jax.jit(jax.jacfwd(through_optimistix))(p), rtol=1e-9, atol=1e-13)
-    # And a central difference of the refined fold (steps where the error is ~1e-9).
-    h = 1e-5
+    v0, res0 = refined(p)
+    assert float(res0) < 1e-12
+    np.testing.assert_allclose(values, v0, rtol=1e-13)
+    N = topology.n_boxes
+    B_bif = alpha * N ** (beta - 2) / beta
+    np.testing.assert_allclose(values[1], B_bif, rtol=1e-13)
+    np.testing.assert_allclose(jac[1], [B_bif / alpha, B_bif * (np.log(N) - 1 / beta)], rtol=1e-12)
+    h = 1e-5  # steps where the central difference's error is ~1e-9
     for j in range(2):
         e = jnp.zeros(2).at[j].set(h)
-        fd = (through_optimistix(p + e) - through_optimistix(p - e)) / (2 * h)
-        np.testing.assert_allclose(jac[:, j], fd, rtol=1e-7, atol=1e-9)
+        (up, r_up), (down, r_down) = refined(p + e), refined(p - e)
+        assert max(float(r_up), float(r_down)) < 1e-12
+        np.testing.assert_allclose(jac[:, j], (up - down) / (2 * h), rtol=1e-7, atol=1e-9)
+    # Reverse mode through the same fold agrees with the forward-mode Jacobian.
+    grad_B_sn = jax.grad(lambda q: refined(q)[0][0])(p)
+    np.testing.assert_allclose(grad_B_sn, jac[0], rtol=1e-10)
 
 
 def test_closed_forms_at_eggers():

@@ -1,12 +1,13 @@
-"""`granjax._core`'s scalar roots and batch padding against closed forms."""
+"""`granjax._core`'s roots (scalar, Newton on a system, level crossings) and batch padding
+against closed forms."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from granjax._core import (bisect, bisect_sign_change, golden_best, golden_minimum, golden_start, golden_steps,
-                           newton_polish, pad_rows, round_up)
+from granjax._core import (bisect, bisect_sign_change, first_crossing, golden_best, golden_minimum, golden_start,
+                           golden_steps, newton_polish, newton_system, pad_rows, round_up)
 
 
 def test_bisection_reaches_the_closed_form_root_under_vmap_and_jit():
@@ -31,6 +32,54 @@ def test_newton_polish_has_the_implicit_function_derivative():
         assert abs(float(root(a)) - np.sqrt(a)) < 1e-15
         assert abs(float(jax.grad(root)(a)) - 0.5 / np.sqrt(a)) < 1e-12
         assert abs(float(jax.jacfwd(root)(a)) - 0.5 / np.sqrt(a)) < 1e-12
+
+
+def _circle_line(y, a):
+    # x^2 + y^2 = a and x = 2 y: the root (2, 1) sqrt(a / 5) in the positive quadrant.
+    return jnp.stack([y[0] ** 2 + y[1] ** 2 - a, y[0] - 2.0 * y[1]])
+
+
+def test_newton_system_and_its_polish_give_the_root_and_the_implicit_derivative():
+    def root(a):
+        y = newton_system(_circle_line, jnp.array([1.0, 1.0]), a, max_steps=50, rtol=1e-14, atol=1e-15)
+        return newton_polish(lambda x: _circle_line(x, a), y)
+
+    for a in (0.5, 3.0):
+        exact = np.array([2.0, 1.0]) * np.sqrt(a / 5)
+        np.testing.assert_allclose(root(a), exact, rtol=1e-15)
+        d_exact = np.array([2.0, 1.0]) / (2 * np.sqrt(5 * a))
+        np.testing.assert_allclose(jax.jacfwd(root)(a), d_exact, rtol=1e-12)  # forward mode
+        np.testing.assert_allclose(jax.grad(lambda b: root(b)[0])(a), d_exact[0], rtol=1e-12)  # reverse
+    # Batched and compiled: each lane reaches its own root.
+    a = jnp.array([0.2, 1.0, 7.0])
+    np.testing.assert_allclose(jax.jit(jax.vmap(root))(a)[:, 1], np.sqrt(np.asarray(a) / 5), rtol=1e-15)
+
+
+def test_newton_system_stops_at_a_singular_jacobian_instead_of_returning_nan():
+    # At y = 0 the Jacobian of x^2 + y^2 - a is singular in its first row: the step is not
+    # finite, so Newton stays at the start, and the residual tells the caller.
+    y = newton_system(_circle_line, jnp.zeros(2), 1.0, max_steps=20, rtol=1e-14, atol=1e-15)
+    np.testing.assert_array_equal(y, [0.0, 0.0])
+    assert float(jnp.max(jnp.abs(_circle_line(y, 1.0)))) == 1.0
+
+
+def test_first_crossing_interpolates_the_first_rise_and_says_nan_otherwise():
+    x = jnp.linspace(0.0, 1.0, 11)
+    # y = 2x crosses 0.73 at 0.365 (between samples 3 and 4).
+    np.testing.assert_allclose(first_crossing(x, 2 * x, 0.73), 0.365, rtol=1e-14)
+    # The first of two rises counts; a falling crossing through -y, -level.
+    bump = jnp.sin(2 * jnp.pi * x)  # rises through 0.5 near x = 1/12 and again never
+    assert 0.0 < float(first_crossing(x, bump, 0.5)) < 0.1
+    np.testing.assert_allclose(first_crossing(x, -(1 - x), -0.25), 0.75, rtol=1e-14)
+    # Starting at or above the level is no crossing; nor is never reaching it, nor one sample.
+    assert np.isnan(float(first_crossing(x, x + 1.0, 0.5)))
+    assert np.isnan(float(first_crossing(x, x, 2.0)))
+    assert np.isnan(float(first_crossing(x[:1], x[:1], 0.0)))
+    # jit and vmap over levels, NumPy inputs.
+    levels = jnp.array([0.1, 0.55, 3.0])
+    out = jax.jit(jax.vmap(lambda c: first_crossing(np.asarray(x), np.asarray(x), c)))(levels)
+    np.testing.assert_allclose(out[:2], [0.1, 0.55], rtol=1e-14)
+    assert np.isnan(float(out[2]))
 
 
 def test_golden_section_finds_the_minimum_and_carries_its_solution():

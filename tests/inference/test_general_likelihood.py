@@ -52,6 +52,7 @@ def test_general_path_equals_the_line_model_where_they_coincide(name, spin):
     np.testing.assert_allclose(np.asarray(new), np.asarray(old), rtol=1e-6)
 
 
+@pytest.mark.slow  # 17 s: the default suite keeps the full ODE path through test_unknown_start_box_...
 def test_full_ode_path_matches_the_line_fast_path_on_the_ring_of_3():
     # The general path (full-ODE drains and spin-down, nodes along the stored path,
     # constrained drift) run on the ring of 3, where the 1-D fast path is exact: equal up

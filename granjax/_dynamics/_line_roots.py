@@ -1,0 +1,94 @@
+r"""Equilibria on a symmetry line of the N-box model, from the rate along it.
+
+The line of box k is $n(x) = x\,\mathbf 1 + (1 - N x)\,e_k$: box k at $1 - (N-1)x$, every
+other box at x. It holds the uniform state ($x = 1/N$), the one-high cluster of box k
+(small x) and the index-1 saddle between them, which crosses the uniform state
+transcritically where it loses stability and continues on the two-high side
+$1/N < x < 1/(N-1)$ (N >= 3; for the pair the crossing is a pitchfork). `line_roots`
+finds them from any function `rate(x)` with the sign and the roots of dx/dt on the line
+(seed eq. 6 for the ring of 3, $F(1-2x) - F(x)$): the N = 3 phase plane and the
+likelihood's reaction lines both call it.
+
+It assumes what every flux law with one hump gives: at most two roots on $(0, 1/N)$
+(cluster and saddle), separated by the least rate between them, and at most one on the
+two-high side. Every root is polished by one implicit-function Newton step, so it is
+differentiable in whatever `rate` closes over.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .._core import bisect_sign_change, golden_minimum, newton_polish
+
+
+# Bracket halvings of the line's roots: from width <= 1/2 to below a double's resolution
+# for roots of order 1e-3 and up (the likelihood's); the phase plane asks for 80, which
+# reaches ~1e-25 absolute, for the deep cluster's tiny x at large B.
+BISECTIONS = 56
+# Within this distance of the uniform state the saddle comes from the transcritical
+# normal form (see `line_roots`).
+NORMAL_FORM_RANGE = 1e-3
+
+
+class LineRoots(eqx.Module):
+    """Roots of the rate along one symmetry line (see `line_roots`); batch axes under vmap.
+
+    **Fields:** `cluster` — the one-high cluster's x, or where none `exists` the ghost's
+    bottleneck (the least rate on (0, 1/N), polished as a root of the rate's slope);
+    `saddle_below` — the saddle on (cluster, 1/N) while the uniform state is stable
+    along the line, 1/N otherwise; `saddle` — the index-1 saddle on either side of the
+    uniform state (N >= 3; for N = 2 `saddle_below`); `exists` — the cluster exists
+    (the rate is negative somewhere on (0, 1/N)).
+    """
+
+    cluster: jax.Array
+    saddle_below: jax.Array
+    saddle: jax.Array
+    exists: jax.Array
+
+
+def line_roots(rate, n_boxes: int, uniform_stable, *, bisections: int = BISECTIONS) -> LineRoots:
+    r"""The cluster, the saddle and the ghost on the line of one box (see the module).
+
+    **Arguments:** `rate(x)` — a scalar function with the sign and the roots of dx/dt
+    on the line, for $0 < x < 1/(N-1)$; `n_boxes` N (static); `uniform_stable` — whether
+    the uniform state is stable along the line (below $B_{bif}$), which says on which side
+    of it the saddle lies; `bisections` per bracket.
+
+    The least rate on $(0, 1/N)$ (golden section, no gradient) separates the cluster's
+    root from the saddle's, each then bisected and polished. On the two-high side the
+    saddle is bisected on $(1/N, 1/(N-1))$; within `NORMAL_FORM_RANGE` of the uniform
+    state, where the rate ~ $y\,(B - B_{bif})$ sits below rounding and no bracket
+    resolves it, it comes from the transcritical normal form $y = -2 r'/r''$ at
+    $1/N$, refined by Newton on $r(1/N + y)/y$ (whose root is the saddle, not the
+    uniform state). Pure; jit/vmap/grad safe.
+    """
+    N = n_boxes
+    top = 1.0 / N
+    # 60 golden-section steps shrink the bracket 0.618^60 ~ 3e-13 times.
+    x_min = jax.lax.stop_gradient(golden_minimum(rate, jnp.asarray(1e-14), jnp.asarray(top), 60))
+    exists = rate(x_min) < 0
+    x_c = newton_polish(rate, bisect_sign_change(rate, jnp.asarray(1e-300), x_min, bisections))
+    x_s = newton_polish(rate, bisect_sign_change(rate, x_min, jnp.asarray(top * (1 - 1e-12)), bisections))
+    # Below the fold x_min is the ghost's bottleneck: polished as the root of the rate's
+    # slope, so that its derivatives are exact too.
+    x_c = jnp.where(exists, x_c, newton_polish(jax.grad(rate), x_min))
+    x_s = jnp.where(exists & uniform_stable, x_s, top)
+    saddle = x_s
+    if N >= 3:
+        two_high = newton_polish(rate, bisect_sign_change(rate, jnp.asarray(top * (1 + 1e-12)),
+                                                          jnp.asarray((1.0 / (N - 1)) * (1 - 1e-12)), bisections))
+        saddle = jnp.where(uniform_stable, x_s, two_high)
+        ry = lambda y: rate(top + y)  # noqa: E731
+        y = -2 * jax.grad(ry)(0.0) / jax.grad(jax.grad(ry))(0.0)
+        near = jnp.abs(y) < NORMAL_FORM_RANGE
+        q = lambda y: ry(y) / y  # noqa: E731
+        for _ in range(3):
+            moving = jnp.abs(y) > 1e-9
+            y_safe = jnp.where(moving, y, 1e-9)
+            y = jnp.where(moving, y_safe - q(y_safe) / jax.grad(q)(y_safe), y)
+        saddle = jnp.where(near, top + y, saddle)
+    return LineRoots(cluster=x_c, saddle_below=x_s, saddle=saddle, exists=exists)
