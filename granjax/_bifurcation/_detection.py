@@ -23,7 +23,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._core import (as_float64, check_positive_B, golden_best, golden_start, golden_steps, newton_polish,
+from .._core import (as_float64, check_positive_B, golden_best, golden_start, golden_steps, implicit_root,
                      newton_system, require_x64)
 from ._continuation import Branch, _H, _sigma_min, _solve_equilibrated, correct
 from .._model import GranularModel, mass_residual
@@ -70,11 +70,10 @@ def locate_fold(model: GranularModel, B_guess, n_guess, v_guess, *, max_steps: i
 
     Differentiable (forward and reverse mode) in every array leaf of `model`, e.g. the
     flux parameters, by the implicit function theorem
-    $dy^*/d\theta = -(\partial_y G)^{-1}\partial_\theta G$ (one Newton step at the
-    solution with the Jacobian held constant, `newton_polish`). The guesses come from a
-    branch (`Branch.tangent[:N]` near the fold is a good `v_guess`). Newton stops when
-    its step is below `atol + rtol * max|y|` or after `max_steps`. Pure; jit/vmap safe;
-    failures show as `converged=False`.
+    $dy^*/d\theta = -(\partial_y G)^{-1}\partial_\theta G$ (`implicit_root`). The
+    guesses come from a branch (`Branch.tangent[:N]` near the fold is a good `v_guess`).
+    Newton stops when its step is below `atol + rtol * max|y|` or after `max_steps`.
+    Pure; jit/vmap safe; failures show as `converged=False`.
     """
     require_x64("locate_fold")
     n_guess = as_float64("locate_fold", "n_guess", n_guess)
@@ -98,7 +97,7 @@ def _locate_fold(model, n_guess, B_guess, v_guess, *, max_steps=50, rtol=1e-14, 
     args = (model, ell)
     y0 = jnp.concatenate([n_guess, B_guess[None], v0 / jnp.dot(ell, v0)])
     y = newton_system(_fold_residual, y0, args, max_steps=max_steps, rtol=rtol, atol=atol)
-    y = newton_polish(lambda x: _fold_residual(x, args), y)
+    y = implicit_root(_fold_residual, y, args)
     residual = jnp.max(jnp.abs(_fold_residual(y, args)))
     converged = jnp.all(jnp.isfinite(y)) & (residual < 1e-12)
     return Fold(B=y[N], n=y[:N], v=y[N + 1:], converged=converged, residual=residual)

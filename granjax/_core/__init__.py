@@ -30,6 +30,7 @@ from ._roots import (
     golden_minimum as golden_minimum,
     golden_start as golden_start,
     golden_steps as golden_steps,
+    implicit_root as implicit_root,
     newton_polish as newton_polish,
     newton_system as newton_system,
 )

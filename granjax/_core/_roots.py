@@ -2,8 +2,8 @@ r"""Roots, minima and level crossings, in plain JAX (jit/vmap safe):
 
 * scalar bisection and golden-section search in fixed iterations;
 * Newton's method on a small square system (`newton_system`);
-* the implicit-function Newton polish (`newton_polish`), which makes a root found
-  without gradients differentiable;
+* the implicit function theorem for a root found without gradients (`newton_polish`
+  for scalars, `implicit_root` for systems), which makes it differentiable;
 * the first crossing of a level by sampled data (`first_crossing`).
 
 The scalar searches take fixed iteration counts, not tolerances: their callers run
@@ -52,23 +52,47 @@ def bisect_sign_change(f, lo, hi, iterations: int):
 
 
 def newton_polish(h, x0):
-    r"""One Newton step $x_0 - h_x(x_0)^{-1} h(x_0)$ from a root found without gradients.
+    r"""One Newton step $x_0 - h(x_0)/h'(x_0)$ from a scalar root found without gradients.
 
-    `h` maps a scalar to a scalar or a vector of shape (m,) to one of shape (m,); it may
-    close over the parameters θ to differentiate in. The value is unchanged to rounding
-    (x0 is a root already); the point is the derivatives: with x0 and $h_x(x_0)$ held
-    constant, $dx/dθ = -h_x^{-1} h_θ$, the implicit function theorem's first derivative,
-    in forward and reverse mode. A double root (zero slope) or a singular Jacobian
-    keeps x0 (with zero derivative; callers flag such points by their residual).
+    The value is unchanged to rounding (x0 is a root already); the point is the
+    derivatives: with x0 and h'(x0) held constant, $dx/dθ = -h_θ/h_x$, the implicit
+    function theorem's first derivative, in forward and reverse mode. A double root
+    (zero slope) keeps x0.
     """
     x0 = jax.lax.stop_gradient(x0)
-    if jnp.ndim(x0) == 0:
-        slope = jax.lax.stop_gradient(jax.grad(h)(x0))
-        slope = jnp.where(jnp.abs(slope) > 1e-300, slope, 1.0)
-        return x0 - h(x0) / slope
-    jacobian = jax.lax.stop_gradient(jax.jacfwd(h)(x0))
-    step = jnp.linalg.solve(jacobian, h(x0))
-    return x0 - jnp.where(jnp.all(jnp.isfinite(jax.lax.stop_gradient(step))), step, 0.0)
+    slope = jax.lax.stop_gradient(jax.grad(h)(x0))
+    slope = jnp.where(jnp.abs(slope) > 1e-300, slope, 1.0)
+    return x0 - h(x0) / slope
+
+
+def implicit_root(G, y, args):
+    r"""`y`, a root of $G(\cdot, \mathrm{args})$ found without gradients, carrying the
+    implicit function theorem's derivative in `args`: $dy/d\mathrm{args} = -G_y^{-1}
+    G_\mathrm{args}$, forward and reverse mode (a custom JVP, linear in the tangent and so
+    transposable).
+
+    The system version of `newton_polish`. Unlike it, the value is y itself and the
+    Jacobian is formed only when a derivative is asked for, so that a call that is not
+    differentiated compiles and runs no extra linear solve (a fold is refined for many
+    parameter values at once this way). A singular $G_y$ gives a non-finite derivative,
+    as the root itself is then not differentiable.
+    """
+    # Arrays go through the custom JVP as arguments (closing over traced values is not
+    # allowed); anything else (Python scalars, functions) is a constant of the rule.
+    dynamic, static = eqx.partition(args, eqx.is_array)
+
+    @jax.custom_jvp
+    def root(y, dynamic):
+        return y
+
+    @root.defjvp
+    def root_jvp(primals, tangents):
+        (y, d), (_, d_dot) = primals, tangents  # y's own tangent: none (found without gradients)
+        _, G_dot = jax.jvp(lambda d: G(y, eqx.combine(d, static)), (d,), (d_dot,))
+        jacobian = jax.jacfwd(lambda x: G(x, eqx.combine(d, static)))(y)
+        return y, -jnp.linalg.solve(jacobian, G_dot)
+
+    return root(jax.lax.stop_gradient(y), dynamic)
 
 
 def newton_system(G, y0, args, *, max_steps: int, rtol: float, atol: float):
@@ -77,8 +101,8 @@ def newton_system(G, y0, args, *, max_steps: int, rtol: float, atol: float):
     Steps $y \leftarrow y - G_y^{-1} G$ (dense Jacobian by forward mode, LU solve) until
     the step is below `atol + rtol * max|y|` or after `max_steps`; a non-finite step
     (singular Jacobian) stops the iteration where it is. **Returns** y, not
-    differentiable (`args` is held constant inside the loop): follow it with
-    `newton_polish` for derivatives. Convergence is the caller's to judge, by the
+    differentiable (`args` is held constant inside the loop): pass it through
+    `implicit_root` for derivatives. Convergence is the caller's to judge, by the
     residual at y.
     """
     dynamic, static = eqx.partition(args, eqx.is_inexact_array)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from granjax._core import (bisect, bisect_sign_change, first_crossing, golden_best, golden_minimum, golden_start,
-                           golden_steps, newton_polish, newton_system, pad_rows, round_up)
+                           golden_steps, implicit_root, newton_polish, newton_system, pad_rows, round_up)
 
 
 def test_bisection_reaches_the_closed_form_root_under_vmap_and_jit():
@@ -39,10 +39,10 @@ def _circle_line(y, a):
     return jnp.stack([y[0] ** 2 + y[1] ** 2 - a, y[0] - 2.0 * y[1]])
 
 
-def test_newton_system_and_its_polish_give_the_root_and_the_implicit_derivative():
+def test_newton_system_and_implicit_root_give_the_root_and_the_implicit_derivative():
     def root(a):
         y = newton_system(_circle_line, jnp.array([1.0, 1.0]), a, max_steps=50, rtol=1e-14, atol=1e-15)
-        return newton_polish(lambda x: _circle_line(x, a), y)
+        return implicit_root(_circle_line, y, a)
 
     for a in (0.5, 3.0):
         exact = np.array([2.0, 1.0]) * np.sqrt(a / 5)
@@ -50,6 +50,9 @@ def test_newton_system_and_its_polish_give_the_root_and_the_implicit_derivative(
         d_exact = np.array([2.0, 1.0]) / (2 * np.sqrt(5 * a))
         np.testing.assert_allclose(jax.jacfwd(root)(a), d_exact, rtol=1e-12)  # forward mode
         np.testing.assert_allclose(jax.grad(lambda b: root(b)[0])(a), d_exact[0], rtol=1e-12)  # reverse
+        # Undifferentiated, the value is the Newton iterate itself (no extra solve).
+        y = newton_system(_circle_line, jnp.array([1.0, 1.0]), a, max_steps=50, rtol=1e-14, atol=1e-15)
+        np.testing.assert_array_equal(root(a), y)
     # Batched and compiled: each lane reaches its own root.
     a = jnp.array([0.2, 1.0, 7.0])
     np.testing.assert_allclose(jax.jit(jax.vmap(root))(a)[:, 1], np.sqrt(np.asarray(a) / 5), rtol=1e-15)
