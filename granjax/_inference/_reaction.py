@@ -31,7 +31,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .._model import GranularModel, Topology, automorphisms, equal_walls
+from .._model import GranularModel, Topology, automorphisms, equal_walls, line_is_invariant
 from .._model import tangent_basis
 
 # Fractions are floored here wherever a logarithm of the flux is taken (ln F ~ 2 ln n).
@@ -201,13 +201,7 @@ class Channels(eqx.Module):
                 orbit[j] = len(reps)
                 reps.append(j)
                 to_rep[j] = tuple(range(N))
-        invariant = []
-        for r in reps:
-            stab = [p for p in group if p[r] == r]
-            # The line is invariant when the stabiliser maps one low box onto every other
-            # one (it is then transitive on the low boxes, which the flow treats alike).
-            first = (r + 1) % N
-            invariant.append(len({int(p[first]) for p in stab}) == N - 1)
+        invariant = [line_is_invariant(topology, r) for r in reps]
         Q = tangent_basis(N)
         rates, vecs = np.linalg.eigh(Q.T @ topology.laplacian @ Q)
         return cls(n_boxes=N, reps=tuple(reps), orbit=tuple(orbit), to_rep=tuple(to_rep),

@@ -10,7 +10,7 @@ EXPORTS = {  # module -> names; granjax.model re-exports them all
     "._flux": ("AbstractFlux", "EggersFlux", "PowerFlux", "flux_derivative",),
     "._model": ("GranularModel", "mass_residual", "tangent_basis", "tangent_jacobian",),
     "._starts": ("STARTS",),
-    "._symmetry": ("automorphisms", "subset_orbits", "orbit_states", "equal_walls",),
+    "._symmetry": ("automorphisms", "subset_orbits", "orbit_states", "equal_walls", "line_is_invariant",),
     "._topology": ("TOPOLOGIES", "Topology",),
 }
 
@@ -40,6 +40,7 @@ if TYPE_CHECKING:
         subset_orbits as subset_orbits,
         orbit_states as orbit_states,
         equal_walls as equal_walls,
+        line_is_invariant as line_is_invariant,
     )
     from ._topology import (
         TOPOLOGIES as TOPOLOGIES,

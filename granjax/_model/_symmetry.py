@@ -10,6 +10,8 @@ from __future__ import annotations
 import functools
 import itertools
 
+import equinox as eqx
+import jax
 import numpy as np
 
 from ._topology import Topology
@@ -19,6 +21,25 @@ def equal_walls(topology: Topology) -> bool:
     """True when every wall has the same factor on B."""
     f = np.asarray(topology.wall_factors)
     return bool(np.all(f == f[0]))
+
+
+def line_is_invariant(topology: Topology, box: int) -> bool:
+    """Whether the flow keeps the line of `box` (box high, every other box equal).
+
+    It does when the symmetries that fix `box` move one other box onto every other one
+    (they are then transitive on the low boxes, which the flow therefore treats alike):
+    every box of the pair and of a ring with equal walls, only the middle box of a row of
+    3. Wall factors count; traced factors (under a transformation) are taken as equal,
+    so only the graph's shape decides then.
+    """
+    N = topology.n_boxes
+    if not 0 <= box < N:
+        raise ValueError(f"box {box!r} is not one of the boxes 0..{N - 1}.")
+    if isinstance(topology.wall_factors, jax.core.Tracer):
+        topology = eqx.tree_at(lambda t: t.wall_factors, topology, np.ones(len(topology.walls)))
+    stabiliser = [p for p in automorphisms(topology) if p[box] == box]
+    first = (box + 1) % N
+    return len({int(p[first]) for p in stabiliser}) == N - 1
 
 
 def _key(topology: Topology) -> tuple:

@@ -23,7 +23,7 @@ import numpy as np
 from .._core import as_float64, check_positive_B, compiled, is_concrete, require_x64
 from .._bifurcation import locate_fold
 from .._dynamics import equilibrium, line_roots, stability
-from .._model import GranularModel, Topology
+from .._model import GranularModel, Topology, line_is_invariant
 
 
 def _require_three_boxes(where: str, model: GranularModel) -> None:
@@ -38,19 +38,13 @@ def _others(peak: int) -> tuple[int, int]:
 def _check_invariant_line(where: str, model: GranularModel, peak: int) -> None:
     if peak not in (0, 1, 2):
         raise ValueError(f"`{where}(peak=...)` must be a box 0, 1 or 2, got peak={peak!r}.")
-    i, j = _others(peak)
-    swap = {i: j, j: i, peak: peak}
-    topo = model.topology
-    factors = np.asarray(topo.wall_factors) if is_concrete(topo.wall_factors) else None
-    walls = {frozenset(w): (None if factors is None else factors[k]) for k, w in enumerate(topo.walls)}
-    for w, c in walls.items():
-        image = frozenset(swap[b] for b in w)
-        if image not in walls or (c is not None and walls[image] != c):
-            raise ValueError(
-                f"`{where}(peak={peak})`: the line n_{i + 1} = n_{j + 1} is not invariant for the "
-                f"{topo.name} topology (swapping boxes {i + 1} and {j + 1} changes its walls); "
-                "choose another `peak` (for a row, the middle box peak=1)."
-            )
+    if not line_is_invariant(model.topology, peak):
+        i, j = _others(peak)
+        raise ValueError(
+            f"`{where}(peak={peak})`: the line n_{i + 1} = n_{j + 1} is not invariant for the "
+            f"{model.topology.name} topology (swapping boxes {i + 1} and {j + 1} changes its walls); "
+            "choose another `peak` (for a row, the middle box peak=1)."
+        )
 
 
 def line_state(n, *, peak: int = 0):
