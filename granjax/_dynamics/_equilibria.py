@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from .._core import (UNSTABLE_TOL, as_float64, check_fractions, check_positive_B, classify_eigenvalues, eigvals,
+from .._core import (TINY_B, UNSTABLE_TOL, as_float64, check_fractions, check_positive_B, classify_eigenvalues, eigvals,
                      is_concrete, require_x64)
 from .._model import GranularModel, mass_residual, tangent_jacobian
 
@@ -49,8 +49,8 @@ def equilibrium(
     `residual_tol` — largest max|dn/dt| accepted as converged.
     """
     require_x64("equilibrium")
-    # Traced B is not checked here: `settle` polishes with this function inside its own
-    # programs (a B <= 0 there gives converged=False, never a number).
+    # A traced B is not checked by a callback here (`settle` polishes with this function
+    # inside its own programs): a B <= 0, subnormal or not finite gives converged=False.
     B = check_positive_B("equilibrium", B, traced=False)
     n_guess = as_float64("equilibrium", "n_guess", n_guess)
     N = model.n_boxes
@@ -78,7 +78,8 @@ def equilibrium(
     n = sol.value
     residual = jnp.max(jnp.abs(model.vector_field(n, B)))
     on_simplex = (jnp.min(n) >= -1e-12) & (jnp.abs(jnp.sum(n) - 1.0) < 1e-12)
-    converged = (sol.result == optx.RESULTS.successful) & (residual < residual_tol) & on_simplex
+    B_ok = (B >= TINY_B) & jnp.isfinite(B)
+    converged = (sol.result == optx.RESULTS.successful) & (residual < residual_tol) & on_simplex & B_ok
     return Equilibrium(n=n, converged=converged, residual=residual, steps=sol.stats["num_steps"])
 
 
@@ -102,13 +103,20 @@ def stability(model: GranularModel, B, n, *, tol: float = UNSTABLE_TOL) -> Stabi
     A marginal eigenvalue (0 < Re <= tol, e.g. the uniform state at B = 1 up to rounding)
     makes the state neither `stable` nor counted as unstable. A small negative one (a
     deep cluster's nearly empty box) is stable. The same rule gives continuation's
-    `Branch.n_unstable`, so the two always agree.
+    `Branch.n_unstable`, so the two always agree. A concrete `n` off the simplex or a
+    B <= 0 is refused (`ValueError`); traced ones give NaN eigenvalues (not stable).
     """
     require_x64("stability")
+    B = check_positive_B("stability", B, traced=False)
     n = check_fractions("stability", "n", n, model.n_boxes, atol=1e-9, traced=False)
     Jt = tangent_jacobian(model, B, n)
     eig = eigvals(Jt)
     eig = eig[jnp.argsort(-eig.real)]
+    # A traced state or B that a concrete one would have been refused for (off the
+    # simplex, not finite, B <= 0) gets NaN eigenvalues: flagged, never a number.
+    state_ok = (jnp.all(jnp.isfinite(n)) & (jnp.min(n) >= -1e-12) & (jnp.abs(jnp.sum(n) - 1.0) <= 1e-9)
+                & (jnp.asarray(B) >= TINY_B) & jnp.isfinite(B))
+    eig = jnp.where(state_ok, eig, jnp.nan)
     n_unstable, stable = classify_eigenvalues(eig, tol)
     return Stability(eigenvalues=eig, n_unstable=n_unstable, stable=stable)
 

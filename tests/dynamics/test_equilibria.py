@@ -178,3 +178,34 @@ def test_deep_cluster_is_stable_and_counts_agree_with_high_precision(N, B):
     # solve's absolute tolerance, 1e-15): the sign is resolved, not noise.
     np.testing.assert_allclose(np.sort(np.asarray(st.eigenvalues.real)), reference, rtol=1e-3)
     assert bool(st.stable) and int(st.n_unstable) == 0
+
+
+def test_traced_bad_inputs_are_flagged_not_answered():
+    # Inside a user's jit the values are not known when the program is built: a B <= 0
+    # (where the uniform state is still a root of the flow) must not come back as a
+    # converged equilibrium, and a state off the simplex gets NaN eigenvalues.
+    model = gj.GranularModel(gj.Topology.cyclic(3))
+    guess = jnp.array([0.5, 0.3, 0.2])
+    solve = jax.jit(lambda B: gj.equilibrium(model, B, guess))
+    assert bool(solve(0.8).converged)
+    for bad in (-1.0, 0.0, float("inf"), float("nan")):
+        assert not bool(solve(bad).converged), bad
+    eig = jax.jit(lambda n: gj.stability(model, 0.8, n))
+    assert np.all(np.isfinite(np.asarray(eig(guess).eigenvalues)))
+    for n in ([0.5, 0.3, 0.3], [0.6, 0.5, -0.1], [np.nan, 0.5, 0.5]):
+        s = eig(jnp.asarray(n))
+        assert np.all(np.isnan(np.asarray(s.eigenvalues))) and not bool(s.stable), n
+    with pytest.raises(ValueError, match=r"`stability` needs B > 0, got B=-1.0"):
+        gj.stability(model, -1.0, guess)
+
+
+def test_traced_bad_B_raises_a_runtime_error_that_names_the_call():
+    # What the README promises for the other verbs inside a user's jit.
+    import equinox as eqx
+
+    model = gj.GranularModel(gj.Topology.cyclic(3))
+    n = jnp.array([0.5, 0.3, 0.2])
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"`settle` needs B > 0"):
+        eqx.filter_jit(lambda B: gj.settle(model, B, n).final)(-1.0)
+    with pytest.raises(eqx.EquinoxRuntimeError, match=r"`locate_fold` needs B > 0"):
+        eqx.filter_jit(lambda B: gj.locate_fold(model, B, n, jnp.array([1.0, -0.5, -0.5])).B)(0.0)
