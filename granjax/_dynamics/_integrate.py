@@ -98,9 +98,21 @@ def _conclude_round(model, B, y_end, t_end, t_used, at_rest, time_limit, max_ste
     Returns a dict of `retry, y_next, final, converged, stable, status, t_used, kicks, steps`.
     """
     t_used = t_used + t_end
-    eq = equilibrium(model, B, y_end)
+    # At t_max the rest test is the event's, the distance to the equilibrium, but
+    # measured by Newton to convergence: a flow slower than t_max that is already within
+    # `steady_tol` of its equilibrium is at rest. That is a start at a cluster deep in the
+    # clustered regime, whose near-empty boxes fill at rates ~exp(-N^2 B) (1e-10 for a
+    # ring of 6 at B = 1.3); Newton diverges from boxes far below their equilibrium
+    # value (F ~ n^2 there), so such boxes start it at `steady_tol` instead, from
+    # where it descends to the root.
+    floor = jnp.maximum(y_end, steady_tol)
+    lifted = floor.at[jnp.argmax(y_end)].add(1.0 - jnp.sum(floor))
+    lift = time_limit & jnp.any(y_end < steady_tol)
+    eq = equilibrium(model, B, jnp.where(lift, lifted, y_end))
     # The polished point must be the rest point we reached, not a far-away root.
-    near = jnp.max(jnp.abs(eq.n - y_end)) < 1e-4
+    distance = jnp.max(jnp.abs(eq.n - y_end))
+    near = distance < 1e-4
+    at_rest = at_rest | (time_limit & eq.converged & (distance < steady_tol))
     converged = at_rest & eq.converged & near
     stab = stability(model, B, eq.n)
     stable = converged & stab.stable
@@ -172,8 +184,10 @@ def settle(
     r"""Integrate $dn/dt$ (Tsit5, adaptive PID steps) from `n0` at `B` to its attractor.
 
     The solve stops when the Newton step to the nearest equilibrium is below
-    `steady_tol` (max-norm, in fractions) or at `t_max`. The end state is
-    polished by `equilibrium` and tested with `stability`. At an unstable rest point
+    `steady_tol` (max-norm, in fractions) or at `t_max`; a state at `t_max` within
+    `steady_tol` of the equilibrium Newton converges to counts as at rest too (a deep
+    cluster's empty boxes fill far slower than any t_max, but it already sits there). The
+    end state is polished by `equilibrium` and tested with `stability`. At an unstable rest point
     the state is moved by δ along the most unstable eigenvector, with
     δ = clip(100·steady_tol, kick_min, kick_max) (so the kicked state is well
     outside the rest test), and integration resumes; at most `max_kicks`

@@ -11,7 +11,7 @@ import granjax as gj
 from granjax._dynamics._lanes import _prev_ulps, _solve_small, settle_many
 
 
-T_MAX = 1e5  # short enough that B = 5 from the cluster hits the time limit
+T_MAX = 1e5  # short enough that B = 5 from (0.9, 0.1, 0) hits the time limit
 
 
 @pytest.fixture(scope="module")
@@ -26,14 +26,15 @@ def mixed_batch(three_cyclic):
     0: from the cluster just below the fold B_sn ~ 0.72808 (a ghost: ~2700 steps; loaded
        first, done last);
     1: exactly uniform + 1e-9 at B = 1.2 (at rest at t = 0 on an unstable point: kicked);
-    2: B = 5 from the cluster (time limit); the rest ordinary.
+    2: B = 5 from (0.9, 0.1, 0), whose second box drains like 1/t (time limit); the rest
+       ordinary.
     """
     m = three_cyclic
     u = np.asarray(gj.initial_state(m, "uniform", key=jax.random.key(0)))
     c = np.asarray(m.clustered_state())
     near_uniform = np.full(3, 1 / 3) + 1e-9 * np.array([1.0, -0.5, -0.5])
     B = np.array([0.72808303, 1.2, 5.0, 0.6, 0.9, 1.3, 0.74, 1.1])
-    n0 = np.stack([c, near_uniform, c, c, u, [0.5, 0.3, 0.2], c, [0.2, 0.2, 0.6]])
+    n0 = np.stack([c, near_uniform, [0.9, 0.1, 0.0], c, u, [0.5, 0.3, 0.2], c, [0.2, 0.2, 0.6]])
     run = jax.jit(lambda b, y, count: settle_many(m, b, y, count=count, lanes=2, t_max=T_MAX, with_stats=True))
     out, stats = run(B, n0, len(B))
     return B, n0, jax.tree_util.tree_map(np.asarray, out), {k: int(v) for k, v in stats.items()}, run

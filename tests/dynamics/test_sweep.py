@@ -89,10 +89,26 @@ def test_row_topology_and_N2_pitchfork():
 
 
 def test_unreachable_steady_state_is_reported_not_hidden(three_cyclic):
-    # At B = 5 a full box leaks ~e^-45 per unit time: no rest within t_max from {1, 0, 0}.
-    r = gj.sweep(three_cyclic, np.array([5.0]), three_cyclic.clustered_state(), t_max=1e4)
+    # At B = 5 a nearly empty box drains like dn/dt ~ -n^2 (F ~ n^2 there): from 0.1 it is
+    # still ~1e-4 above its equilibrium (1.7e-10) at t_max = 1e4, far beyond steady_tol.
+    r = gj.sweep(three_cyclic, np.array([5.0]), np.array([0.9, 0.1, 0.0]), t_max=1e4)
     assert not r.converged[0] and int(r.status[0]) == 1
     assert gj.dynamics.STATUS_NAMES[int(r.status[0])] == "time limit reached"
+    assert 1e-5 < float(np.sort(np.asarray(r.final[0]))[1]) < 1e-3
+
+
+def test_a_start_within_steady_tol_of_a_slow_cluster_is_at_rest(three_cyclic):
+    # From {1, 0, 0} at B = 5 the empty boxes fill at ~e^-45 per unit time, far slower
+    # than t_max, but the state is already 1.7e-10 from the stable cluster: at rest
+    # (steady_tol 1e-7), reported as that equilibrium, checked against a 1-D root of
+    # seed eq. (6) F(1 - 2n) = F(n).
+    from scipy.optimize import brentq
+
+    r = gj.sweep(three_cyclic, np.array([5.0]), three_cyclic.clustered_state(), t_max=1e4)
+    assert bool(r.converged[0]) and bool(r.stable[0]) and int(r.status[0]) == 0
+    F = lambda n: n**2 * np.exp(-45.0 * n**2)  # noqa: E731
+    x = brentq(lambda n: F(1 - 2 * n) - F(n), 1e-12, 1e-6, xtol=1e-25, rtol=1e-14)
+    np.testing.assert_allclose(np.asarray(r.final[0]), [1 - 2 * x, x, x], rtol=1e-9, atol=0)
 
 
 @pytest.mark.slow
