@@ -41,13 +41,16 @@ class LineRoots(eqx.Module):
     `saddle_below` — the saddle on (cluster, 1/N) while the uniform state is stable
     along the line, 1/N otherwise; `saddle` — the index-1 saddle on either side of the
     uniform state (N >= 3; for N = 2 `saddle_below`); `exists` — the cluster exists
-    (the rate is negative somewhere on (0, 1/N)).
+    (the rate is negative somewhere on (0, 1/N)); `bottleneck` — the cluster exists or its
+    ghost is an interior minimum of the rate (False far below the fold, where `cluster` is
+    only the end of the interval the rate is least at).
     """
 
     cluster: jax.Array
     saddle_below: jax.Array
     saddle: jax.Array
     exists: jax.Array
+    bottleneck: jax.Array
 
 
 def line_roots(rate, n_boxes: int, uniform_stable, *, bisections: int = BISECTIONS) -> LineRoots:
@@ -74,8 +77,14 @@ def line_roots(rate, n_boxes: int, uniform_stable, *, bisections: int = BISECTIO
     x_c = newton_polish(rate, bisect_sign_change(rate, jnp.asarray(1e-300), x_min, bisections))
     x_s = newton_polish(rate, bisect_sign_change(rate, x_min, jnp.asarray(top * (1 - 1e-12)), bisections))
     # Below the fold x_min is the ghost's bottleneck: polished as the root of the rate's
-    # slope, so that its derivatives are exact too.
-    x_c = jnp.where(exists, x_c, newton_polish(jax.grad(rate), x_min))
+    # slope, so that its derivatives are exact too. Far below the fold (and for the pair
+    # below B_bif) the rate has no interior minimum on (0, 1/N): golden section ends at an
+    # end of the interval, where a Newton step on the slope leaves it (to -2.5 or 1e11):
+    # there is no bottleneck then, and `cluster` is that end.
+    ghost = newton_polish(jax.grad(rate), x_min)
+    interior = (jax.grad(jax.grad(rate))(x_min) > 0) & (ghost > 0) & (ghost < top)
+    bottleneck = exists | interior
+    x_c = jnp.where(exists, x_c, jnp.where(interior, ghost, x_min))
     x_s = jnp.where(exists & uniform_stable, x_s, top)
     saddle = x_s
     if N >= 3:
@@ -91,4 +100,4 @@ def line_roots(rate, n_boxes: int, uniform_stable, *, bisections: int = BISECTIO
             y_safe = jnp.where(moving, y, 1e-9)
             y = jnp.where(moving, y_safe - q(y_safe) / jax.grad(q)(y_safe), y)
         saddle = jnp.where(near, top + y, saddle)
-    return LineRoots(cluster=x_c, saddle_below=x_s, saddle=saddle, exists=exists)
+    return LineRoots(cluster=x_c, saddle_below=x_s, saddle=saddle, exists=exists, bottleneck=bottleneck)

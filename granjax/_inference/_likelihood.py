@@ -605,6 +605,11 @@ def _channel_law(line, counts_P, B, clustered_start, langer):
     roots = _line_roots(line, B)
     x_c, x_s, exists = roots.cluster, roots.saddle_below, roots.exists
     delta = 0.5 / jnp.sqrt(P)
+    # With no bottleneck (far below the fold; the pair below B_bif) a clustered start
+    # drains straight to the uniform state: it has dissolved delta short of it, as a
+    # uniform start has left it delta past its saddle. (x_c then stands delta before that
+    # point, so that the well-side quantities below stay finite and x_return follows.)
+    x_c = jnp.where(roots.bottleneck, x_c, uniform - 2 * delta)
     x_exit = uniform_exit(line, B, roots.saddle, delta)
     x_return = jnp.where(exists, jnp.minimum(x_s + delta, uniform), jnp.minimum(x_c + delta, uniform))
     x_from = jnp.where(clustered_start, 0.5 / P, uniform)

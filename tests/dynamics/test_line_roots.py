@@ -91,3 +91,17 @@ def test_vmap_over_B_equals_one_at_a_time():
         for name in ("cluster", "saddle_below", "saddle", "exists"):
             np.testing.assert_allclose(np.asarray(getattr(batched, name))[i], np.asarray(getattr(one, name)),
                                        rtol=1e-14)
+
+
+def test_far_below_the_fold_there_is_no_bottleneck():
+    # At B = 0.5 (N = 3) the rate rises from x = 0 and falls to the uniform state: no
+    # interior minimum, so no ghost; for the pair below B_bif the rate falls all the way.
+    # `cluster` is then the end where the rate is least, inside the interval (a Newton
+    # step on the slope from there used to leave it, to x = -2.5 or 1e11).
+    for N, B in ((3, 0.5), (3, 0.6), (2, 0.8)):
+        r = _roots(N, B)
+        assert not bool(r.exists) and not bool(r.bottleneck), (N, B)
+        assert 0.0 < float(r.cluster) <= 1 / N
+    near = _roots(3, 0.72)  # just below B_sn = 0.7281: the ghost is an interior minimum
+    assert not bool(near.exists) and bool(near.bottleneck)
+    assert 0.05 < float(near.cluster) < 0.2

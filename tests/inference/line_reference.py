@@ -160,9 +160,12 @@ def line_equilibria(line: LineModel, B):
     x_s = _polish(h, _bisect(h, x_min, top * (1 - 1e-12)))
     # Below the fold x_min is the ghost's bottleneck, which the likelihood uses: polished
     # as the root of h' so that its derivatives are exact too.
-    x_c = jnp.where(exists, x_c, _polish(jax.grad(h), x_min))
+    ghost = _polish(jax.grad(h), x_min)
+    # (No interior minimum far below the fold: no bottleneck, see granjax's line_roots.)
+    interior = (jax.grad(jax.grad(h))(x_min) > 0) & (ghost > 0) & (ghost < top)
+    x_c = jnp.where(exists, x_c, jnp.where(interior, ghost, x_min))
     x_s = jnp.where(exists & below_bif, x_s, top)
-    return x_c, x_s, exists
+    return x_c, x_s, exists, exists | interior
 
 
 def uniform_exit(line: LineModel, B, x_s, delta):
@@ -604,9 +607,12 @@ def run_log_likelihood(line: LineModel, counts, B, clustered_start, A_T, A_t_off
     N = line.N
     P = jnp.sum(counts).astype(jnp.float64)
     counts = counts.astype(jnp.float64)
-    x_c, x_s, exists = line_equilibria(line, B)
+    x_c, x_s, exists, bottleneck = line_equilibria(line, B)
     uniform = 1.0 / N
     delta = 0.5 / jnp.sqrt(P)  # "past the saddle": half a count-noise width
+    # No bottleneck (far below the fold, the pair below B_bif): dissolved delta short of
+    # the uniform state.
+    x_c = jnp.where(bottleneck, x_c, uniform - 2 * delta)
     # Leaving the uniform state: from 1/N to just past the saddle (or past the uniform
     # state itself above B_bif). Below B_sn there is no cluster to go to.
     x_exit = uniform_exit(line, B, x_s, delta)

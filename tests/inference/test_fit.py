@@ -230,16 +230,23 @@ def test_fit_refuses_fewer_runs_than_parameters():
 
 
 @pytest.mark.slow
-def test_alpha_kappa_degeneracy_is_reported_not_raised(capsys):
-    # Issue 14: `--free kappa,alpha,beta` is the near-degeneracy the fit exists to report.
+def test_alpha_kappa_beta_fit_converges_and_covers_the_truth(capsys):
+    # Issue 14: `--free kappa,alpha,beta` once ended in "not finite a small step from the
+    # optimum" with all three non-identifiable: clustered starts far below the fold took
+    # their passage target from a ghost that does not exist there (a Newton step off the
+    # line). With that fixed the data separate all three: every start reaches one optimum
+    # and the 95% profile intervals hold the shipped truth (kappa 625, alpha = beta = 2).
     from granjax._cli import main
 
+    truth = json.loads(open("data/seed_N3_simulated.truth.json").read())
     assert main(["fit", "data/seed_N3_simulated.csv", "--json", "--quiet", "--free", "kappa,alpha,beta"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["non_identifiable"], out
-    for name in out["non_identifiable"]:
-        assert out["parameters"][name]["stderr"] is None
-        assert name in out["profile_interval_notes"]
+    assert out["converged"] and out["non_identifiable"] == [] and not out["notes"], out
+    assert out["starts_at_optimum"] == len(out["start_losses"])
+    for name, value in (("kappa", truth["kappa_hz2"]), ("alpha", 2.0), ("beta", 2.0)):
+        assert out["parameters"][name]["stderr"] > 0
+        lo, hi = out["profile_intervals_95"][name]
+        assert lo < value < hi, (name, lo, hi)
 
 
 def test_open_profile_interval_ends_are_explained():

@@ -220,3 +220,24 @@ def test_escape_probability_matches_the_jump_process(topology):
     H = sum(m * np.exp(float(law.shape * (np.log(120.0) - law.log_scale))) for m, law in zip(ch.orbit_sizes(), log_H))
     p_model = 1 - np.exp(-H)
     assert abs(p_model - p_mc) < 3 * np.sqrt(p_mc * (1 - p_mc) / runs)
+
+
+def test_clustered_start_far_below_the_fold_has_a_finite_smooth_likelihood():
+    # A clustered start at B well below B_sn dissolves with no bottleneck. Its likelihood
+    # was NaN a small step in alpha away from 2 (the ghost's Newton step left the line):
+    # now finite over alpha, and its alpha-derivative matches a central difference.
+    topology = gj.Topology.cyclic(3)
+    ch = Channels.of(topology)
+    counts = jnp.asarray([185.0, 205.0, 210.0])
+
+    def ll(alpha, B):
+        model = gj.GranularModel(topology, gj.PowerFlux(A=1.0, alpha=alpha, beta=2.07))
+        return L.run_log_likelihood(model, ch, counts, B, True, 0, 120.0, 0.5, 2.0)
+
+    f = jax.jit(ll)
+    for B in (0.45, 0.58, 0.66):
+        values = np.array([float(f(a, B)) for a in (1.98, 1.999, 2.0, 2.001, 2.02)])
+        assert np.all(np.isfinite(values)), (B, values)
+        h = 1e-5
+        fd = (float(f(2.0 + h, B)) - float(f(2.0 - h, B))) / (2 * h)
+        assert float(jax.jit(jax.jacfwd(ll))(2.0, B)) == pytest.approx(fd, rel=1e-4, abs=1e-6)
