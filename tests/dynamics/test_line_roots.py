@@ -76,11 +76,13 @@ def test_roots_differentiate_by_the_implicit_function_theorem():
     mp.mp.dps = 50
     F = lambda n, b: n**2 * mp.e ** (-9 * b * n**2)  # noqa: E731
     h = lambda x, b: F(1 - 2 * x, b) - F(x, b)  # noqa: E731
-    for f in (x_c, x_s):
+    # Both roots in reverse mode, the saddle in forward mode too (each derivative is a
+    # trace of the whole search: kept few for the default suite's time).
+    for f, modes in ((x_c, (jax.grad,)), (x_s, (jax.grad, jax.jacfwd))):
         x = _mp_root(3, B, float(f(B)))
         exact = -mp.diff(lambda b: h(x, b), mp.mpf(B)) / mp.diff(lambda t: h(t, mp.mpf(B)), x)
-        assert float(jax.grad(f)(B)) == pytest.approx(float(exact), rel=1e-9)
-        assert float(jax.jacfwd(f)(B)) == pytest.approx(float(exact), rel=1e-9)
+        for mode in modes:
+            assert float(mode(f)(B)) == pytest.approx(float(exact), rel=1e-9)
 
 
 def test_vmap_over_B_equals_one_at_a_time():

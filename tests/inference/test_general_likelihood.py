@@ -222,6 +222,7 @@ def test_escape_probability_matches_the_jump_process(topology):
     assert abs(p_model - p_mc) < 3 * np.sqrt(p_mc * (1 - p_mc) / runs)
 
 
+@pytest.mark.slow  # two programs of the likelihood (~20 s); line_roots' own test stays in the default suite
 def test_clustered_start_far_below_the_fold_has_a_finite_smooth_likelihood():
     # A clustered start at B well below B_sn dissolves with no bottleneck. Its likelihood
     # was NaN a small step in alpha away from 2 (the ghost's Newton step left the line):
