@@ -33,7 +33,7 @@ def _line_roots(line: ReactionLine, B) -> LineRoots:
     return line_roots(lambda x: line.root_function(x, B), line.N, B < line.B_bif())
 
 
-def uniform_exit(line: ReactionLine, B, saddle, delta):
+def uniform_exit(line: ReactionLine, saddle, delta):
     r"""Where a run from the uniform state counts as having left it: `delta` past the
     saddle, $x_\mathrm{exit} = 1/N - \delta - w\,\mathrm{softplus}(y/w)$ with
     $y = 1/N - x_s$, $x_s$ the `saddle` on either side of the uniform state
@@ -610,7 +610,7 @@ def _channel_law(line, counts_P, B, clustered_start, langer):
     # uniform start has left it delta past its saddle. (x_c then stands delta before that
     # point, so that the well-side quantities below stay finite and x_return follows.)
     x_c = jnp.where(roots.bottleneck, x_c, uniform - 2 * delta)
-    x_exit = uniform_exit(line, B, roots.saddle, delta)
+    x_exit = uniform_exit(line, roots.saddle, delta)
     x_return = jnp.where(exists, jnp.minimum(x_s + delta, uniform), jnp.minimum(x_c + delta, uniform))
     x_from = jnp.where(clustered_start, 0.5 / P, uniform)
     x_to = jnp.where(clustered_start, x_return, x_exit)

@@ -224,7 +224,7 @@ def test_uniform_exit_is_smooth_through_B_bif_and_vmaps():
     delta = 0.5 / np.sqrt(600.0)
 
     def exit_point(B):
-        return L.uniform_exit(LINE3, B, L._line_roots(LINE3, B).saddle, delta)
+        return L.uniform_exit(LINE3, L._line_roots(LINE3, B).saddle, delta)
 
     B = jnp.linspace(0.995, 1.005, 2001)
     batched = np.asarray(jax.jit(jax.vmap(exit_point))(B))
