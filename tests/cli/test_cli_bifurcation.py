@@ -114,20 +114,31 @@ def test_exported_programs_round_trip(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_bifurcation_json_same_with_the_start_up_cache(capsys, tmp_path, monkeypatch):
-    from granjax._cli import _program_cache as _exported
+def test_bifurcation_json_same_with_the_start_up_cache(tmp_path):
+    # The start-up cache serves consecutive shell calls, so the check runs them as new
+    # processes, as a user does: without the cache, storing into an empty one, loading from
+    # it. (In one pytest worker, turning XLA's persistent cache on and off again between
+    # calls once crashed the worker in CI; separate processes keep that state out.)
+    import os
+    import subprocess
+    import sys
 
-    _, plain = run_json(capsys, ["bifurcation", "--boxes", "3", "--json"])
-    monkeypatch.setenv("GRANJAX_CACHE_DIR", str(tmp_path))
-    monkeypatch.setattr(_exported, "_MEMORY", {})
-    try:
-        _, stored = run_json(capsys, ["bifurcation", "--boxes", "3", "--json"])
-        monkeypatch.setattr(_exported, "_MEMORY", {})
-        _, loaded = run_json(capsys, ["bifurcation", "--boxes", "3", "--json"])
-    finally:
-        _exported.disable()
-        jax.config.update("jax_compilation_cache_dir", None)
-    assert list((tmp_path / "exported").glob("*.bin"))
+    def call(cache_dir):
+        done = subprocess.run([sys.executable, "-m", "granjax", "bifurcation", "--boxes", "3", "--json"],
+                              capture_output=True, text=True, timeout=600,
+                              env=dict(os.environ, GRANJAX_CACHE_DIR=cache_dir))
+        assert done.returncode == 0, done.stderr
+        return json.loads(done.stdout)
+
+    plain = call("")
+    stored = call(str(tmp_path))
+    artifacts = sorted((tmp_path / "exported").glob("*.bin"))
+    stamps = [a.stat().st_mtime_ns for a in artifacts]
+    loaded = call(str(tmp_path))
+    assert artifacts, "the second call stored no exported program"
+    # The third call loaded what the second stored: nothing new, nothing rewritten.
+    assert sorted((tmp_path / "exported").glob("*.bin")) == artifacts
+    assert [a.stat().st_mtime_ns for a in artifacts] == stamps
     assert plain == stored == loaded
 
 
