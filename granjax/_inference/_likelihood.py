@@ -18,6 +18,7 @@ from jax.scipy.special import logsumexp
 
 from .._dynamics import LineRoots, line_roots
 from .._model import tangent_basis
+from .._stochastic import linear_noise_covariance
 from ._reaction import MIN_FRACTION, Channels, ReactionLine, cholesky_small, solve_spd_small
 
 
@@ -517,6 +518,13 @@ def drain_path(model, n0, B, S, steps: int = DRAIN_STEPS):
     return jnp.concatenate([n0[None], path])
 
 
+LINEAR_NOISE_STRIDE = 4  # the covariance steps over every 4th state of the 128-step drain:
+# exact frozen-J steps, within 2.5e-2 of RK4 at 4096 steps on the worst drain tried (a row of
+# 3 dissolving below its fold; 2e-3 elsewhere), at a quarter of the cost of every state
+MIN_LINEAR_NOISE_VARIANCE = 1e-12  # C_kk floor: a box no bead has reached yet (lattice_precision
+# then caps its precision at one count's cell)
+
+
 def drain_nodes(line: ReactionLine, path, S, shape, log_scale, nodes: int = SWITCH_NODES):
     r"""`switch_time_nodes` on the full ODE: nodes along a stored drain `path` (from
     `drain_path`), evenly spaced in $\sqrt{\bar x}$ with $\bar x = (1 - n_k)/(N-1)$ the mean
@@ -667,7 +675,8 @@ def _anchor_shift(fn, nodes, stride=SPIN_DOWN_STRIDE):
     return jax.vmap(lambda s: jnp.interp(grid, anchors, s), in_axes=1, out_axes=1)(shift)
 
 
-def _channel_nodes(model, line, law, B, S, clustered_start, node_log_scale, A_t_off, gamma, use_spin_down):
+def _channel_nodes(model, line, law, B, S, clustered_start, node_log_scale, A_t_off, gamma, use_spin_down,
+                   linear_noise=True):
     """(counted states (nodes, N), precisions g per box (nodes, N), log weights) of one
     channel's clustered runs, in the frame of its box."""
     low = np.arange(line.N) != line.box
@@ -692,6 +701,15 @@ def _channel_nodes(model, line, law, B, S, clustered_start, node_log_scale, A_t_
         thinning = fresh / jnp.maximum(counted, MIN_FRACTION)
         counted = jnp.maximum(counted, MIN_FRACTION)
     g = curvature(line, fresh, B)
+    if linear_noise:
+        # A clustered start that stayed is at the last node; its low boxes have the spread
+        # of the filling (linear noise along the drain from the exact start), not yet the
+        # product-form law's (about half of it in a nearly empty box while it drains).
+        kept = path if not line.invariant else drain_path(model, model.clustered_state(line.box), B, S)
+        C = linear_noise_covariance(model, kept[::LINEAR_NOISE_STRIDE], B, S)
+        g_kept = jnp.where(low, 1.0 / jnp.maximum(jnp.diagonal(C), MIN_LINEAR_NOISE_VARIANCE), g[-1])
+        last = (jnp.arange(g.shape[0]) == g.shape[0] - 1)[:, None]
+        g = jnp.where(clustered_start & last, g_kept[None, :], g)
     if use_spin_down:
         # Beads leave the low boxes during spin-down: their spread thins with their mean.
         g = jnp.where(low, g * thinning, g)
@@ -699,7 +717,8 @@ def _channel_nodes(model, line, law, B, S, clustered_start, node_log_scale, A_t_
 
 
 def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, start_box, A_T, A_t_off, gamma,
-                       *, use_spin_down: bool = True, langer: bool = True, lattice: bool = True):
+                       *, use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
+                       linear_noise: bool = True):
     r"""log p(counts | model) for one run (see the module docstring).
 
     `model`: a `GranularModel` at unit rate (A T is the shaking time in model units);
@@ -707,14 +726,16 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     start was filled in, or -1 (unknown: averaged over the boxes); `langer=False` drops
     Langer's N-1 dimensional prefactor (the line model's rates, for comparison);
     `lattice=False` drops the integer-count cell from the widths (`lattice_precision`),
-    which the line model also left out.
+    which the line model also left out; `linear_noise=False` gives a kept clustered start
+    the product-form law's widths instead of the filling's (`linear_noise_covariance`),
+    as the line model did.
 
     The composition of `run_law` (everything that depends on the run's conditions) and
     `log_counts_under` (the density of its counts); runs measured under the same
     conditions share the first (the fit computes it once per condition)."""
     P = jnp.sum(counts).astype(jnp.float64)
     law = run_law(model, channels, P, B, clustered_start, A_T, A_t_off, gamma,
-                  use_spin_down=use_spin_down, langer=langer, lattice=lattice)
+                  use_spin_down=use_spin_down, langer=langer, lattice=lattice, linear_noise=linear_noise)
     return log_counts_under(law, model, channels, counts, start_box)
 
 
@@ -740,7 +761,8 @@ class RunLaw(eqx.Module):
 
 
 def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamma, *,
-            use_spin_down: bool = True, langer: bool = True, lattice: bool = True) -> RunLaw:
+            use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
+            linear_noise: bool = True) -> RunLaw:
     """The part of `run_log_likelihood` that does not depend on the counts (only on their
     total P): equilibria, escape laws, drains, spin-down, widths and outcome
     probabilities, as a `RunLaw`."""
@@ -760,7 +782,8 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
         return _pair_run_law(lines[0], laws[0], P, B, clustered_start, S, log_H[0], node_scales[0], A_t_off,
                              gamma, use_spin_down)
     tiny = 1e-300
-    parts = [_channel_nodes(model, line, law, B, S, clustered_start, scale, A_t_off, gamma, use_spin_down)
+    parts = [_channel_nodes(model, line, law, B, S, clustered_start, scale, A_t_off, gamma, use_spin_down,
+                            linear_noise)
              for line, law, scale in zip(lines, laws, node_scales)]
     counted, gs, log_ws = [], [], []
     for c, g, log_w in parts:

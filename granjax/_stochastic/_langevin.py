@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._core import as_float64, check_fractions, is_concrete, require_x64
+from ._linear_noise import hop_changes
 
 
 class LangevinPath(eqx.Module):
@@ -39,11 +40,7 @@ class LangevinPath(eqx.Module):
 
 
 def _terms(model, P):
-    src, dst, _ = model.topology.hops
-    E = np.zeros((model.n_boxes, len(src)))
-    E[dst, np.arange(len(src))] += 1.0
-    E[src, np.arange(len(src))] -= 1.0
-    E = jnp.asarray(E)
+    E = hop_changes(model)
 
     def drift(t, n, B):
         return model.vector_field(n, B)
@@ -52,7 +49,7 @@ def _terms(model, P):
         F = model.hop_fluxes(n, B)
         return E * jnp.sqrt(jnp.maximum(F, 0.0) / P)[None, :]
 
-    return drift, diffusion, len(src)
+    return drift, diffusion, E.shape[1]
 
 
 def simulate_langevin(model, B, n0, ts, P, *, key, dt: float = 0.01):

@@ -48,7 +48,8 @@ def test_general_path_equals_the_line_model_where_they_coincide(name, spin):
     old = jax.jit(jax.vmap(lambda c, b, cl, t: R.run_log_likelihood(ref, c, b, cl, t, A_t_off, 2.0,
                                                                     use_spin_down=spin)))(*args)
     new = jax.jit(jax.vmap(lambda c, b, cl, t: L.run_log_likelihood(model, channels, c, b, cl, -1, t, A_t_off, 2.0,
-                                                                    use_spin_down=spin, langer=False, lattice=False)))(*args)
+                                                                    use_spin_down=spin, langer=False, lattice=False,
+                                                                    linear_noise=False)))(*args)
     np.testing.assert_allclose(np.asarray(new), np.asarray(old), rtol=1e-6)
 
 

@@ -1,0 +1,92 @@
+r"""The linear noise approximation of the jump process: Gaussian spread around the mean-field flow.
+
+Each directed hop h moves one bead from `src[h]` to `dst[h]` at rate $P F_h(n)$. For large
+P the fractions stay within $O(1/\sqrt P)$ of the mean-field path n(t), with covariance
+$\mathrm{Cov}(n) = C/P$ where
+
+$$\dot C = J C + C J^\top + D(n(t)), \qquad D = \sum_h F_h\,(e_{dst(h)} - e_{src(h)})(\cdot)^\top ,$$
+
+J the flow's Jacobian (van Kampen's expansion; the same D is the chemical Langevin
+equation's diffusion, `simulate_langevin`). With equal walls (detailed balance) the
+stationary C at a stable state is the inverse Hessian of the product-form law's
+quasi-potential on the tangent space; away from rest — a cluster draining into empty
+boxes — it is not, and only this equation gives the spread.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def hop_changes(model):
+    """(N, H): column h is the change $e_{dst(h)} - e_{src(h)}$ of the bead counts when hop
+    h happens (`topology.hops` order), so that the mean-field flow is E @ hop_fluxes."""
+    src, dst, _ = model.topology.hops
+    E = np.zeros((model.n_boxes, len(src)))
+    E[dst, np.arange(len(src))] += 1.0
+    E[src, np.arange(len(src))] -= 1.0
+    return jnp.asarray(E)
+
+
+def noise_matrix(model, n, B):
+    r"""The noise intensity D(n) of the jump process (module docstring): the fractions'
+    covariance grows like D/P per unit model time. (N, N), symmetric, positive
+    semi-definite, rows summing to 0. Pure; jit/vmap/grad safe; an unchecked building
+    block like `GranularModel.vector_field`."""
+    E = hop_changes(model)
+    F = jnp.maximum(model.hop_fluxes(n, B), 0.0)
+    return (E * F[None, :]) @ E.T
+
+
+def _flow_jacobian(model, n, B):
+    r"""The Jacobian of the mean-field flow, $J = E\,\mathrm{diag}(F'_h)\,S$ with S selecting
+    each hop's source box: a hop's flux depends on its source box only, so one
+    forward-mode pass gives every $F'_h$ (against N passes for a dense Jacobian)."""
+    src, _, _ = model.topology.hops
+    select = np.zeros((len(src), model.n_boxes))
+    select[np.arange(len(src)), src] = 1.0
+    _, dF = jax.jvp(lambda m: model.hop_fluxes(m, B), (n,), (jnp.ones_like(n),))
+    return (hop_changes(model) * dF[None, :]) @ jnp.asarray(select)
+
+
+SQUARINGS = 5  # exp(M) = T4(M / 32)^32: |M|/32 <~ 0.3 on the likelihood's steps (dt <~ 9), 1e-5 relative
+
+
+def _expm_taylor(M):
+    # Scaling and squaring with a fixed count (static shapes, no data-dependent loop).
+    A = M / 2.0**SQUARINGS
+    eye = jnp.eye(M.shape[0])
+    T = eye + A @ (eye + A @ (eye + A @ (eye + A / 4) / 3) / 2)
+    for _ in range(SQUARINGS):
+        T = T @ T
+    return T
+
+
+def linear_noise_covariance(model, path, B, duration, C0=None):
+    r"""C = P Cov(n) at the end of a mean-field `path` ((K+1, N) states at K equal steps
+    over model time `duration`, e.g. `granjax.inference`'s drains), from C0 (default 0:
+    an exactly known start, such as every bead in one box).
+
+    Each step freezes J and D at the step's midpoint and takes the exact solution of the
+    frozen equation (Van Loan's block exponential: with
+    $M = [[-J, D], [0, J^\top]]\,\Delta t$ and $e^M = [[\cdot, F_{12}], [0, F_{22}]]$,
+    $\Phi = F_{22}^\top$ and $C \to \Phi C \Phi^\top + \Phi F_{12}$), so fast modes that
+    an explicit step would make unstable relax to their stationary spread. Second order in
+    the step. Pure; jit/vmap/grad safe."""
+    N = path.shape[-1]
+    dt = duration / (path.shape[0] - 1)
+    zeros = jnp.zeros((N, N))
+
+    def step(C, ends):
+        n = 0.5 * (ends[0] + ends[1])
+        J = _flow_jacobian(model, n, B)
+        D = noise_matrix(model, n, B)
+        F = _expm_taylor(jnp.block([[-J, D], [zeros, J.T]]) * dt)
+        Phi = F[N:, N:].T
+        C = Phi @ C @ Phi.T + Phi @ F[:N, N:]
+        return 0.5 * (C + C.T), None
+
+    C, _ = jax.lax.scan(step, zeros if C0 is None else C0, (path[:-1], path[1:]))
+    return C

@@ -1,0 +1,136 @@
+"""The spread of a clustered start that stayed: the linear noise approximation along its
+drain, against a brute-force noise sum, the stationary Lyapunov solution and the
+product-form law it must reach, finite differences, and the exact jump process."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+
+import granjax as gj
+from granjax._inference import _likelihood as L
+from granjax.inference import Channels
+from granjax.model import tangent_basis
+from granjax._stochastic._linear_noise import _flow_jacobian
+from granjax.stochastic import experiment, linear_noise_covariance, noise_matrix
+
+
+def rk4_linear_noise(model, n0, B, S, steps):
+    """Reference: mean and covariance integrated together by classical RK4 at fine steps,
+    with the Jacobian by jax.jacfwd (dn = f dt, dC = (J C + C J^T + D) dt, C(0) = 0)."""
+    dt = S / steps
+    jac = jax.jacfwd(lambda n: model.vector_field(n, B))
+
+    def rhs(y):
+        n, C = y
+        J = jac(n)
+        return model.vector_field(n, B), J @ C + C @ J.T + noise_matrix(model, n, B)
+
+    def step(y, _):
+        k1 = rhs(y)
+        k2 = rhs(jax.tree_util.tree_map(lambda a, b: a + dt / 2 * b, y, k1))
+        k3 = rhs(jax.tree_util.tree_map(lambda a, b: a + dt / 2 * b, y, k2))
+        k4 = rhs(jax.tree_util.tree_map(lambda a, b: a + dt * b, y, k3))
+        return jax.tree_util.tree_map(lambda a, b1, b2, b3, b4: a + dt / 6 * (b1 + 2 * b2 + 2 * b3 + b4),
+                                      y, k1, k2, k3, k4), None
+
+    N = n0.shape[0]
+    (n, C), _ = jax.lax.scan(step, (n0, jnp.zeros((N, N))), None, length=steps)
+    return n, C
+
+
+def test_noise_matrix_is_the_sum_over_both_directions_of_every_wall():
+    # A row of 3 whose second wall is 30% higher: every wall (i, j) carries F(n_i; c_w B)
+    # from i to j and F(n_j; c_w B) back, each adding (e_j - e_i)(e_j - e_i)^T.
+    topology = gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.3], name="row")
+    model = gj.GranularModel(topology, gj.EggersFlux(A=0.7))
+    n, B = np.array([0.5, 0.2, 0.3]), 0.8
+    expected = np.zeros((3, 3))
+    for (i, j), c in zip([(0, 1), (1, 2)], [1.0, 1.3]):
+        e = np.zeros(3)
+        e[j], e[i] = 1.0, -1.0
+        F = 0.7 * np.array([n[i], n[j]]) ** 2 * np.exp(-9 * c * B * np.array([n[i], n[j]]) ** 2)
+        expected += (F[0] + F[1]) * np.outer(e, e)
+    D = np.asarray(noise_matrix(model, jnp.asarray(n), B))
+    np.testing.assert_allclose(D, expected, rtol=1e-14, atol=1e-16)
+    np.testing.assert_allclose(D.sum(axis=1), 0.0, atol=1e-16)  # beads are conserved
+    # The flow's Jacobian from the hops (one forward pass) is jax.jacfwd's.
+    np.testing.assert_allclose(np.asarray(_flow_jacobian(model, jnp.asarray(n), B)),
+                               np.asarray(jax.jacfwd(model.vector_field)(jnp.asarray(n), B)), rtol=1e-13, atol=1e-16)
+
+
+@pytest.mark.slow  # the default suite checks the scheme at rest (exact there) and its derivative
+def test_the_drains_covariance_matches_fine_rk4_during_the_transient():
+    # Ring of 4 at B = 0.6 for S = 120: the low boxes are still filling from the cluster.
+    # The likelihood's scheme (exact frozen-J steps on the 128-step stored drain) against
+    # RK4 on mean and covariance together at 2048 steps.
+    model = gj.GranularModel(gj.Topology.cyclic(4), gj.PowerFlux(alpha=2.0, beta=2.0))
+    B, S = 0.6, 120.0
+    path = L.drain_path(model, model.clustered_state(0), B, S)
+    C = np.asarray(linear_noise_covariance(model, path, B, S))
+    n_ref, C_ref = rk4_linear_noise(model, model.clustered_state(0), B, S, 2048)
+    np.testing.assert_allclose(np.asarray(path[-1]), np.asarray(n_ref), rtol=1e-6)
+    np.testing.assert_allclose(np.diagonal(C)[1:], np.diagonal(np.asarray(C_ref))[1:], rtol=5e-3)
+
+
+def test_long_shaking_reaches_the_stationary_covariance_of_the_product_form_law():
+    # Ring of 3 at B = 0.8, where the one-high cluster is stable: after a long time (its
+    # slowest mode decays at 0.044, so by S = 600 both mean and covariance have) the
+    # linear noise covariance from the exact start must solve J C + C J^T + D = 0 at the
+    # cluster (scipy's Lyapunov solver, on the tangent space) and, since equal walls
+    # satisfy detailed balance, equal the product-form law's: Q (Q^T diag(G'') Q)^-1 Q^T.
+    model = gj.GranularModel(gj.Topology.cyclic(3), gj.PowerFlux(alpha=2.0, beta=2.0))
+    B = 0.8
+    C = np.asarray(linear_noise_covariance(model, L.drain_path(model, model.clustered_state(0), B, 600.0), B, 600.0))
+    well = gj.equilibrium(model, B, jnp.array([0.9, 0.05, 0.05]))
+    assert bool(well.converged)
+    n = np.asarray(well.n)
+    Q = tangent_basis(3)
+    J = np.asarray(jax.jacfwd(model.vector_field)(jnp.asarray(n), B))
+    D = np.asarray(noise_matrix(model, jnp.asarray(n), B))
+    lyapunov = Q @ scipy.linalg.solve_continuous_lyapunov(Q.T @ J @ Q, -Q.T @ D @ Q) @ Q.T
+    g = 2 / n - 18 * B * n  # G'' = F'/F of the power law alpha = beta = 2, N = 3
+    product_form = Q @ np.linalg.inv(Q.T @ np.diag(g) @ Q) @ Q.T
+    np.testing.assert_allclose(C.sum(axis=1), 0.0, atol=1e-12)
+    np.testing.assert_allclose(C, lyapunov, rtol=2e-6, atol=1e-9)
+    np.testing.assert_allclose(lyapunov, product_form, rtol=1e-9, atol=1e-12)
+
+
+def test_linear_noise_covariance_is_differentiable_in_B_and_vmaps():
+    model = gj.GranularModel(gj.Topology.row(3), gj.PowerFlux(alpha=2.0, beta=2.0))
+    start = model.clustered_state(0)
+    spread = jax.jit(lambda B: jnp.trace(linear_noise_covariance(model, L.drain_path(model, start, B, 40.0, steps=32),
+                                                                 B, 40.0)))
+    B, h = 0.85, 1e-5
+    central = (spread(B + h) - spread(B - h)) / (2 * h)
+    np.testing.assert_allclose(jax.grad(spread)(B), central, rtol=1e-6)
+    batch = jax.vmap(spread)(jnp.array([0.8, B]))
+    np.testing.assert_allclose(batch[1], spread(B), rtol=1e-13)
+
+
+@pytest.mark.slow  # 40 s each: the full run law, twice
+@pytest.mark.parametrize("topology, B", [(gj.Topology.cyclic(4), 0.6), (gj.Topology.row(3), 0.9)])
+def test_a_kept_clusters_count_widths_are_the_jump_processes(topology, B):
+    # 400 exact jump-process runs (P = 600, every bead in box 0, T = 120 at A = 1, no
+    # spin-down): the variance of each low box's count against the likelihood's own
+    # width for that run (P / g at the last node). The relative error of a variance from
+    # 400 runs is ~7%; the product-form widths the likelihood used before were up to 1.9x
+    # too narrow here (ring of 4: box 2, which fills only through boxes 1 and 3).
+    P, T = 600, 120.0
+    counts = np.asarray(experiment(gj.GranularModel(topology, gj.EggersFlux(A=1.0)), P, start="clustered",
+                                   time=T, key=jax.random.key(3), runs=400, B=jnp.asarray([B])))[0]
+    assert np.all(counts[:, 0] > P / 2)  # every run kept its cluster
+    model = gj.GranularModel(topology, gj.PowerFlux(alpha=2.0, beta=2.0))
+    channels = Channels.of(topology)
+    box0 = channels.orbit[0]
+    widths = {}
+    for linear_noise in (True, False):
+        law = L.run_law(model, channels, P, B, True, T, 0.0, 2.0, use_spin_down=False, linear_noise=linear_noise)
+        widths[linear_noise] = P / np.asarray(law.g[box0])[-1]
+        mean = P * np.asarray(law.counted[box0])[-1]
+    low = slice(1, None)
+    np.testing.assert_allclose(counts.mean(axis=0)[low], mean[low], rtol=0.08)
+    ratio = counts.var(axis=0)[low] / widths[True][low]
+    assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
+    assert np.max(counts.var(axis=0)[low] / widths[False][low]) > 1.3
