@@ -116,7 +116,9 @@ def check_label_symmetry(data):
 PROPERTIES = [check_trajectory, check_ramp, check_jump, check_langevin, check_label_symmetry]
 
 
-@pytest.mark.parametrize("prop", PROPERTIES, ids=lambda f: f.__name__)
+# The default suite runs the short form of the cheaper three (ramp and label symmetry
+# cost 10 s each even short); all five run long with the slow tests.
+@pytest.mark.parametrize("prop", [check_trajectory, check_jump, check_langevin], ids=lambda f: f.__name__)
 def test_property_short(prop):
     SHORT(given(st.data())(prop))()
 

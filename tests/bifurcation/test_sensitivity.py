@@ -14,10 +14,11 @@ def _power_model(topology, alpha, beta):
     return gj.GranularModel(topology, gj.PowerFlux(alpha=alpha, beta=beta))
 
 
+@pytest.mark.slow  # 18-20 s each (the fold's Jacobian compiles everything); the default suite
+# keeps test_exported_call_inside_a_trace_runs_inline (B_bif and its jacfwd, closed form)
 @pytest.mark.parametrize("topology, alpha, beta", [
     (gj.Topology.cyclic(3), 2.0, 2.0),
-    # Another N compiles everything again (20 s): with the slow tests.
-    pytest.param(gj.Topology.cyclic(4), 1.7, 2.6, marks=pytest.mark.slow),
+    (gj.Topology.cyclic(4), 1.7, 2.6),
 ])
 def test_fold_jacobian_matches_central_differences_and_closed_forms(topology, alpha, beta):
     # The Jacobian comes from implicit differentiation of the Moore-Spence system; check

@@ -68,6 +68,7 @@ def test_saddle_is_continuous_through_the_transcritical_point():
     assert abs(float(_roots(3, 1.0).saddle) - 1 / 3) < 1e-12
 
 
+@pytest.mark.slow  # 11 s; the default suite differentiates line_roots through the likelihood's gradients
 def test_roots_differentiate_by_the_implicit_function_theorem():
     # dx/dB = -h_B / h_x at the root, from mpmath derivatives; forward and reverse mode.
     B = 0.85

@@ -91,9 +91,9 @@ def test_law_with_negative_flux_is_refused():
         build_problem(ds, flux=Leaky())
 
 
+@pytest.mark.slow  # 15 s each; the default suite keeps the generic path's pieces against closed forms (above)
 @pytest.mark.parametrize("N,counts,clustered", [
-    (3, [12, 580, 8], False), pytest.param(3, [12, 580, 8], True, marks=pytest.mark.slow),
-    pytest.param(2, [250, 350], False, marks=pytest.mark.slow)])
+    (3, [12, 580, 8], False), (3, [12, 580, 8], True), (2, [250, 350], False)])
 def test_likelihood_through_the_generic_path_equals_the_closed_forms(N, counts, clustered):
     generic = make_line(N, flux=GenericPower(jnp.asarray(2.0), jnp.asarray(2.1)))
     closed = make_line(N, 2.0, 2.1)
