@@ -40,17 +40,6 @@ def noise_matrix(model, n, B):
     return (E * F[None, :]) @ E.T
 
 
-def _flow_jacobian(model, n, B):
-    r"""The Jacobian of the mean-field flow, $J = E\,\mathrm{diag}(F'_h)\,S$ with S selecting
-    each hop's source box: a hop's flux depends on its source box only, so one
-    forward-mode pass gives every $F'_h$ (against N passes for a dense Jacobian)."""
-    src, _, _ = model.topology.hops
-    select = np.zeros((len(src), model.n_boxes))
-    select[np.arange(len(src)), src] = 1.0
-    _, dF = jax.jvp(lambda m: model.hop_fluxes(m, B), (n,), (jnp.ones_like(n),))
-    return (hop_changes(model) * dF[None, :]) @ jnp.asarray(select)
-
-
 SQUARINGS = 5  # exp(M) = T4(M / 32)^32: |M|/32 <~ 0.3 on the likelihood's steps (dt <~ 9), 1e-5 relative
 
 
@@ -81,7 +70,7 @@ def linear_noise_covariance(model, path, B, duration, C0=None):
 
     def step(C, ends):
         n = 0.5 * (ends[0] + ends[1])
-        J = _flow_jacobian(model, n, B)
+        J = jax.jacfwd(model.vector_field)(n, B)
         D = noise_matrix(model, n, B)
         F = _expm_taylor(jnp.block([[-J, D], [zeros, J.T]]) * dt)
         Phi = F[N:, N:].T

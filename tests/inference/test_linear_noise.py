@@ -12,7 +12,6 @@ import granjax as gj
 from granjax._inference import _likelihood as L
 from granjax.inference import Channels
 from granjax.model import tangent_basis
-from granjax._stochastic._linear_noise import _flow_jacobian
 from granjax.stochastic import experiment, linear_noise_covariance, noise_matrix
 
 
@@ -55,9 +54,6 @@ def test_noise_matrix_is_the_sum_over_both_directions_of_every_wall():
     D = np.asarray(noise_matrix(model, jnp.asarray(n), B))
     np.testing.assert_allclose(D, expected, rtol=1e-14, atol=1e-16)
     np.testing.assert_allclose(D.sum(axis=1), 0.0, atol=1e-16)  # beads are conserved
-    # The flow's Jacobian from the hops (one forward pass) is jax.jacfwd's.
-    np.testing.assert_allclose(np.asarray(_flow_jacobian(model, jnp.asarray(n), B)),
-                               np.asarray(jax.jacfwd(model.vector_field)(jnp.asarray(n), B)), rtol=1e-13, atol=1e-16)
 
 
 @pytest.mark.slow  # the default suite checks the scheme at rest (exact there) and its derivative
