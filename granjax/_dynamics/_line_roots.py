@@ -21,7 +21,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._core import bisect_sign_change, golden_minimum, newton_polish
+from .._core import bisect, bisect_sign_change, golden_minimum, newton_polish
 
 
 # Bracket halvings of the line's roots: from width <= 1/2 to below a double's resolution
@@ -74,7 +74,12 @@ def line_roots(rate, n_boxes: int, uniform_stable, *, bisections: int = BISECTIO
     # 60 golden-section steps shrink the bracket 0.618^60 ~ 3e-13 times.
     x_min = jax.lax.stop_gradient(golden_minimum(rate, jnp.asarray(1e-14), jnp.asarray(top), 60))
     exists = rate(x_min) < 0
-    x_c = newton_polish(rate, bisect_sign_change(rate, jnp.asarray(1e-300), x_min, bisections))
+    # The cluster's bracket is oriented by the physics, not by the sign at its left end:
+    # the nearly empty boxes fill (rate > 0 as x -> 0+). There the rate falls below the
+    # rounding of the terms it is made of (a projected rate on unequal walls: +-1e-22
+    # against fluxes of 1e-5), so its computed sign at x ~ 1e-300 is noise; trusting it
+    # sent the bisection to x_min and Newton's step on the flat rate to x ~ 1e7.
+    x_c = newton_polish(rate, bisect(lambda m: rate(m) > 0, jnp.asarray(1e-300), x_min, bisections))
     x_s = newton_polish(rate, bisect_sign_change(rate, x_min, jnp.asarray(top * (1 - 1e-12)), bisections))
     # Below the fold x_min is the ghost's bottleneck: polished as the root of the rate's
     # slope, so that its derivatives are exact too. Far below the fold (and for the pair

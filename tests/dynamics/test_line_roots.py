@@ -108,3 +108,20 @@ def test_far_below_the_fold_there_is_no_bottleneck():
     near = _roots(3, 0.72)  # just below B_sn = 0.7281: the ghost is an interior minimum
     assert not bool(near.exists) and bool(near.bottleneck)
     assert 0.05 < float(near.cluster) < 0.2
+
+
+def test_cluster_is_found_where_the_rate_near_zero_is_rounding_noise():
+    # A projected rate (unequal walls) is a difference of fluxes of order 1e-5; below the
+    # fraction floor (1e-12) its true value is under their rounding, and its computed sign
+    # there can come out negative. The cluster's bracket must not trust that sign: with
+    # -1e-22 as the rate below the floor, the cluster is still the 50-digit root (it went
+    # to x ~ -1e6 before).
+    N, B = 3, 1.3
+
+    def noisy(x):
+        return jnp.where(x < 1e-12, -1e-22, _rate(N, B, x))
+
+    r = gj.dynamics.line_roots(noisy, N, jnp.asarray(B) < 1.0)
+    assert bool(r.exists)
+    ref = _mp_root(N, B, float(r.cluster))
+    assert abs(float(r.cluster) - float(ref)) <= 1e-13 * float(ref)

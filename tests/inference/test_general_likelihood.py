@@ -243,3 +243,31 @@ def test_clustered_start_far_below_the_fold_has_a_finite_smooth_likelihood():
         h = 1e-5
         fd = (float(f(2.0 + h, B)) - float(f(2.0 - h, B))) / (2 * h)
         assert float(jax.jit(jax.jacfwd(ll))(2.0, B)) == pytest.approx(fd, rel=1e-4, abs=1e-6)
+
+
+def test_unequal_walls_every_channel_has_its_cluster_and_a_finite_run_law():
+    # A row of 3 whose right wall is 20% higher has three different channels; the one of
+    # the box behind the high wall has a projected rate that is rounding noise near x = 0.
+    # Over the hysteresis band and beyond, each channel's cluster must be the sign change
+    # of its rate from + to - that a brute-force grid finds, and the run law of both
+    # starts finite (the likelihood was NaN there, stalling every fit on these walls).
+    topology = gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.2], name="row")
+    model = gj.GranularModel(topology, gj.EggersFlux(A=1.0))
+    ch = Channels.of(topology)
+    grid = jnp.geomspace(1e-6, 1 / 3 * (1 - 1e-9), 20001)
+    for B in (0.85, 0.95, 1.05):
+        for i in range(len(ch.reps)):
+            line = ch.line(model, i)
+            x_c, _, exists = line_equilibria(line, B)
+            rate = np.asarray(jax.vmap(lambda x: line.root_function(x, B))(grid))
+            falls = np.flatnonzero((rate[:-1] > 0) & (rate[1:] <= 0))
+            assert bool(exists) and falls.size, (B, i)
+            lo, hi = float(grid[falls[0]]), float(grid[falls[0] + 1])
+            assert lo <= float(x_c) <= hi, (B, i, float(x_c), lo, hi)
+    law = jax.jit(jax.vmap(lambda b, cl: L.run_law(model, ch, 600.0, b, cl, 120.0, 0.5, 2.0)))
+    B = jnp.asarray([0.6, 0.85, 1.05, 1.05, 0.85, 0.6])
+    out = law(B, jnp.asarray([False, False, False, True, True, True]))
+    for name in ("log_p_uniform", "log_p_box", "log_p_escaped", "log_p_kept"):
+        assert np.all(np.isfinite(np.asarray(getattr(out, name)))), name
+    for log_w in out.log_w:
+        assert not np.any(np.isnan(np.asarray(log_w)))
