@@ -31,6 +31,10 @@ BISECTIONS = 56
 # Within this distance of the uniform state the saddle comes from the transcritical
 # normal form (see `line_roots`).
 NORMAL_FORM_RANGE = 1e-3
+# The rate's dip below zero must exceed this fraction of its size across the line to
+# count as a cluster (see `line_roots`): far above rounding (1e-16), far below any dip
+# a run could feel (a fold moves by ~1e-12 in B).
+ROUNDING = 1e-12
 
 
 class LineRoots(eqx.Module):
@@ -73,7 +77,13 @@ def line_roots(rate, n_boxes: int, uniform_stable, *, bisections: int = BISECTIO
     top = 1.0 / N
     # 60 golden-section steps shrink the bracket 0.618^60 ~ 3e-13 times.
     x_min = jax.lax.stop_gradient(golden_minimum(rate, jnp.asarray(1e-14), jnp.asarray(top), 60))
-    exists = rate(x_min) < 0
+    # A cluster exists where the rate dips below zero by more than its rounding. Below the
+    # fold a projected rate (a line the flow does not keep) is least at x -> 0, where it
+    # vanishes with the low boxes' mobility (~1e-19 at x ~ 1e-10 against ~1e-2 in
+    # between): its computed sign there is noise, and trusting it gave a "cluster" and a
+    # "saddle" at x ~ 1e-10 on a row with unequal walls at random B.
+    scale = jnp.maximum(jnp.maximum(jnp.abs(rate(0.25 * top)), jnp.abs(rate(0.5 * top))), jnp.abs(rate(0.75 * top)))
+    exists = rate(x_min) < -ROUNDING * jax.lax.stop_gradient(scale)
     # The cluster's bracket is oriented by the physics, not by the sign at its left end:
     # the nearly empty boxes fill (rate > 0 as x -> 0+). There the rate falls below the
     # rounding of the terms it is made of (a projected rate on unequal walls: +-1e-22

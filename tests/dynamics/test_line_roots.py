@@ -125,3 +125,21 @@ def test_cluster_is_found_where_the_rate_near_zero_is_rounding_noise():
     assert bool(r.exists)
     ref = _mp_root(N, B, float(r.cluster))
     assert abs(float(r.cluster) - float(ref)) <= 1e-13 * float(ref)
+
+
+def test_a_rate_that_vanishes_at_zero_with_noisy_sign_has_no_false_cluster():
+    # A projected rate vanishes with the low boxes' mobility as x -> 0 (~x^2 here), so
+    # below the fold it is least there, at the level of rounding: a negative rounding
+    # error must not make a cluster (it made one at x ~ 1e-10, at random B). Above the
+    # fold the cluster is still the 50-digit root of the rate.
+    N = 3
+
+    def vanishing(B):
+        return lambda x: jnp.where(x < 1e-9, -1e-22, x**2 * _rate(N, B, x))
+
+    for B in (0.5, 0.6, 0.7):  # B_sn = 0.7281
+        assert not bool(gj.dynamics.line_roots(vanishing(B), N, True).exists), B
+    r = gj.dynamics.line_roots(vanishing(0.8), N, True)
+    assert bool(r.exists)
+    ref = _mp_root(N, 0.8, float(r.cluster))
+    assert abs(float(r.cluster) - float(ref)) <= 1e-13 * float(ref)

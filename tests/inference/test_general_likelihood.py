@@ -250,7 +250,8 @@ def test_unequal_walls_every_channel_has_its_cluster_and_a_finite_run_law():
     # the box behind the high wall has a projected rate that is rounding noise near x = 0.
     # Over the hysteresis band and beyond, each channel's cluster must be the sign change
     # of its rate from + to - that a brute-force grid finds, and the run law of both
-    # starts finite (the likelihood was NaN there, stalling every fit on these walls).
+    # starts finite (the likelihood was NaN there, stalling every fit on these walls; the
+    # box behind the high wall's cluster was at x ~ 7e7).
     topology = gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.2], name="row")
     model = gj.GranularModel(topology, gj.EggersFlux(A=1.0))
     ch = Channels.of(topology)
@@ -264,9 +265,13 @@ def test_unequal_walls_every_channel_has_its_cluster_and_a_finite_run_law():
             assert bool(exists) and falls.size, (B, i)
             lo, hi = float(grid[falls[0]]), float(grid[falls[0] + 1])
             assert lo <= float(x_c) <= hi, (B, i, float(x_c), lo, hi)
+    # Below the fold a projected rate is least at x -> 0, where it is rounding noise: at
+    # random B of 0.55-0.75 a "cluster" and a "saddle" at x ~ 1e-10 made the uniform
+    # start's exit negative and its law NaN (92 of 401 B values). A fine scan of B, both
+    # starts, under vmap as the fit runs it.
     law = jax.jit(jax.vmap(lambda b, cl: L.run_law(model, ch, 600.0, b, cl, 120.0, 0.5, 2.0)))
-    B = jnp.asarray([0.6, 0.85, 1.05, 1.05, 0.85, 0.6])
-    out = law(B, jnp.asarray([False, False, False, True, True, True]))
+    B = np.linspace(0.5, 1.3, 81)
+    out = law(jnp.asarray(np.concatenate([B, B])), jnp.asarray(np.repeat([False, True], B.size)))
     for name in ("log_p_uniform", "log_p_box", "log_p_escaped", "log_p_kept"):
         assert np.all(np.isfinite(np.asarray(getattr(out, name)))), name
     for log_w in out.log_w:
