@@ -245,6 +245,7 @@ def test_clustered_start_far_below_the_fold_has_a_finite_smooth_likelihood():
         assert float(jax.jit(jax.jacfwd(ll))(2.0, B)) == pytest.approx(fd, rel=1e-4, abs=1e-6)
 
 
+@pytest.mark.slow  # 67 s; the default suite keeps line_roots' two rounding-noise tests
 def test_unequal_walls_every_channel_has_its_cluster_and_a_finite_run_law():
     # A row of 3 whose right wall is 20% higher has three different channels; the one of
     # the box behind the high wall has a projected rate that is rounding noise near x = 0.
