@@ -82,7 +82,7 @@ def line_roots(rate, n_boxes: int, uniform_stable, *, bisections: int = BISECTIO
     # vanishes with the low boxes' mobility (~1e-19 at x ~ 1e-10 against ~1e-2 in
     # between): its computed sign there is noise, and trusting it gave a "cluster" and a
     # "saddle" at x ~ 1e-10 on a row with unequal walls at random B.
-    scale = jnp.maximum(jnp.maximum(jnp.abs(rate(0.25 * top)), jnp.abs(rate(0.5 * top))), jnp.abs(rate(0.75 * top)))
+    scale = jnp.max(jnp.abs(jnp.stack([rate(jnp.asarray(q * top)) for q in (0.25, 0.5, 0.75)])))
     exists = rate(x_min) < -ROUNDING * jax.lax.stop_gradient(scale)
     # The cluster's bracket is oriented by the physics, not by the sign at its left end:
     # the nearly empty boxes fill (rate > 0 as x -> 0+). There the rate falls below the

@@ -31,7 +31,7 @@ def line_equilibria(line: ReactionLine, B):
 
 
 def _line_roots(line: ReactionLine, B) -> LineRoots:
-    return line_roots(lambda x: line.root_function(x, B), line.N, B < line.B_bif())
+    return line_roots(lambda x: line.root_function(x, B), line.N, line.uniform_stable(B))
 
 
 def uniform_exit(line: ReactionLine, saddle, delta):
@@ -627,7 +627,7 @@ def _channel_law(line, counts_P, B, clustered_start, langer):
         # Langer's N-1 dimensional prefactor over the 1-D one: the growth rate (time scale)
         # and the transverse curvatures at well and saddle (hazard), phased in with the
         # barrier P ΔΦ, since the marginal regimes (folds, B_bif) are the 1-D passage's.
-        below_bif = B < line.B_bif()
+        below_bif = line.uniform_stable(B)
         saddle_ok = exists & (clustered_start | below_bif)
         x_saddle = jnp.where(saddle_ok, x_s, jnp.where(exists, x_c, uniform))
         x_well = jnp.where(clustered_start, x_c, uniform)

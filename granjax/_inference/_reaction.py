@@ -28,6 +28,7 @@ on lines a mirror symmetry keeps, and an approximation elsewhere.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -153,12 +154,34 @@ class ReactionLine(eqx.Module):
         w = solve_spd_small(M_t, v_t)
         return (w @ flow_t) / (w @ v_t)
 
+    def force(self, x, B):
+        r"""$h/D = v^\top M^{+}\dot n$, the force along the line ($-\Phi'(x)$ with equal
+        walls): the drift without the mobility, which vanishes with the low boxes."""
+        n = self.state(jnp.maximum(x, MIN_FRACTION))
+        M_t, flow_t = self.mobility(n, B)
+        v_t = jnp.asarray(tangent_basis(self.N).T @ self.direction())
+        return solve_spd_small(M_t, v_t) @ flow_t
+
     def root_function(self, x, B):
         """A function with the sign and the roots of h (the line's equilibria), cheap to
-        evaluate: F(high) - F(x) with equal walls, h itself otherwise."""
-        if self.invariant or not self.equal:
+        evaluate and not vanishing at x -> 0 where h may: F(high) - F(x) with equal walls,
+        h itself on an invariant line, the `force` h/D otherwise (h there vanishes with
+        the mobility as x -> 0, so below the fold it was least at the rounding level at
+        x ~ 0 as well as at the ghost, and `line_roots` picked either at random)."""
+        if self.invariant:
             return self.h(x, B)
+        if not self.equal:
+            return self.force(x, B)
         return self.F(1 - (self.N - 1) * x, B) - self.F(x, B)
+
+    def uniform_stable(self, B):
+        """Whether the uniform state is stable along the line: B < B_bif with equal walls;
+        with unequal walls each line loses it at its own B (where the root function's
+        slope at 1/N changes sign; on a row of 3 with one wall 20% higher, at 1/1.2 for
+        the box behind it, where the full model's uniform state goes unstable too)."""
+        if self.equal:
+            return B < self.B_bif()
+        return jax.grad(lambda x: self.root_function(x, B))(jnp.asarray(1.0 / self.N)) < 0
 
 
 class Channels(eqx.Module):

@@ -277,3 +277,48 @@ def test_unequal_walls_every_channel_has_its_cluster_and_a_finite_run_law():
         assert np.all(np.isfinite(np.asarray(getattr(out, name)))), name
     for log_w in out.log_w:
         assert not np.any(np.isnan(np.asarray(log_w)))
+
+
+def test_force_along_a_line_is_minus_the_potentials_slope_and_has_the_rates_sign():
+    # With equal walls the force h/D along the line is -dPhi/dx of the product form,
+    # (N-1)(ln F(high) - ln F(x)) (Eggers: ln F = 2 ln n - N^2 B n^2). With unequal walls
+    # (no potential) it must keep h's sign, so that its roots are the line's equilibria.
+    row = gj.GranularModel(gj.Topology.row(4), gj.EggersFlux(A=1.0))
+    x = jnp.linspace(0.01, 0.24, 24)
+    for box in (0, 1):
+        line = line_of(row, box)
+        for B in (0.8, 1.2):
+            lnF = lambda n: 2 * jnp.log(n) - 16 * B * n**2  # noqa: E731
+            exact = 3 * (lnF(1 - 3 * x) - lnF(x))
+            np.testing.assert_allclose(np.asarray(jax.vmap(lambda v: line.force(v, B))(x)), np.asarray(exact),
+                                       rtol=1e-9, atol=1e-9)
+    high = gj.GranularModel(gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.2], name="row"), gj.EggersFlux(A=1.0))
+    x = jnp.linspace(0.002, 0.33, 300)
+    for box in (0, 1, 2):
+        line = line_of(high, box)
+        for B in (0.6, 0.9):
+            h = np.asarray(jax.vmap(lambda v: line.h(v, B))(x))
+            f = np.asarray(jax.vmap(lambda v: line.root_function(v, B))(x))
+            clear = np.abs(h) > 1e-12
+            assert np.all(np.sign(h[clear]) == np.sign(f[clear])), (box, B)
+
+
+@pytest.mark.slow  # 30 s
+def test_unequal_walls_likelihood_is_smooth_in_the_flux_shape():
+    # Below the fold of the box behind the low wall, the projected rate was least both at
+    # the ghost and (at the rounding level) at x -> 0: the bottleneck jumped between them
+    # with beta, and a clustered run's log-likelihood by ~0.47 (seen as a fit with a
+    # negative-curvature difference Hessian). Over a fine grid of beta it must now be
+    # smooth: second differences at the size of the grid's curvature, not jumps.
+    topology = gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.2], name="row")
+    ch = Channels.of(topology)
+    counts = jnp.asarray([490.0, 51.0, 59.0])
+
+    def ll(beta):
+        model = gj.GranularModel(topology, gj.PowerFlux(A=1.0, alpha=2.0, beta=beta))
+        return L.run_log_likelihood(model, ch, counts, 0.6946, True, 0, 115.0, 1.95, 2.0)
+
+    betas = 2.03 + np.linspace(-0.02, 0.02, 41)
+    values = np.asarray(jax.jit(jax.vmap(ll))(jnp.asarray(betas)))
+    assert np.all(np.isfinite(values))
+    assert np.max(np.abs(np.diff(values, 2))) < 1e-3, np.diff(values, 2)
