@@ -1,6 +1,8 @@
+import gc
 import os
 
 import jax
+import pytest
 
 
 jax.config.update("jax_enable_x64", True)
@@ -9,3 +11,28 @@ jax.config.update("jax_enable_x64", True)
 # call it in-process must not write there or share compiled state across tests: off unless
 # a test sets GRANJAX_CACHE_DIR itself.
 os.environ.setdefault("GRANJAX_CACHE_DIR", "")
+
+
+# Each program XLA compiles for the CPU holds about three memory maps until JAX's caches
+# drop it; a pytest worker that compiles for half an hour (the slow suite) reached 25,000
+# maps in 4 minutes and has died twice inside XLA's compiler (a segmentation fault; the
+# kernel's limit, vm.max_map_count, is 65,530). Past a budget of maps, the caches are
+# cleared after the test: the default suite never gets there, so it compiles nothing
+# twice.
+MAP_BUDGET = 30_000
+
+
+def _memory_maps() -> int:
+    try:
+        with open("/proc/self/maps") as maps:
+            return sum(1 for _ in maps)
+    except OSError:  # not Linux: no such limit to keep under
+        return 0
+
+
+@pytest.fixture(autouse=True)
+def _release_compiled_programs():
+    yield
+    if _memory_maps() > MAP_BUDGET:
+        jax.clear_caches()
+        gc.collect()
