@@ -30,8 +30,12 @@ def line_equilibria(line: ReactionLine, B):
     return roots.cluster, roots.saddle_below, roots.exists
 
 
-def _line_roots(line: ReactionLine, B) -> LineRoots:
-    return line_roots(lambda x: line.root_function(x, B), line.N, line.uniform_stable(B))
+def _line_roots(line: ReactionLine, B, uniform_stable=None) -> LineRoots:
+    # (`uniform_stable`: `line.uniform_stable(B)`, passed by a caller that needs it too;
+    # with unequal walls it is a derivative of the projected force.)
+    if uniform_stable is None:
+        uniform_stable = line.uniform_stable(B)
+    return line_roots(lambda x: line.root_function(x, B), line.N, uniform_stable)
 
 
 def uniform_exit(line: ReactionLine, saddle, delta):
@@ -289,8 +293,8 @@ def potential_at_nodes(line: ReactionLine, x, B):
     rule on the nodes), see `granjax._inference._reaction`."""
     if line.equal:
         return jax.vmap(lambda v: line.potential(v, B))(x)
-    force = jax.vmap(lambda v: -line.h(v, B) / line.diffusivity(v, B))(x)
-    steps = 0.5 * (force[1:] + force[:-1]) * jnp.diff(x)
+    force = jax.vmap(lambda v: line.force(v, B))(x)
+    steps = -0.5 * (force[1:] + force[:-1]) * jnp.diff(x)
     return jnp.concatenate([jnp.zeros(1), jnp.cumsum(steps)])
 
 
@@ -610,7 +614,8 @@ def _channel_law(line, counts_P, B, clustered_start, langer):
     N = line.N
     P = counts_P
     uniform = 1.0 / N
-    roots = _line_roots(line, B)
+    uniform_stable = line.uniform_stable(B)
+    roots = _line_roots(line, B, uniform_stable)
     x_c, x_s, exists = roots.cluster, roots.saddle_below, roots.exists
     delta = 0.5 / jnp.sqrt(P)
     # With no bottleneck (far below the fold; the pair below B_bif) a clustered start
@@ -627,8 +632,7 @@ def _channel_law(line, counts_P, B, clustered_start, langer):
         # Langer's N-1 dimensional prefactor over the 1-D one: the growth rate (time scale)
         # and the transverse curvatures at well and saddle (hazard), phased in with the
         # barrier P ΔΦ, since the marginal regimes (folds, B_bif) are the 1-D passage's.
-        below_bif = line.uniform_stable(B)
-        saddle_ok = exists & (clustered_start | below_bif)
+        saddle_ok = exists & (clustered_start | uniform_stable)
         x_saddle = jnp.where(saddle_ok, x_s, jnp.where(exists, x_c, uniform))
         x_well = jnp.where(clustered_start, x_c, uniform)
         barrier = P * (line.potential(x_saddle, B) - line.potential(x_well, B))

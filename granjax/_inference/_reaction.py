@@ -135,12 +135,18 @@ class ReactionLine(eqx.Module):
         M = (D * weights) @ D.T
         return Q.T @ M @ Q, Q.T @ self.model.vector_field(n, B)
 
+    def _projection(self, x, B):
+        """(w, v_t, flow_t) at n(x): w = M⁺v, the line's direction v and the flow, in the
+        tangent basis (fractions floored, so that the logarithmic means stay finite)."""
+        n = self.state(jnp.maximum(x, MIN_FRACTION))
+        M_t, flow_t = self.mobility(n, B)
+        v_t = jnp.asarray(tangent_basis(self.N).T @ self.direction())
+        return solve_spd_small(M_t, v_t), v_t, flow_t
+
     def diffusivity(self, x, B):
         r"""$D(x) = 1/(v^\top M^{+} v)$, the mobility of motion along the line."""
-        n = self.state(jnp.maximum(x, MIN_FRACTION))
-        M_t, _ = self.mobility(n, B)
-        v_t = jnp.asarray(tangent_basis(self.N).T @ self.direction())
-        return 1.0 / (v_t @ solve_spd_small(M_t, v_t))
+        w, v_t, _ = self._projection(x, B)
+        return 1.0 / (v_t @ w)
 
     def h(self, x, B):
         """dx/dt along the line: the flow's low-box component where the line is invariant,
@@ -148,19 +154,14 @@ class ReactionLine(eqx.Module):
         if self.invariant:
             low = (self.box + 1) % self.N
             return self.model.vector_field(self.state(x), B)[low]
-        n = self.state(jnp.maximum(x, MIN_FRACTION))
-        M_t, flow_t = self.mobility(n, B)
-        v_t = jnp.asarray(tangent_basis(self.N).T @ self.direction())
-        w = solve_spd_small(M_t, v_t)
+        w, v_t, flow_t = self._projection(x, B)
         return (w @ flow_t) / (w @ v_t)
 
     def force(self, x, B):
         r"""$h/D = v^\top M^{+}\dot n$, the force along the line ($-\Phi'(x)$ with equal
         walls): the drift without the mobility, which vanishes with the low boxes."""
-        n = self.state(jnp.maximum(x, MIN_FRACTION))
-        M_t, flow_t = self.mobility(n, B)
-        v_t = jnp.asarray(tangent_basis(self.N).T @ self.direction())
-        return solve_spd_small(M_t, v_t) @ flow_t
+        w, _, flow_t = self._projection(x, B)
+        return w @ flow_t
 
     def root_function(self, x, B):
         """A function with the sign and the roots of h (the line's equilibria), cheap to
