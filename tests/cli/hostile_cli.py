@@ -15,8 +15,8 @@ import sys
 import tempfile
 
 
-def _files(folder):
-    """Small malformed CSVs in `folder`; returns their paths by name."""
+def _files(folder, write=True):
+    """Small malformed CSVs in `folder` (written unless `write` is false); returns their paths by name."""
     rows = {
         "wrong_columns.csv": "freq,start,count_1,count_2\n25,uniform,300,300\n",
         "negative.csv": "frequency_hz,start,count_1,count_2\n25,uniform,-3,603\n",
@@ -34,15 +34,17 @@ def _files(folder):
     paths = {}
     for name, text in rows.items():
         path = os.path.join(folder, name)
-        with open(path, "w") as f:
-            f.write(text)
+        if write:
+            with open(path, "w") as f:
+                f.write(text)
         paths[name] = path
     return paths
 
 
-def cases(folder):
-    """(action, argv, fragment of the expected message) for every malformed invocation."""
-    f = _files(folder)
+def cases(folder, write=True):
+    """(action, argv) for every malformed invocation; `write=False` only names the files
+    (for test ids at collection, before any folder exists)."""
+    f = _files(folder, write)
     missing = os.path.join(folder, "missing.csv")
     no_dir = os.path.join(folder, "no", "such", "x.png")
     shipped = "data/seed_N3_simulated.csv"

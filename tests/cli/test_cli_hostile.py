@@ -18,10 +18,10 @@ def folder(tmp_path_factory):
 
 
 def _ids(folder="F"):
-    return [" ".join(argv).replace(folder, "F")[:70] for _, argv in hostile_cli.cases(folder)]
+    return [" ".join(argv).replace(folder, "F")[:70] for _, argv in hostile_cli.cases(folder, write=False)]
 
 
-@pytest.mark.parametrize("index", range(len(hostile_cli.cases("/tmp/x"))),
+@pytest.mark.parametrize("index", range(len(hostile_cli.cases("/tmp/x", write=False))),
                          ids=_ids("/tmp/x"))
 def test_malformed_invocation_is_one_line_status_2(folder, index):
     action, argv = hostile_cli.cases(folder)[index]
@@ -35,7 +35,7 @@ def test_malformed_invocation_is_one_line_status_2(folder, index):
 
 def test_twenty_per_action():
     counts = {}
-    for action, _ in hostile_cli.cases("/tmp/x"):
+    for action, _ in hostile_cli.cases("/tmp/x", write=False):
         counts[action] = counts.get(action, 0) + 1
     assert counts == {a: 20 for a in ("fit", "sweep", "simulate", "flow", "ramp", "bifurcation", "sensitivity")}
 
@@ -104,6 +104,7 @@ def test_internal_failure_is_status_1_and_debug_shows_the_traceback(capsys, monk
         cli.main(["--debug", "sweep", "--B", "0.5"])
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_json_is_printed_before_the_plot_is_drawn(capsys, monkeypatch, tmp_path):
     # A plot that fails after the computation must not lose the JSON.
     import granjax.plots as gp
