@@ -23,7 +23,7 @@ NAMESPACES = {
     "model": {"AbstractFlux", "B_from_experiment", "EggersFlux", "FrequencyMap", "GranularModel", "PowerFlux",
               "STANDARD_GRAVITY", "STARTS", "TOPOLOGIES", "Topology", "automorphisms", "equal_walls", "flux_derivative",
               "line_is_invariant", "mass_residual", "orbit_states", "subset_orbits", "tangent_basis", "tangent_jacobian"},
-    "dynamics": {"Equilibrium", "Ramp", "STARTS", "STATUS_NAMES", "Settled", "Stability", "default_chunk_size",
+    "dynamics": {"DEFAULT_T_MAX", "Equilibrium", "Ramp", "STARTS", "STATUS_NAMES", "Settled", "Stability", "default_chunk_size",
                  "default_direction", "default_lanes", "default_ramp_threshold", "equilibrium", "first_crossing", "initial_state",
                  "largest_fraction", "LineRoots", "line_roots", "ramp", "settle", "settle_many", "stability", "stability_label", "sweep",
                  "trajectory"},

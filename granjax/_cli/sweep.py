@@ -26,7 +26,8 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=seed, default=0, help="seed of the uniform start's 1e-6 perturbation")
     p.add_argument("--rtol", type=positive, default=1e-8, help="ODE relative tolerance")
     p.add_argument("--atol", type=positive, default=1e-10, help="ODE absolute tolerance")
-    p.add_argument("--t-max", type=positive, default=1e7, help="longest integration time (model units)")
+    p.add_argument("--t-max", type=positive, default=None,
+                   help="longest integration time (model units; default granjax.dynamics.DEFAULT_T_MAX, 1e9)")
     p.add_argument("--chunk-size", type=integer(low=1), default=None, help="elements per compiled call (default: 32 x lanes: 4096 on CPU, 524288 on GPU)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", metavar="FILE", help="draw the largest fraction against B to FILE (PNG)")
@@ -65,7 +66,8 @@ def run(args) -> int:
     show = (not args.quiet) and len(all_B) > (args.chunk_size or gj.dynamics.default_chunk_size())
     progress = Progress("granjax sweep", len(all_B), enabled=show)
     result = gj.sweep(model, all_B, n0, chunk_size=args.chunk_size, progress=progress,
-                      rtol=args.rtol, atol=args.atol, t_max=args.t_max)
+                      rtol=args.rtol, atol=args.atol,
+                      t_max=gj.dynamics.DEFAULT_T_MAX if args.t_max is None else args.t_max)
     converged = result.converged & result.stable
     n_bad = int((~converged).sum())
     if n_bad:
@@ -75,6 +77,14 @@ def run(args) -> int:
                                       "fall like exp(-N^2 B n^2)): raise --t-max",
                 "max ODE steps reached": "raise the step limit or loosen --rtol/--atol"}
         detail = "; ".join(f"{k}: {v}" + (f" ({hint[k]})" if k in hint else "") for k, v in counts.items())
+        # Several clusters that exchange beads only over near-empty boxes coarsen on times
+        # that grow like 1/F(cluster) ~ exp(N^2 B n^2): no practical t_max ends that, and
+        # the state at t_max is the metastable one a shaking of finite duration shows.
+        timed_out = np.array([gj.dynamics.STATUS_NAMES[int(s)] == "time limit reached" for s in result.status])
+        several = timed_out & ((np.asarray(result.final) > 2.0 / model.n_boxes).sum(axis=-1) >= 2)
+        if several.any():
+            detail += (f"; of those, {int(several.sum())} hold several clusters (two or more boxes "
+                       f"above 2/N of the beads) still coarsening at t_max: a metastable state")
         print(f"granjax sweep: {n_bad} of {len(all_B)} elements did not reach a stable equilibrium: "
               f"{detail} (see 'status' in --json)", file=sys.stderr)
     if args.json:

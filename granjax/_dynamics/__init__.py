@@ -8,7 +8,7 @@ from .._core import lazy_exports
 
 EXPORTS = {  # module -> names; granjax.dynamics re-exports them all
     "._equilibria": ("Equilibrium", "equilibrium", "Stability", "stability", "stability_label",),
-    "._integrate": ("STATUS_NAMES", "Settled", "settle", "trajectory",),
+    "._integrate": ("DEFAULT_T_MAX", "STATUS_NAMES", "Settled", "settle", "trajectory",),
     "._lanes": ("default_lanes", "settle_many",),
     "._line_roots": ("LineRoots", "line_roots",),
     "._ramp": ("Ramp", "first_crossing", "ramp", "default_direction", "default_ramp_threshold",),
@@ -24,6 +24,7 @@ if TYPE_CHECKING:
         stability_label as stability_label,
     )
     from ._integrate import (
+        DEFAULT_T_MAX as DEFAULT_T_MAX,
         STATUS_NAMES as STATUS_NAMES,
         Settled as Settled,
         settle as settle,

@@ -28,6 +28,14 @@ STATUS_TIME_LIMIT = 1  # t_max reached before the flow came to rest
 STATUS_MAX_STEPS = 2  # the ODE solver ran out of steps
 STATUS_NOT_AN_ATTRACTOR = 3  # at rest, but not at a stable equilibrium Newton confirms
 STATUS_SOLVER_FAILED = 4  # the ODE solver failed (step size collapse, non-finite values)
+# The default longest integration time. A cluster's near-empty boxes drain like 1/t
+# (F ~ n^2 there, so F' -> 0): a ring of 6 from the uniform state at B = 1.05-2.3 ends
+# within 4e-7 of its single cluster at t = 1e7 but comes to rest only at ~1e8. Elements
+# that rest sooner stop at their event, so a longer limit costs only the ones still
+# moving: several clusters that coarsen over near-empty boxes (a row of 8 at B > 2),
+# which take ~1e4 steps per 1e9 time units.
+DEFAULT_T_MAX = 1e9
+
 STATUS_NAMES = {
     STATUS_STEADY: "steady",
     STATUS_TIME_LIMIT: "time limit reached",
@@ -172,7 +180,7 @@ def settle(
     B,
     n0,
     *,
-    t_max: float = 1e7,
+    t_max: float = DEFAULT_T_MAX,
     rtol: float = 1e-8,
     atol: float = 1e-10,
     steady_tol: float = 1e-7,

@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 
 from .._core import check_fractions, check_positive_B, refuse_derivatives, require_x64
-from ._integrate import NOT_DIFFERENTIABLE, STATUS_SOLVER_FAILED, Settled, _conclude_round, _field, check_settle_options
+from ._integrate import DEFAULT_T_MAX, NOT_DIFFERENTIABLE, STATUS_SOLVER_FAILED, Settled, _conclude_round, _field, check_settle_options
 from .._model import GranularModel, mass_residual
 
 
@@ -185,7 +185,7 @@ def settle_many(
     lanes: int | None = None,
     service: int | None = None,
     patience: int = 32,
-    t_max: float = 1e7,
+    t_max: float = DEFAULT_T_MAX,
     rtol: float = 1e-8,
     atol: float = 1e-10,
     steady_tol: float = 1e-7,
@@ -232,7 +232,7 @@ def settle_many(
     return (out, stats) if with_stats else out
 
 
-def _settle_groups(model, B, n0, count, *, lanes=None, service=None, patience=32, t_max=1e7, rtol=1e-8,
+def _settle_groups(model, B, n0, count, *, lanes=None, service=None, patience=32, t_max=DEFAULT_T_MAX, rtol=1e-8,
                    atol=1e-10, steady_tol=1e-7, max_steps=100_000, max_kicks=None, kick_min=1e-6, kick_max=1e-3,
                    constrain=lambda x: x):
     """The engine on G independent groups (one per device in a sharded sweep): B (G, m),

@@ -56,3 +56,30 @@ def test_bad_arguments_are_named(args, message):
     done = granjax("sweep", *args, check=False)
     assert done.returncode == 2
     assert message in done.stderr
+
+
+@pytest.mark.slow
+def test_a_ring_of_six_swept_past_B_bif_rests_or_says_why():
+    # Issue 14: `sweep --boxes 6 --B 0.2:3:120` flagged 86 of 120 elements "time limit
+    # reached" (t_max was 1e7): single clusters whose empty boxes drain like 1/t. With the
+    # default t_max (1e9) they rest; what still moves at t_max is several clusters that
+    # exchange beads over near-empty boxes (a coarsening slower than any practical t_max),
+    # and the summary says so for each such element.
+    import numpy as np
+
+    out = granjax("sweep", "--boxes", "6", "--topology", "cyclic", "--B", "0.2:3:120", "--json")
+    data = json.loads(out.stdout)
+    status, final = np.array(data["status"]), np.array(data["final"])
+    assert (status == "steady").sum() >= 100
+    assert set(status) <= {"steady", "time limit reached"}
+    np.testing.assert_allclose(final.sum(axis=1), 1.0, atol=1e-12)
+    assert (final >= 0).all()
+    steady = status == "steady"
+    B = np.array(data["B"])
+    # Uniform below B_bif = 1, one cluster (> 0.99 of the beads) above it.
+    np.testing.assert_allclose(final[steady & (B < 1)], 1 / 6, atol=1e-10)
+    assert (final[steady & (B > 1)].max(axis=1) > 0.99).all()
+    several = (~steady) & ((final > 2 / 6).sum(axis=1) >= 2)
+    assert several.sum() >= 1
+    assert f"{(~steady).sum()} of 120 elements did not reach a stable equilibrium" in out.stderr
+    assert f"of those, {several.sum()} hold several clusters" in out.stderr and "metastable" in out.stderr

@@ -140,3 +140,31 @@ def test_sharded_sweep_is_identical_to_single_device(tmp_path):
         assert done.stdout.strip() == str(devices)
         outputs[devices] = np.load(path)
     np.testing.assert_array_equal(outputs[1], outputs[2])
+
+
+def test_a_cluster_whose_empty_boxes_drain_like_one_over_t_comes_to_rest_by_default():
+    # Issue 14: a ring of 6 swept from the uniform state flagged 86 of 120 elements
+    # "time limit reached" at t_max = 1e7. Past B_bif the uniform state breaks into one
+    # cluster, whose near-empty boxes drain like 1/t (F ~ n^2 there): at t = 1e7 they are
+    # still ~4e-7 above their equilibrium (steady_tol 1e-7), at rest only by ~1e8. The
+    # default t_max (1e9) reaches that rest, at the cluster the wall balance fixes
+    # independently: every box has the same flux, F(n_e) = F(1 - 5 n_e) for the five
+    # near-empty boxes (a 1-D root in mpmath).
+    import mpmath as mp
+
+    ring6 = gj.GranularModel(gj.Topology.cyclic(6))
+    start = np.full(6, 1 / 6) + np.array([3e-3, 0, 0, -3e-3, 0, 0])
+    B = np.array([1.05, 1.6])
+    r = gj.sweep(ring6, B, np.repeat(start[None], 2, 0))
+    assert gj.dynamics.DEFAULT_T_MAX == 1e9
+    assert r.converged.all() and r.stable.all() and (np.asarray(r.status) == 0).all()
+    # They came to rest after t = 1e7, where the old limit stopped them.
+    assert (np.asarray(r.time) > 1e7).all() and (np.asarray(r.time) < 1e9).all()
+    mp.mp.dps = 40
+    for b, final in zip(B, np.asarray(r.final)):
+        F = lambda n: n**2 * mp.exp(-36 * mp.mpf(b) * n**2)  # noqa: E731
+        n_e = mp.findroot(lambda x: F(x) - F(1 - 5 * x), mp.exp(-18 * mp.mpf(b)))
+        expected = np.full(6, float(n_e))
+        expected[np.argmax(final)] = float(1 - 5 * n_e)
+        # Newton stops at |step| < 1e-15 (atol), so the 3e-13 boxes at B = 1.6 carry ~1e-19.
+        np.testing.assert_allclose(final, expected, rtol=1e-8, atol=1e-18)
