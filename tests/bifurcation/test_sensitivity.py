@@ -55,6 +55,7 @@ def test_fold_jacobian_matches_central_differences_and_closed_forms(topology, al
     np.testing.assert_allclose(grad_B_sn, jac[0], rtol=1e-10)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_closed_forms_at_eggers():
     # B_sn and B_bif are proportional to alpha; B_bif = alpha N^(beta-2) / beta, so at
     # alpha = beta = 2, N = 3: dB_bif/dalpha = 1/2, dB_bif/dbeta = ln 3 - 1/2.

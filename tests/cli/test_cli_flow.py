@@ -16,6 +16,7 @@ def run_json(capsys, argv):
     return json.loads(capsys.readouterr().out)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_flow_json_and_plot(capsys, tmp_path):
     png = tmp_path / "flow.png"
     out = run_json(capsys, ["flow", "--boxes", "3", "--B", "0.78", "--resolution", "8", "--refine", "2",
@@ -54,6 +55,7 @@ def test_flow_row_topology(capsys):
     assert len(out["equilibria"]) == 1
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_ramp_json_and_plot(capsys, tmp_path):
     png = tmp_path / "ramp.png"
     out = run_json(capsys, ["ramp", "--boxes", "3", "--B", "0.5:1.5", "--rate", "1e-3", "--points", "1001",

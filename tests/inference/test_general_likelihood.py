@@ -31,9 +31,8 @@ def _shipped(name):
     return ds, beta, rate * t_off, args
 
 
-@pytest.mark.parametrize("name, spin", [
-    ("N3", True),
-    *(pytest.param(name, spin, marks=pytest.mark.slow) for name, spin in [("N3", False), ("N2", True), ("N2", False)])])
+@pytest.mark.slow  # compile-bound (21 s): keeps the default suite under 5 minutes
+@pytest.mark.parametrize("name, spin", [("N3", True), ("N3", False), ("N2", True), ("N2", False)])
 def test_general_path_equals_the_line_model_where_they_coincide(name, spin):
     # The pair and the ring of 3 keep the one-high line invariant: there the general
     # likelihood with Langer's prefactor switched off (the line model's rates) must be the
@@ -146,6 +145,7 @@ def _row_runs():
     return counts
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_unknown_start_box_is_the_average_over_boxes():
     # With the start box unknown the likelihood is the mean of the known-box likelihoods
     # (each box a start with probability 1/N): an exact identity of the mixture.

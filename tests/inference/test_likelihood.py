@@ -220,6 +220,7 @@ def test_switch_time_mixture_matches_sampling():
         assert abs(model - sampled.mean()) < 4 * sampled.std() / np.sqrt(len(sampled)) + 0.01 * sampled.std()
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_uniform_exit_is_smooth_through_B_bif_and_vmaps():
     delta = 0.5 / np.sqrt(600.0)
 

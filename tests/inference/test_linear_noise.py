@@ -93,6 +93,7 @@ def test_long_shaking_reaches_the_stationary_covariance_of_the_product_form_law(
     np.testing.assert_allclose(lyapunov, product_form, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_linear_noise_covariance_is_differentiable_in_B_and_vmaps():
     model = gj.GranularModel(gj.Topology.row(3), gj.PowerFlux(alpha=2.0, beta=2.0))
     start = model.clustered_state(0)

@@ -70,6 +70,7 @@ def test_effective_sample_size_of_an_ar1_chain():
     assert abs(ratio / ((1 - phi) / (1 + phi)) - 1) < 0.15, ratio
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_a_step_size_far_too_large_is_caught():
     z, info = run_nuts(_gaussian, 3, chains=2, draws=40, warmup=0, step_size=50.0, seed=2)
     assert info["divergences"] > 0

@@ -157,6 +157,7 @@ def test_user_law_gradient_matches_finite_differences():
     assert np.isfinite(g) and g == pytest.approx(fd, rel=1e-5, abs=1e-6)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_cli_flux_errors_are_named(tmp_path):
     def run(*extra):
         return subprocess.run([sys.executable, "-m", "granjax", "fit", "data/seed_N3_simulated.csv", "--json", *extra],

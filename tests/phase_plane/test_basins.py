@@ -150,6 +150,7 @@ def test_separatrix_is_the_settled_boundary_fine(name, B):
 
 # ---- adaptive rays: the second, independent area near B = 1 ---------------------------
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_rays_find_thin_arms_and_agree_with_separatrices(separatrices):
     # At B = 0.98 a quarter of the ring's basin is three arms ~1e-4 wide along the
     # symmetry lines; uniform angles miss them, the refined rays must not. (The row's

@@ -14,6 +14,7 @@ def ring3():
     return gj.GranularModel(gj.Topology.cyclic(3), gj.EggersFlux())
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_first_two_moments_match_jump_process_at_P600():
     # B = 0.5 is far from switching (the uniform state is the only attractor). 1,500 runs
     # each; means within 5 combined standard errors, standard deviations within 10 %

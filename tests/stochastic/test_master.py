@@ -48,6 +48,7 @@ def test_product_form_is_the_generator_null_vector(topology, P, B):
     assert np.allclose(pi, master_stationary(me, B), atol=1e-9, rtol=0)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_unequal_walls_have_no_product_form_but_the_master_equation_works():
     model = model_of(gj.Topology.from_walls(3, [(0, 1), (1, 2), (2, 0)], [1.0, 1.0, 2.0]))
     with pytest.raises(ValueError, match="needs equal walls"):
