@@ -158,13 +158,20 @@ def golden_start(point, a, b, guess_of):
     return a, b, c, d, fc, fd, aux_c, aux_d
 
 
-def golden_steps(point, state, iterations: int):
-    """`iterations` golden-section steps (one evaluation each) from `state`."""
+def golden_steps(point, state, iterations: int, *, fresh: bool = False):
+    """`iterations` golden-section steps from `state`: one evaluation each, the interior
+    point that stays reused; with `fresh`, both interior points evaluated again from the
+    bracket each step (two evaluations; see `golden_minimum`)."""
 
     def body(_, state):
         a, b, c, d, fc, fd, aux_c, aux_d = state
+        if fresh:
+            c, d = b - GOLDEN * (b - a), a + GOLDEN * (b - a)
+            (fc, aux_c), (fd, aux_d) = point(c, aux_c), point(d, aux_d)
         left = fc < fd  # the minimum lies in [a, d]: c becomes the new d
         a, b = jnp.where(left, a, c), jnp.where(left, d, b)
+        if fresh:
+            return a, b, c, d, fc, fd, aux_c, aux_d
         new = jnp.where(left, b - GOLDEN * (b - a), a + GOLDEN * (b - a))
         f_new, aux_new = point(new, _where(left, aux_c, aux_d))
         c, d = jnp.where(left, new, d), jnp.where(left, c, new)
@@ -184,25 +191,22 @@ def golden_best(state):
 
 def golden_minimum(f, a, b, iterations: int):
     """Where the unimodal f is least on [a, b]: the midpoint of the bracket after
-    `iterations` golden-section steps.
+    `iterations` golden-section steps that evaluate both interior points afresh
+    (`golden_steps(fresh=True)`).
 
     Not differentiable: the point comes from comparisons only, so f is compared, never
     differentiated (stop_gradient): in reverse mode a zero cotangent times an infinite
-    derivative of f at a trial point would be NaN. Both interior points are evaluated
-    afresh each step (twice the evaluations of `golden_steps`, which reuses one): this
-    is the scheme the likelihood's line roots were tested with. Built on `golden_steps`,
-    its result moved (by 1e-12, and by 6e-7 at the flat minimum of the pair's pitchfork),
-    which shifted the fits' optima within their tolerance and, at runs exactly at
-    B = B_bif, made the likelihood's gradient NaN (a degeneracy of the pitchfork that
-    this scheme does not hit at the shipped data's start, not one it removes).
+    derivative of f at a trial point would be NaN. Fresh evaluations (twice the work of
+    reusing one) are the scheme the likelihood's line roots were tested with: with
+    reuse the interior points drift from the bracket by rounding, the result moved (by
+    1e-12, and by 6e-7 at the flat minimum of the pair's pitchfork), which shifted the
+    fits' optima within their tolerance and, at runs exactly at B = B_bif, made the
+    likelihood's gradient NaN (a degeneracy of the pitchfork that this scheme does not
+    hit at the shipped data's start, not one it removes).
     """
     f = lambda s, _f=f: jax.lax.stop_gradient(_f(s))  # noqa: E731
-
-    def body(_, bracket):
-        lo, hi = bracket
-        c, d = hi - GOLDEN * (hi - lo), lo + GOLDEN * (hi - lo)
-        left = f(c) < f(d)
-        return jnp.where(left, lo, c), jnp.where(left, d, hi)
-
-    lo, hi = jax.lax.fori_loop(0, iterations, body, (a, b))
-    return 0.5 * (lo + hi)
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    unset = jnp.full((), jnp.inf, dtype=jnp.result_type(a, b, float))  # replaced at the first step
+    state = (a, b, a, b, unset, unset, (), ())
+    a, b, *_ = golden_steps(lambda s, _: (f(s), ()), state, iterations, fresh=True)
+    return 0.5 * (a + b)

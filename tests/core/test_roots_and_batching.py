@@ -101,6 +101,21 @@ def test_golden_section_finds_the_minimum_and_carries_its_solution():
     assert float(g) == 0.0
 
 
+def test_fresh_golden_steps_keep_the_bracket_exactly_golden():
+    # With fresh evaluations the interior points are recomputed from the bracket, so each
+    # step leaves exactly [a, d] or [c, b] and the width after k steps is GOLDEN^k of the
+    # start to rounding. Both schemes keep the minimum of |s - 0.3| on [0, 1] (a kink:
+    # comparisons stay exact down to the last steps, unlike a flat quadratic minimum).
+    point = lambda s, _: (jnp.abs(s - 0.3), ())  # noqa: E731
+    for fresh in (True, False):
+        state = golden_start(point, jnp.asarray(0.0), jnp.asarray(1.0), lambda s: ())
+        a, b, *_ = golden_steps(point, state, 40, fresh=fresh)
+        assert float(a) <= 0.3 <= float(b)
+        np.testing.assert_allclose(float(b - a), (0.5 * (np.sqrt(5) - 1)) ** 40, rtol=1e-6)
+    x = golden_minimum(lambda s: jnp.abs(s - 0.3), jnp.asarray(0.0), jnp.asarray(1.0), 40)
+    assert abs(float(x) - 0.3) < 0.6 * (0.5 * (np.sqrt(5) - 1)) ** 40
+
+
 def test_pad_rows_repeats_the_last_row_and_keeps_the_array_type():
     x = np.arange(6.0).reshape(3, 2)
     padded = pad_rows(x, round_up(3, 4))
