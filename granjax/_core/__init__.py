@@ -21,6 +21,7 @@ from ._linalg import (
     classify_eigenvalues as classify_eigenvalues,
     eig as eig,
     eigvals as eigvals,
+    solve_small as solve_small,
 )
 from ._roots import (
     bisect as bisect,

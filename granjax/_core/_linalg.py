@@ -1,4 +1,5 @@
-"""Nonsymmetric eigen-decompositions that run on every backend.
+"""Small dense linear algebra: solves and nonsymmetric eigen-decompositions that run on
+every backend.
 
 XLA implements the general (nonsymmetric) eigenproblem on CPU only. The tangent
 Jacobians granjax classifies are tiny ((N-1) x (N-1)), so on an accelerator they are sent
@@ -15,6 +16,33 @@ import numpy as np
 
 def _on_host() -> bool:
     return jax.default_backend() != "cpu"
+
+
+def solve_small(A, b):
+    """x = A^{-1} b for a small square A: Gaussian elimination with partial pivoting,
+    unrolled (N is static; above 12, `jnp.linalg.solve`). A singular A gives non-finite
+    entries, as LAPACK's does. Unrolled, XLA fuses it into the caller's loop body (the
+    rest test runs once per integration step of every lane), where LAPACK's solve is a
+    separate custom call per step."""
+    N = b.shape[0]
+    if N > 12:
+        return jnp.linalg.solve(A, b)
+    M = jnp.concatenate([A, b[:, None]], axis=1)
+    rows = jnp.arange(N)
+    for k in range(N - 1):
+        p = k + jnp.argmax(jnp.abs(M[k:, k]))
+        rk, rp = M[k], M[p]
+        M = M.at[k].set(rp)
+        M = jnp.where((rows == p)[:, None] & (p != k), rk[None, :], M)
+        factors = M[k + 1:, k] / M[k, k]
+        M = M.at[k + 1:].add(-factors[:, None] * M[k][None, :])
+    x = [None] * N
+    for k in range(N - 1, -1, -1):
+        s = M[k, N]
+        for j in range(k + 1, N):
+            s = s - M[k, j] * x[j]
+        x[k] = s / M[k, k]
+    return jnp.stack(x)
 
 
 def eigvals(J, *, host: bool | None = None):

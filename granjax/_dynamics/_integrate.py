@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from .._core import (as_float64, check_count, check_fractions, check_positive_B, check_tolerance, eig,
-                     refuse_derivatives, require_x64)
+                     compiled, refuse_derivatives, require_x64, solve_small)
 from ._equilibria import equilibrium, stability
 from .._model import GranularModel, mass_residual, tangent_basis, tangent_jacobian
 
@@ -71,17 +71,26 @@ def _field(t, y, args):
     return model.vector_field(y, B)
 
 
-def _at_rest(t, y, args, **kwargs):
-    # At rest when the Newton step to the nearest equilibrium is below `tol`: it
-    # measures the distance to the rest point in state space, whatever the flux scale.
-    # (A threshold on |dn/dt| either sits below the integrator's noise floor, which is
-    # ~rtol·|n|·|λ|, or fires at once from a dense cluster where every flux is tiny.)
-    # Near a fold ghost the Jacobian is nearly singular and the step is large, so slow
-    # passages are not mistaken for rest; unstable rest points are handled by kicks.
-    model, B, tol = args[0], args[1], args[2]
-    r = mass_residual(y, (model, B))
-    step = jnp.linalg.solve(jax.jacfwd(mass_residual)(y, (model, B)), r)
+def near_rest(model, B, y, f, tol):
+    """The rest test of `settle` and `settle_many`: the Newton step to the nearest
+    equilibrium, from `y` where dn/dt = `f`, is finite and below `tol` (max-norm).
+
+    It measures the distance to the rest point in state space, whatever the flux scale.
+    (A threshold on |dn/dt| either sits below the integrator's noise floor, which is
+    ~rtol·|n|·|λ|, or fires at once from a dense cluster where every flux is tiny.)
+    Near a fold ghost the Jacobian is nearly singular and the step is large, so slow
+    passages are not mistaken for rest; unstable rest points are handled by kicks.
+    `f` is passed in because the lanes already hold it (Tsit5's last stage).
+    """
+    r = jnp.concatenate([f[:-1], jnp.sum(y, keepdims=True) - 1.0])  # mass_residual, from f
+    step = solve_small(jax.jacfwd(mass_residual)(y, (model, B)), r)
     return jnp.all(jnp.isfinite(step)) & (jnp.max(jnp.abs(step)) < tol)
+
+
+def _at_rest(t, y, args, **kwargs):
+    # diffrax's event form of `near_rest`.
+    model, B, tol = args[0], args[1], args[2]
+    return near_rest(model, B, y, model.vector_field(y, B), tol)
 
 
 def _kick_direction(model: GranularModel, n, B):
@@ -214,6 +223,18 @@ def settle(
     n0 = check_fractions("settle", "n0", n0, N, atol=1e-9)
     model, B, n0 = refuse_derivatives((model, B, n0), NOT_DIFFERENTIABLE.format(where="settle"))
     max_kicks = N if max_kicks is None else max_kicks
+    options = dict(t_max=float(t_max), rtol=float(rtol), atol=float(atol), steady_tol=float(steady_tol),
+                   max_steps=int(max_steps), max_kicks=int(max_kicks), kick_min=float(kick_min),
+                   kick_max=float(kick_max))
+    return _settle(model, B, jnp.asarray(n0), options)
+
+
+@compiled  # an eager call would otherwise trace and compile its loop again every time (3-4 s)
+def _settle(model, B, n0, options):
+    # `options` (Python numbers) are static: one program per model structure and options.
+    t_max, rtol, atol, steady_tol = options["t_max"], options["rtol"], options["atol"], options["steady_tol"]
+    max_steps, max_kicks = options["max_steps"], options["max_kicks"]
+    kick_min, kick_max = options["kick_min"], options["kick_max"]
     term = diffrax.ODETerm(_field)
     solver = diffrax.Tsit5()
     controller = diffrax.PIDController(rtol=rtol, atol=atol)
@@ -253,7 +274,6 @@ def settle(
     def cond(carry):
         return carry[3]
 
-    n0 = jnp.asarray(n0)
     zero = jnp.asarray(0.0)
     init = (
         n0,
@@ -279,6 +299,11 @@ def settle(
     )
 
 
+def _driven_field(t, y, args):
+    model, drive = args
+    return model.vector_field(y, drive(t) if callable(drive) else drive)
+
+
 def trajectory(model: GranularModel, B, n0, ts, *, rtol: float = 1e-8, atol: float = 1e-10,
                max_steps: int = 100_000):
     """States at the times `ts` (increasing, from t=0) of the flow from `n0` at `B`.
@@ -290,18 +315,18 @@ def trajectory(model: GranularModel, B, n0, ts, *, rtol: float = 1e-8, atol: flo
     N = model.n_boxes
     n0 = check_fractions("trajectory", "n0", n0, N, atol=1e-9)
     ts = as_float64("trajectory", "ts", ts)
-    drive = B if callable(B) else (lambda t, _B=check_positive_B("trajectory", B): _B)
-
-    def field(t, y, args):
-        return model.vector_field(y, drive(t))
-
+    drive = B if callable(B) else check_positive_B("trajectory", B)
+    # A module-level field with the drive in `args`: diffrax's compiled solve is then
+    # found again on the next call (a closure made here is a new function each call,
+    # and each call compiled anew, ~2 s).
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(field),
+        diffrax.ODETerm(_driven_field),
         diffrax.Tsit5(),
         t0=0.0,
         t1=ts[-1],
         dt0=None,
         y0=jnp.asarray(n0),
+        args=(model, drive),
         saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
         max_steps=max_steps,

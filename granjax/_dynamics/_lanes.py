@@ -47,8 +47,9 @@ import jax
 import jax.numpy as jnp
 
 from .._core import check_fractions, check_positive_B, refuse_derivatives, require_x64
-from ._integrate import DEFAULT_T_MAX, NOT_DIFFERENTIABLE, STATUS_SOLVER_FAILED, Settled, _conclude_round, _field, check_settle_options
-from .._model import GranularModel, mass_residual
+from ._integrate import (DEFAULT_T_MAX, NOT_DIFFERENTIABLE, STATUS_SOLVER_FAILED, Settled, _conclude_round, _field,
+                         check_settle_options, near_rest)
+from .._model import GranularModel
 
 
 # Lane phases (`outcome`): FRESH and RUNNING step; the positive ones wait for service.
@@ -73,38 +74,6 @@ def default_lanes() -> int:
     lanes keep the tail (the last, slowest elements) cheap; 128 beat 64 and 256 on the
     seed sweep. On a GPU a step costs about the same for any batch up to many thousands."""
     return 128 if jax.default_backend() == "cpu" else 16384
-
-
-def _solve_small(A, b):
-    """x = A^{-1} b for a small square A: Gaussian elimination with partial pivoting,
-    unrolled (N is static). A singular A gives non-finite entries, as LAPACK's does."""
-    N = b.shape[0]
-    if N > 12:
-        return jnp.linalg.solve(A, b)
-    M = jnp.concatenate([A, b[:, None]], axis=1)
-    rows = jnp.arange(N)
-    for k in range(N - 1):
-        p = k + jnp.argmax(jnp.abs(M[k:, k]))
-        rk, rp = M[k], M[p]
-        M = M.at[k].set(rp)
-        M = jnp.where((rows == p)[:, None] & (p != k), rk[None, :], M)
-        factors = M[k + 1:, k] / M[k, k]
-        M = M.at[k + 1:].add(-factors[:, None] * M[k][None, :])
-    x = [None] * N
-    for k in range(N - 1, -1, -1):
-        s = M[k, N]
-        for j in range(k + 1, N):
-            s = s - M[k, j] * x[j]
-        x[k] = s / M[k, k]
-    return jnp.stack(x)
-
-
-def _at_rest_fast(model, B, y, f, steady_tol):
-    """`settle`'s rest test (Newton step to the nearest equilibrium below `steady_tol`),
-    reusing f = dn/dt at y (the FSAL stage)."""
-    r = jnp.concatenate([f[:-1], jnp.sum(y, keepdims=True) - 1.0])
-    step = _solve_small(jax.jacfwd(mass_residual)(y, (model, B)), r)
-    return jnp.all(jnp.isfinite(step)) & (jnp.max(jnp.abs(step)) < steady_tol)
 
 
 def _tsit5_step(model, B, dt, y0, f0):
@@ -160,7 +129,7 @@ def _advance(model, B, lane, controller, steady_tol, max_steps):
     y_new = jnp.where(keep, y1, y)
     f_new = jnp.where(keep, f1, lane["f"])
     steps = lane["round_steps"] + 1
-    rest = (keep | fresh) & _at_rest_fast(model, B, jnp.where(fresh, y, y_new), jnp.where(fresh, lane["f"], f_new),
+    rest = (keep | fresh) & near_rest(model, B, jnp.where(fresh, y, y_new), jnp.where(fresh, lane["f"], f_new),
                                           steady_tol)
     failed = result != diffrax.RESULTS.successful
     outcome = jnp.select(

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import granjax as gj
-from granjax._dynamics._lanes import _prev_ulps, _solve_small, settle_many
+from granjax._dynamics._lanes import _prev_ulps, settle_many
 
 
 T_MAX = 1e5  # short enough that B = 5 from (0.9, 0.1, 0) hits the time limit
@@ -116,19 +116,6 @@ def test_defaults_are_settles():
     for name, p in inspect.signature(gj.settle).parameters.items():
         if p.kind is inspect.Parameter.KEYWORD_ONLY:
             assert ours[name].default == p.default, name
-
-
-@pytest.mark.parametrize("N", [2, 3, 8])
-def test_small_solve_matches_numpy(N):
-    rng = np.random.default_rng(N)
-    A = rng.normal(size=(N, N))
-    A[0, 0] = 0.0  # needs a row swap
-    b = rng.normal(size=N)
-    solve = jax.jit(_solve_small)
-    np.testing.assert_allclose(np.asarray(solve(jnp.asarray(A), jnp.asarray(b))), np.linalg.solve(A, b),
-                               rtol=1e-10, atol=1e-12)
-    singular = np.ones((N, N))
-    assert not np.all(np.isfinite(np.asarray(solve(jnp.asarray(singular), jnp.asarray(b)))))
 
 
 def test_prev_ulps_is_repeated_nextafter():
