@@ -36,3 +36,25 @@ def _release_compiled_programs():
     if _memory_maps() > MAP_BUDGET:
         jax.clear_caches()
         gc.collect()
+
+
+@pytest.fixture
+def count_compiles():
+    """`count_compiles(fn)`: how many programs XLA compiles while `fn()` runs (JAX's own
+    compile event), for tests that a repeated call reuses its program."""
+
+    def count(fn):
+        events = []
+
+        def listener(event, duration, **kwargs):
+            if event == "/jax/core/compile/backend_compile_duration":
+                events.append(duration)
+
+        jax.monitoring.register_event_duration_secs_listener(listener)
+        try:
+            fn()
+        finally:
+            jax.monitoring.unregister_event_duration_listener(listener)
+        return len(events)
+
+    return count

@@ -23,7 +23,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._core import (as_float64, check_positive_B, golden_best, golden_start, golden_steps, implicit_root,
+from .._core import (as_float64, check_positive_B, compiled, golden_best, golden_start, golden_steps, implicit_root,
                      newton_system, require_x64)
 from ._continuation import Branch, _H, _sigma_min, _solve_equilibrated, correct
 from .._model import GranularModel, mass_residual
@@ -83,7 +83,8 @@ def locate_fold(model: GranularModel, B_guess, n_guess, v_guess, *, max_steps: i
     for name, x in (("n_guess", n_guess), ("v_guess", v_guess)):
         if x.shape != (N,):
             raise ValueError(f"`locate_fold({name}=...)` must have shape ({N},), got {x.shape}.")
-    return _locate_fold(model, n_guess, B_guess, v_guess, max_steps=max_steps, rtol=rtol, atol=atol)
+    # A compiled program: eager, Newton's loop would be traced and compiled again each call.
+    return _locate_fold_program(model, n_guess, B_guess, v_guess, (int(max_steps), float(rtol), float(atol)))
 
 
 def _locate_fold(model, n_guess, B_guess, v_guess, *, max_steps=50, rtol=1e-14, atol=1e-15) -> Fold:
@@ -101,6 +102,12 @@ def _locate_fold(model, n_guess, B_guess, v_guess, *, max_steps=50, rtol=1e-14, 
     residual = jnp.max(jnp.abs(_fold_residual(y, args)))
     converged = jnp.all(jnp.isfinite(y)) & (residual < 1e-12)
     return Fold(B=y[N], n=y[:N], v=y[N + 1:], converged=converged, residual=residual)
+
+
+@compiled
+def _locate_fold_program(model, n_guess, B_guess, v_guess, options):
+    max_steps, rtol, atol = options  # static
+    return _locate_fold(model, n_guess, B_guess, v_guess, max_steps=max_steps, rtol=rtol, atol=atol)
 
 
 def sigma_min(model: GranularModel, B, n):

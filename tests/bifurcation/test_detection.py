@@ -428,3 +428,12 @@ def test_branch_and_stability_count_unstable_directions_alike(diagram3):
     direct = jax.jit(jax.vmap(lambda b, y: gj.stability(model, b, y).n_unstable))(B, n)
     assert len(B) > 30 and set(u.tolist()) >= {0, 1}
     np.testing.assert_array_equal(np.asarray(direct), u)
+
+
+def test_repeated_locate_fold_calls_compile_nothing_new(count_compiles):
+    # Eager, Newton's loop was traced and compiled again on every call (~0.5 s each).
+    model = gj.GranularModel(gj.Topology.cyclic(3))
+    fold = gj.single_peak_fold(model)
+    first = gj.locate_fold(model, 0.72, fold.n, fold.v)
+    assert count_compiles(lambda: gj.locate_fold(model, 0.74, fold.n, fold.v).B.block_until_ready()) == 0
+    np.testing.assert_allclose(float(first.B), float(fold.B), rtol=1e-12)

@@ -7,23 +7,7 @@ import numpy as np
 import granjax as gj
 
 
-def _count_compiles(fn):
-    # XLA backend compilations while `fn` runs (JAX's own monitoring event).
-    events = []
-
-    def listener(event, duration, **kwargs):
-        if event == "/jax/core/compile/backend_compile_duration":
-            events.append(duration)
-
-    jax.monitoring.register_event_duration_secs_listener(listener)
-    try:
-        fn()
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
-    return len(events)
-
-
-def test_repeated_eager_calls_compile_nothing_new():
+def test_repeated_eager_calls_compile_nothing_new(count_compiles):
     # Each eager `settle` traced and compiled its loop afresh (a closure per call: 3-4 s
     # a call, and, over a loop of calls, the worker's memory maps until LLVM could not
     # allocate), and `trajectory` its diffrax solve (~2 s). A second call at another B,
@@ -39,8 +23,8 @@ def test_repeated_eager_calls_compile_nothing_new():
         gj.settle(model, b, n0).final.block_until_ready()
         gj.trajectory(model, b, n0, ts)[0].block_until_ready()
     Bs = (0.95, jnp.asarray(1.2))
-    assert _count_compiles(lambda: [gj.settle(model, b, n0).final.block_until_ready() for b in Bs]) == 0
-    assert _count_compiles(lambda: [gj.trajectory(model, b, n0, ts)[0].block_until_ready() for b in Bs]) == 0
+    assert count_compiles(lambda: [gj.settle(model, b, n0).final.block_until_ready() for b in Bs]) == 0
+    assert count_compiles(lambda: [gj.trajectory(model, b, n0, ts)[0].block_until_ready() for b in Bs]) == 0
     eager = np.stack([np.asarray(gj.settle(model, b, n0).final) for b in Bs])
     batched = jax.jit(jax.vmap(lambda b: gj.settle(model, b, n0).final))(jnp.asarray([0.95, 1.2]))
     np.testing.assert_allclose(eager, np.asarray(batched), rtol=1e-12, atol=1e-15)
