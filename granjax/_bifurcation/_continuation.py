@@ -19,7 +19,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .._core import as_float64, check_positive_B, classify_eigenvalues, eigvals, require_x64
+from .._core import as_float64, check_positive_B, classify_eigenvalues, compiled, eigvals, require_x64
 from .._model import GranularModel, mass_residual, tangent_jacobian
 
 
@@ -184,7 +184,9 @@ def continuation(
         raise ValueError(
             f"`continuation(tangent_guess=...)` must have shape ({N + 1},), got {tangent_guess.shape}."
         )
-    return _continuation(model, n0, B0, settings, tangent_guess)
+    # A compiled program: eager, the continuation's loops were traced and compiled again
+    # on every call (1.6 s each).
+    return _continuation_program(model, n0, B0, settings, tangent_guess)
 
 
 def _continuation(model, n0, B0, settings, tangent_guess) -> Branch:
@@ -243,3 +245,6 @@ def _continuation(model, n0, B0, settings, tangent_guess) -> Branch:
     valid = jnp.arange(S) < jnp.where(ok0, i, 0)
     return Branch(B=Bb, n=nb, tangent=tb, n_unstable=ub, eigenvalue_near_zero=eb, sigma_min=sb, residual=rb,
                   valid=valid, n_valid=jnp.sum(valid), converged=ok0 & ~failed)
+
+
+_continuation_program = compiled(_continuation)

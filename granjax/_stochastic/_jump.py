@@ -253,6 +253,12 @@ def simulate_jump(model, B, counts0, ts, *, key, method: str = "exact", epsilon:
     ts, B = _segments(ts, B, where)
     if is_concrete(m0):
         check_model_rates(where, model, B, int(np.asarray(m0).sum()))
+    return _jump_program(model, m0, ts, B, key, method, float(epsilon))
+
+
+@compiled  # eager, the scan below (a closure per call) was traced and compiled on every call
+def _jump_program(model, m0, ts, B, key, method, epsilon):
+    N = model.n_boxes
     P = jnp.sum(m0).astype(jnp.float64)
     src, dst, wall = model.topology.hops
     delta = np.zeros((len(src), N), dtype=np.int64)

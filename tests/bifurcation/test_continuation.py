@@ -107,3 +107,20 @@ def test_bad_input_names_the_value():
         gj.ContinuationSettings(ds_max=0.0)
     with pytest.raises(TypeError, match="float64"):
         gj.continuation(model, 1.0, jnp.array([0.5, 0.5], dtype=jnp.float32), SETTINGS)
+
+
+def test_repeated_eager_continuation_compiles_nothing_new(count_compiles):
+    # Eager, continuation's loops were traced and compiled again on every call (1.6 s).
+    # A second call from another start must reuse the program; every point it records is
+    # an equilibrium of the model.
+    model = gj.GranularModel(gj.Topology.cyclic(3))
+    gj.continuation(model, 0.8, jnp.array([0.35, 0.33, 1 - 0.68])).B.block_until_ready()
+    out = []
+    assert count_compiles(lambda: out.append(
+        gj.continuation(model, 0.9, jnp.array([0.36, 0.32, 0.32])))) == 0
+    branch = out[0]
+    ok = np.asarray(branch.valid)
+    n, B = np.asarray(branch.n)[ok], np.asarray(branch.B)[ok]
+    assert len(B) > 10
+    residual = jax.vmap(model.vector_field)(jnp.asarray(n), jnp.asarray(B))
+    assert float(jnp.max(jnp.abs(residual))) < 1e-10

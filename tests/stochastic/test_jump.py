@@ -199,3 +199,17 @@ def test_tau_leaping_moments_at_large_P_match_exact():
     assert np.all(np.abs(exact.mean(0) - leap.mean(0)) < 5 * se)
     assert np.all(np.abs(leap.std(0) / exact.std(0) - 1) < 0.09)
     assert float(tau.events.mean()) < 0.05 * 6.0 * 6 * P * float(model.flux(jnp.asarray(1 / 3), 0.8, 3))
+
+
+def test_repeated_eager_simulate_jump_compiles_nothing_new(count_compiles):
+    # Eager, the jump process's scan (a closure per call) was traced and compiled on
+    # every call (~0.5 s). A second call at another B and key must reuse the program,
+    # and conserve the beads.
+    model = gj.GranularModel(gj.Topology.cyclic(3))
+    ts = jnp.linspace(0.0, 5.0, 6)
+    c0 = jnp.array([200, 200, 200])
+    simulate_jump(model, 0.8, c0, ts, key=jax.random.key(0)).counts.block_until_ready()
+    path = []
+    assert count_compiles(lambda: path.append(
+        simulate_jump(model, 0.9, c0, ts, key=jax.random.key(1)).counts.block_until_ready())) == 0
+    assert (np.asarray(path[0]).sum(axis=1) == 600).all() and (np.asarray(path[0]) >= 0).all()
