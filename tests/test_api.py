@@ -82,9 +82,13 @@ def test_public_names_are_exactly_the_pinned_set():
     import granjax
 
     assert set(granjax.__all__) == TOP_LEVEL | set(NAMESPACES)
+    # dir() (tab completion) offers the same names, not a front door's own imports.
+    public = lambda module: {n for n in dir(module) if not n.startswith("_")}  # noqa: E731
+    assert public(granjax) == TOP_LEVEL | set(NAMESPACES)
     for space, names in NAMESPACES.items():
         module = importlib.import_module(f"granjax.{space}")
         assert set(module.__all__) == names, space
+        assert public(module) == names, space
         assert getattr(granjax, space) is module
         for name in names:
             assert getattr(module, name) is not None, (space, name)

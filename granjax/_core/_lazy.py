@@ -32,6 +32,9 @@ def lazy_exports(name: str, anchor: str, exports: dict[str, tuple[str, ...]]):
         return value
 
     def __dir__():
-        return sorted(set(namespace) | set(module_of))
+        # What the front door exports, plus the module's dunders: not the names it
+        # imports for itself (TYPE_CHECKING, lazy_exports, ...), which tab completion
+        # would otherwise offer as API.
+        return sorted(set(module_of) | {k for k in namespace if k.startswith("__")})
 
     return __getattr__, __dir__, sorted(module_of)
