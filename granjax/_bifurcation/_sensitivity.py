@@ -81,12 +81,18 @@ def single_peak_fold(model: GranularModel, *, settings: ContinuationSettings | N
         raise RuntimeError("`single_peak_fold`: no B_bif found (F'(1/N; B) = 0 did not converge).")
     B_bif = float(B_bif)
     if settings is None:
-        settings = ContinuationSettings(B_min=B_bif / 60, B_max=1.5 * B_bif, ds_max=B_bif / 30)
+        # As arrays, not Python floats: a float field is static to the compiled program,
+        # so each flux law (each B_bif) would compile it again (~7 s a call).
+        B_range = (B_bif / 60, 1.5 * B_bif)
+        settings = ContinuationSettings(B_min=jnp.asarray(B_range[0]), B_max=jnp.asarray(B_range[1]),
+                                        ds_max=jnp.asarray(B_bif / 30))
+    else:
+        B_range = (settings.B_min, settings.B_max)
     fold = _first_fold(model, jnp.asarray(B_bif, dtype=jnp.float64), settings, eps)
     if not bool(fold.converged):
         raise RuntimeError(
             f"`single_peak_fold` found no fold on the single-peak branch for B in "
-            f"[{settings.B_min:g}, {settings.B_max:g}]."
+            f"[{float(B_range[0]):g}, {float(B_range[1]):g}]."
         )
     return fold
 

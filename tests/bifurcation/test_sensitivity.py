@@ -87,3 +87,14 @@ def test_exported_call_inside_a_trace_runs_inline(tmp_path, monkeypatch):
     np.testing.assert_allclose(inline, reference, rtol=1e-13)
     np.testing.assert_allclose(inline, B * (np.log(3) - 1 / 2.5), rtol=1e-12)
     assert list((tmp_path / "exported").glob("*.bin"))
+
+
+def test_single_peak_fold_for_another_law_compiles_nothing_new(count_compiles):
+    # Its default continuation settings are derived from B_bif; as Python floats they were
+    # static to the compiled program, so every flux law compiled it again (~7 s a call).
+    # B_sn is proportional to alpha for F = A n^alpha exp(-N^2 B n^beta) (n^alpha
+    # factors out of the fold conditions up to the scale of B): 2.2/2.0 = 1.1.
+    first = gj.single_peak_fold(_power_model(gj.Topology.cyclic(3), 2.0, 2.0))
+    out = []
+    assert count_compiles(lambda: out.append(gj.single_peak_fold(_power_model(gj.Topology.cyclic(3), 2.2, 2.0)))) == 0
+    np.testing.assert_allclose(float(out[0].B) / float(first.B), 1.1, rtol=1e-10)
