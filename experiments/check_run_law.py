@@ -36,11 +36,9 @@ from fit_geometries import GEOMETRIES  # noqa: E402
 
 
 def run_law(model, channels, P, B, clustered, T, linear_noise=True):
-    # The likelihood's law of one run's end state (inference-layer internals: this script
-    # inspects them, the fit never needs to).
-    from granjax._inference._likelihood import run_law as law
-
-    return law(model, channels, P, B, clustered, T, 0.0, 2.0, use_spin_down=False, linear_noise=linear_noise)
+    # The likelihood's law of one run's end state, without spin-down (A t_off = 0).
+    return gj.inference.run_law(model, channels, P, B, clustered, T, 0.0, 2.0, use_spin_down=False,
+                                linear_noise=linear_noise)
 
 
 def main():

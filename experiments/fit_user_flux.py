@@ -26,13 +26,26 @@ import sys  # noqa: E402
 import time  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax._cli._common import to_jsonable  # noqa: E402
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import fit_coverage  # noqa: E402  (the same design and simulator)
 from user_flux_law import ScaledEggers, SoftWall  # noqa: E402
 
 C_TRUE = 0.6
+
+
+def to_jsonable(x):
+    """Arrays and numpy scalars as lists and floats, non-finite numbers as null."""
+    if isinstance(x, dict):
+        return {str(k): to_jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [to_jsonable(v) for v in x]
+    if hasattr(x, "tolist"):
+        return to_jsonable(np.asarray(x).tolist())
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
 B_BIF_TRUE = float(SoftWall(c=C_TRUE).uniform_instability_B(3))
 TRUTH = {"c": C_TRUE, "kappa": B_BIF_TRUE * 25.0**2, "rate": 1.0, "spin_down": 0.5}
 

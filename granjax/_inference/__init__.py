@@ -11,7 +11,7 @@ EXPORTS = {  # module -> names; granjax.inference re-exports them all
     "._comparison": ("K_WARN", "Elpd", "fit_generalized_pareto", "psis_log_weights", "psis_loo", "waic", "compare",),
     "._design": ("TARGETS", "Design", "design_runs", "run_information", "problem_with_runs",),
     "._posterior": ("MAX_R_HAT", "MIN_ESS_PER_CHAIN", "Prior", "default_prior", "Posterior", "PosteriorCheckError", "sample_posterior", "run_nuts", "split_r_hat", "effective_sample_size", "check_diagnostics", "derived_draws", "pointwise_log_likelihood", "summarize",),
-    "._likelihood": ("line_equilibria", "run_log_likelihood",),
+    "._likelihood": ("line_equilibria", "RunLaw", "run_law", "run_log_likelihood",),
     "._reaction": ("ReactionLine", "Channels", "line_of",),
 }
 
@@ -76,6 +76,8 @@ if TYPE_CHECKING:
     )
     from ._likelihood import (
         line_equilibria as line_equilibria,
+        RunLaw as RunLaw,
+        run_law as run_law,
         run_log_likelihood as run_log_likelihood,
     )
     from ._reaction import (
