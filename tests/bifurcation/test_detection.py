@@ -432,8 +432,14 @@ def test_branch_and_stability_count_unstable_directions_alike(diagram3):
 
 def test_repeated_locate_fold_calls_compile_nothing_new(count_compiles):
     # Eager, Newton's loop was traced and compiled again on every call (~0.5 s each).
+    # From the seed's rough fold (n ~ 0.1255 in two boxes, B ~ 0.73, v ~ (-2, 1, 1)) it
+    # refines to the 50-digit mpmath fold, and a second call from another guess
+    # compiles nothing.
     model = gj.GranularModel(gj.Topology.cyclic(3))
-    fold = gj.single_peak_fold(model)
-    first = gj.locate_fold(model, 0.72, fold.n, fold.v)
-    assert count_compiles(lambda: gj.locate_fold(model, 0.74, fold.n, fold.v).B.block_until_ready()) == 0
-    np.testing.assert_allclose(float(first.B), float(fold.B), rtol=1e-12)
+    n = jnp.array([1 - 2 * 0.125, 0.125, 0.125])
+    v = jnp.array([-2.0, 1.0, 1.0])
+    first = gj.locate_fold(model, 0.72, n, v)
+    out = []
+    assert count_compiles(lambda: out.append(gj.locate_fold(model, 0.74, n, v).B.block_until_ready())) == 0
+    B_mp, _ = mp_fold(3, 2, 2)
+    np.testing.assert_allclose([float(first.B), float(out[0])], float(B_mp), rtol=1e-12)

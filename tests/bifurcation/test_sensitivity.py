@@ -89,6 +89,7 @@ def test_exported_call_inside_a_trace_runs_inline(tmp_path, monkeypatch):
     assert list((tmp_path / "exported").glob("*.bin"))
 
 
+@pytest.mark.slow  # 8 s of compilation: keeps the default suite under 5 minutes
 def test_single_peak_fold_for_another_law_compiles_nothing_new(count_compiles):
     # Its default continuation settings are derived from B_bif; as Python floats they were
     # static to the compiled program, so every flux law compiled it again (~7 s a call).

@@ -1,8 +1,8 @@
 """Eager `settle` and `trajectory` calls reuse their compiled programs."""
 
-import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.optimize import brentq
 
 import granjax as gj
 
@@ -25,7 +25,9 @@ def test_repeated_eager_calls_compile_nothing_new(count_compiles):
     Bs = (0.95, jnp.asarray(1.2))
     assert count_compiles(lambda: [gj.settle(model, b, n0).final.block_until_ready() for b in Bs]) == 0
     assert count_compiles(lambda: [gj.trajectory(model, b, n0, ts)[0].block_until_ready() for b in Bs]) == 0
-    eager = np.stack([np.asarray(gj.settle(model, b, n0).final) for b in Bs])
-    batched = jax.jit(jax.vmap(lambda b: gj.settle(model, b, n0).final))(jnp.asarray([0.95, 1.2]))
-    np.testing.assert_allclose(eager, np.asarray(batched), rtol=1e-12, atol=1e-15)
-    assert eager[1].max() > 0.9 and np.allclose(eager[0], 1 / 3, atol=1e-10)
+    # Uniform below B_bif = 1; at B = 1.2 the cluster of seed eq. (6), F(1 - 2x) = F(x).
+    uniform, cluster = (np.asarray(gj.settle(model, b, n0).final) for b in Bs)
+    np.testing.assert_allclose(uniform, 1 / 3, atol=1e-10)
+    F = lambda n: n**2 * np.exp(-9 * 1.2 * n**2)  # noqa: E731
+    x = brentq(lambda n: F(1 - 2 * n) - F(n), 1e-6, 0.2, xtol=1e-16, rtol=1e-14)
+    np.testing.assert_allclose(np.sort(cluster), [x, x, 1 - 2 * x], rtol=1e-9)

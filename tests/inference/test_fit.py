@@ -18,6 +18,7 @@ from helpers import central_difference
 LINE3 = make_line(3)
 
 
+@pytest.mark.slow  # compile-bound (8 s; test_general_likelihood checks the line states in the default suite)
 def test_line_roots_are_the_full_model_equilibria():
     model = gj.GranularModel(gj.Topology.cyclic(3))
     for B in (0.75, 0.9):

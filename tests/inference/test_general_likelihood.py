@@ -118,6 +118,7 @@ def test_line_states_are_the_models_equilibria_with_their_stability(topology, B)
             assert int(np.sum(eig > 1e-9)) == unstable
 
 
+@pytest.mark.slow  # compile-bound (8 s): keeps the default suite under 5 minutes
 def test_growth_rate_ratio_is_langers_eigenvalue():
     # R = lambda_+ / (D Phi''): lambda_+ from the full Jacobian's eigenvalues at the saddle
     # (numpy), D Phi'' from the line's drift slope (forward differences of h).

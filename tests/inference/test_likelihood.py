@@ -137,8 +137,8 @@ def test_pair_uniform_spread_matches_the_exact_product_form(B, P):
         assert ours == pytest.approx(P / (2 * g), rel=0.3 if B > 0.9 else 0.02)
 
 
-@pytest.mark.parametrize("B", [pytest.param(1.03, marks=pytest.mark.slow), 1.085,
-                               pytest.param(1.3, marks=pytest.mark.slow)])
+@pytest.mark.slow  # compile-bound (10 s): keeps the default suite under 5 minutes
+@pytest.mark.parametrize("B", [1.03, 1.085, 1.3])
 def test_pair_run_likelihood_at_equilibrium_is_the_exact_law(B):
     # A pair shaken long from uniform (A T = 3000 flux times), counted without spin-down:
     # the run likelihood over all m_1 = 0..P must be the zero-range stationary law,
