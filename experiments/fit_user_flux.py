@@ -34,18 +34,6 @@ from user_flux_law import ScaledEggers, SoftWall  # noqa: E402
 
 C_TRUE = 0.6
 
-
-def to_jsonable(x):
-    """Arrays and numpy scalars as lists and floats, non-finite numbers as null."""
-    if isinstance(x, dict):
-        return {str(k): to_jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [to_jsonable(v) for v in x]
-    if hasattr(x, "tolist"):
-        return to_jsonable(np.asarray(x).tolist())
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
 B_BIF_TRUE = float(SoftWall(c=C_TRUE).uniform_instability_B(3))
 TRUTH = {"c": C_TRUE, "kappa": B_BIF_TRUE * 25.0**2, "rate": 1.0, "spin_down": 0.5}
 
@@ -77,7 +65,7 @@ def main():
         print(f"{label}: {json.dumps(out['fits'][label]['parameters'])} loss {r.loss:.4f} non-identifiable "
               f"{list(r.non_identifiable)} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
     pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    pathlib.Path(args.out).write_text(json.dumps(to_jsonable(out), indent=1) + "\n")
+    pathlib.Path(args.out).write_text(json.dumps(out, indent=1, default=lambda x: np.asarray(x).tolist()) + "\n")
     print(json.dumps(out["fits"]["SoftWall"], indent=1))
 
 
