@@ -83,16 +83,13 @@ def single_peak_fold(model: GranularModel, *, settings: ContinuationSettings | N
     if settings is None:
         # As arrays, not Python floats: a float field is static to the compiled program,
         # so each flux law (each B_bif) would compile it again (~7 s a call).
-        B_range = (B_bif / 60, 1.5 * B_bif)
-        settings = ContinuationSettings(B_min=jnp.asarray(B_range[0]), B_max=jnp.asarray(B_range[1]),
+        settings = ContinuationSettings(B_min=jnp.asarray(B_bif / 60), B_max=jnp.asarray(1.5 * B_bif),
                                         ds_max=jnp.asarray(B_bif / 30))
-    else:
-        B_range = (settings.B_min, settings.B_max)
     fold = _first_fold(model, jnp.asarray(B_bif, dtype=jnp.float64), settings, eps)
     if not bool(fold.converged):
         raise RuntimeError(
             f"`single_peak_fold` found no fold on the single-peak branch for B in "
-            f"[{float(B_range[0]):g}, {float(B_range[1]):g}]."
+            f"[{float(settings.B_min):g}, {float(settings.B_max):g}]."
         )
     return fold
 

@@ -80,10 +80,10 @@ def run(args) -> int:
         # Several clusters that exchange beads only over near-empty boxes coarsen on times
         # that grow like 1/F(cluster) ~ exp(N^2 B n^2): no practical t_max ends that, and
         # the state at t_max is the metastable one a shaking of finite duration shows.
-        timed_out = np.array([gj.dynamics.STATUS_NAMES[int(s)] == "time limit reached" for s in result.status])
-        several = timed_out & ((np.asarray(result.final) > 2.0 / model.n_boxes).sum(axis=-1) >= 2)
-        if several.any():
-            detail += (f"; of those, {int(several.sum())} hold several clusters (two or more boxes "
+        clusters = (np.asarray(result.final)[~converged] > 2.0 / model.n_boxes).sum(axis=-1)
+        several = sum(1 for n, c in zip(names, clusters) if n == "time limit reached" and c >= 2)
+        if several:
+            detail += (f"; of those, {several} hold several clusters (two or more boxes "
                        f"above 2/N of the beads) still coarsening at t_max: a metastable state")
         print(f"granjax sweep: {n_bad} of {len(all_B)} elements did not reach a stable equilibrium: "
               f"{detail} (see 'status' in --json)", file=sys.stderr)

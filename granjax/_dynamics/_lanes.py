@@ -130,7 +130,7 @@ def _advance(model, B, lane, controller, steady_tol, max_steps):
     f_new = jnp.where(keep, f1, lane["f"])
     steps = lane["round_steps"] + 1
     rest = (keep | fresh) & near_rest(model, B, jnp.where(fresh, y, y_new), jnp.where(fresh, lane["f"], f_new),
-                                          steady_tol)
+                                      steady_tol)
     failed = result != diffrax.RESULTS.successful
     outcome = jnp.select(
         [rest, failed, tprev_new >= t1, steps >= max_steps],
