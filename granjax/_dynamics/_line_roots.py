@@ -47,7 +47,10 @@ class LineRoots(eqx.Module):
     uniform state (N >= 3; for N = 2 `saddle_below`); `exists` — the cluster exists
     (the rate is negative somewhere on (0, 1/N)); `bottleneck` — the cluster exists or its
     ghost is an interior minimum of the rate (False far below the fold, where `cluster` is
-    only the end of the interval the rate is least at).
+    only the end of the interval the rate is least at); `least` — where the rate is least
+    on (0, 1/N), between cluster and saddle or at the ghost, polished as a root of the
+    rate's slope: smooth in B through the fold, where cluster and saddle meet it (not
+    meaningful where there is no `bottleneck`).
     """
 
     cluster: jax.Array
@@ -55,6 +58,7 @@ class LineRoots(eqx.Module):
     saddle: jax.Array
     exists: jax.Array
     bottleneck: jax.Array
+    least: jax.Array
 
 
 def line_roots(rate, n_boxes: int, uniform_stable, *, bisections: int = BISECTIONS) -> LineRoots:
@@ -115,4 +119,5 @@ def line_roots(rate, n_boxes: int, uniform_stable, *, bisections: int = BISECTIO
             y_safe = jnp.where(moving, y, 1e-9)
             y = jnp.where(moving, y_safe - q(y_safe) / jax.grad(q)(y_safe), y)
         saddle = jnp.where(near, top + y, saddle)
-    return LineRoots(cluster=x_c, saddle_below=x_s, saddle=saddle, exists=exists, bottleneck=bottleneck)
+    return LineRoots(cluster=x_c, saddle_below=x_s, saddle=saddle, exists=exists, bottleneck=bottleneck,
+                     least=ghost)

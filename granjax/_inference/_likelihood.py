@@ -54,6 +54,36 @@ def uniform_exit(line: ReactionLine, saddle, delta):
     return top - delta - w * jax.nn.softplus((top - saddle) / w)
 
 
+def escape_point(line: ReactionLine, roots: LineRoots, B, delta):
+    r"""Where a clustered start counts as having escaped: `delta` past its saddle,
+    $x_s + \delta$, continued smoothly through the fold.
+
+    With m the rate's least point between cluster and saddle (`LineRoots.least`),
+    $x_s = m + \sqrt{D}$, $D = (x_s - m)^2$. At the fold $x_s - m \propto
+    \sqrt{B - B_\mathrm{sn}}$, so $x_s + \delta$ has a diverging derivative in B there (and
+    with it the log-likelihood of every clustered run near the fold: NUTS had to shrink its
+    step size to ~0.1 in the fit's whitened coordinates for it). D itself is $C^1$ in B
+    across the fold when continued past it, where no saddle exists, by the normal form's
+    $D = -2 r(m)/r''(m) < 0$ (r the line's rate). The escape point is
+    $m + \delta + g(D)$ with $g = \sqrt D$ for $D \ge D_0 = (\delta/2)^2$ (so exactly
+    $x_s + \delta$ there), $g = 0$ for $D \le -D_0$ (the ghost's bottleneck plus δ, as
+    before), and between them the cubic Hermite blend $g = \sqrt{D_0}\,(2t^2 - t^3)$,
+    $t = (D + D_0)/(2 D_0)$, which matches value and slope at both ends. Meaningful where
+    `roots.bottleneck` (a cluster or its ghost exists).
+    """
+    rate = lambda x: line.root_function(x, B)  # noqa: E731
+    m = roots.least
+    m_safe = jnp.where(roots.bottleneck, m, 0.5 / line.N)
+    slope_curvature = jax.grad(jax.grad(rate))(m_safe)
+    ghost_D = -2 * rate(m_safe) / jnp.where(slope_curvature > 0, slope_curvature, 1.0)
+    ghost_D = jnp.where(slope_curvature > 0, ghost_D, -1.0)  # any D <= -D0 gives g = 0
+    D = jnp.where(roots.exists, (roots.saddle_below - m_safe) ** 2, ghost_D)
+    D0 = (delta / 2) ** 2
+    t = jnp.clip((D + D0) / (2 * D0), 0.0, 1.0)
+    g = jnp.where(D >= D0, jnp.sqrt(jnp.maximum(D, D0)), jnp.sqrt(D0) * t**2 * (2 - t))
+    return m_safe + delta + g
+
+
 MAX_TIME_STEP = 0.5  # model time units; RK4 is stable for |h'| dt < 2.8 and |h'| <~ 3 here;
 # halving it changes the shipped data's log-likelihood by 1e-6
 RK4_HORIZON = 1000.0  # beyond this, implicit Euler on geometric steps (L-stable, cheap)
@@ -624,7 +654,7 @@ def _channel_law(line, counts_P, B, clustered_start, langer):
     # point, so that the well-side quantities below stay finite and x_return follows.)
     x_c = jnp.where(roots.bottleneck, x_c, uniform - 2 * delta)
     x_exit = uniform_exit(line, roots.saddle, delta)
-    x_return = jnp.where(exists, jnp.minimum(x_s + delta, uniform), jnp.minimum(x_c + delta, uniform))
+    x_return = jnp.minimum(jnp.where(roots.bottleneck, escape_point(line, roots, B, delta), x_c + delta), uniform)
     x_from = jnp.where(clustered_start, 0.5 / P, uniform)
     x_to = jnp.where(clustered_start, x_return, x_exit)
     shape, log_scale = passage_time_law(*passage_time_moments(line, B, P, x_from, x_to))

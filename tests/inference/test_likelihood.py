@@ -260,3 +260,65 @@ def test_run_likelihood_gradient_through_B_bif():
             h = 1e-6
             fd = (f(B + h, clustered) - f(B - h, clustered)) / (2 * h)
             assert float(d(B, clustered)) == pytest.approx(float(fd), rel=1e-4, abs=1e-4)
+
+
+def _ring3_fold_mpmath():
+    """(B_sn, x_fold) of the ring of 3 with Eggers' law, where h = F(1-2x) - F(x) and
+    dh/dx vanish together, F(n) = n^2 exp(-9 B n^2): 40 digits, independent of granjax."""
+    import mpmath as mp
+
+    mp.mp.dps = 40
+    F = lambda n, B: n**2 * mp.exp(-9 * B * n**2)  # noqa: E731
+    h = lambda x, B: F(1 - 2 * x, B) - F(x, B)  # noqa: E731
+    B_sn, x_fold = mp.findroot([lambda B, x: h(x, B), lambda B, x: mp.diff(lambda y: h(y, B), x)], (0.73, 0.125))
+    return float(B_sn), float(x_fold), h
+
+
+def test_escape_point_is_smooth_through_the_fold():
+    # A clustered start's escape point was x_s + delta, whose slope in B diverges at the
+    # fold (x_s - x_fold ~ sqrt(B - B_sn)); `escape_point` continues it with a C^1 blend.
+    import mpmath as mp
+
+    B_sn, x_fold, h = _ring3_fold_mpmath()
+    delta = 0.5 / np.sqrt(600.0)
+
+    def escape(B):
+        return L.escape_point(LINE3, L._line_roots(LINE3, B), B, delta)
+
+    # Away from the fold it is what it was: delta past the saddle (B = 0.8), and past the
+    # ghost's bottleneck, the least rate, below the fold (B = 0.7); roots by mpmath.
+    x_s = float(mp.findroot(lambda x: h(x, 0.8), (0.15, 0.32), solver="illinois"))
+    assert float(jax.jit(escape)(0.8)) == pytest.approx(x_s + delta, abs=1e-12)
+    ghost = float(mp.findroot(lambda x: mp.diff(lambda y: h(y, 0.7), x), 0.125))
+    assert float(jax.jit(escape)(0.7)) == pytest.approx(ghost + delta, abs=1e-12)
+    # The fold granjax sees is mpmath's.
+    roots = jax.jit(L._line_roots)(LINE3, B_sn + 1e-9)
+    assert abs(float(roots.least) - x_fold) < 1e-6
+    # Through the fold: the slope from autodiff matches central differences everywhere,
+    # and stays bounded and continuous; the saddle's own slope is 30 times steeper
+    # a step above the fold (and unbounded at it).
+    B = jnp.asarray(B_sn + np.linspace(-2e-3, 2e-3, 81))
+    slope = np.asarray(jax.jit(jax.vmap(jax.grad(escape)))(B))
+    step = 1e-8
+    fd = (np.asarray(jax.jit(jax.vmap(escape))(B + step)) - np.asarray(jax.jit(jax.vmap(escape))(B - step))) / (2 * step)
+    np.testing.assert_allclose(slope, fd, rtol=1e-4, atol=1e-3)
+    assert np.all(np.isfinite(slope)) and np.max(np.abs(np.diff(slope))) < 0.2 * np.max(np.abs(slope))
+    saddle_slope = float(jax.jit(jax.grad(lambda b: L._line_roots(LINE3, b).saddle_below))(B_sn + 1e-7))
+    assert abs(saddle_slope) > 30 * np.max(np.abs(slope))
+
+
+def test_clustered_run_likelihood_gradient_through_the_fold():
+    # What the sampler feels: a clustered run's log-likelihood as B crosses B_sn, its
+    # forward-mode derivative against central differences on both sides and at the fold.
+    B_sn, _, _ = _ring3_fold_mpmath()
+    counts = jnp.asarray([500.0, 52.0, 48.0])
+    f = jax.jit(lambda B: run_ll(LINE3, counts, B, True, 120.0, 0.5, 2.0))
+    d = jax.jit(lambda B: jax.jvp(lambda b: run_ll(LINE3, counts, b, True, 120.0, 0.5, 2.0), (B,), (1.0,))[1])
+    slopes = []
+    for B in (B_sn - 3e-4, B_sn - 1e-6, B_sn + 1e-6, B_sn + 3e-4):
+        step = 1e-7
+        fd = (float(f(B + step)) - float(f(B - step))) / (2 * step)
+        slopes.append(float(d(B)))
+        assert slopes[-1] == pytest.approx(fd, rel=1e-3, abs=1e-2), B
+    # Continuous through the fold: the slopes either side of it agree.
+    assert abs(slopes[1] - slopes[2]) < 0.05 * max(abs(slopes[1]), 1.0)
