@@ -284,6 +284,9 @@ def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0
     key, k_init, k_warm = jax.random.split(key, 3)
     z0 = 0.5 * jax.random.normal(k_init, (chains, p))
     t0 = time.perf_counter()
+    say(f"granjax posterior: compiling the log density and its gradient for {chains} chains")
+    log_density, timings["compile_log_density_s"] = _separately_compiled(log_density, z0)
+    t0 = time.perf_counter()
     if step_size is None and warmup > 0:
         say(f"granjax posterior: warm-up, {warmup} adaptation steps x {chains} chains (compiles first)")
         adapt = blackjax.window_adaptation(blackjax.nuts, log_density, is_mass_matrix_diagonal=True,
@@ -343,6 +346,47 @@ def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0
     return z, {"divergences": int(np.sum(divergent)), "divergent": divergent,
                "step_size": [float(s) for s in step_sizes],
                "mean_leapfrog_steps": float(np.mean(np.concatenate(steps))), "timings": timings}
+
+
+def _separately_compiled(log_density, z0):
+    """(log density, compile seconds): `log_density` and its gradient as one program,
+    compiled once for the chains' batch, that the sampler's programs call back into.
+
+    Inlined, the likelihood is compiled into the warm-up's program and again into the
+    sampling's (73 s and 58 s on the shipped ring of 3, 2 cores, against 34 s for the
+    batched value and gradient on its own); through `jax.pure_callback` each sampler
+    program holds only the call. Under the chains' vmap the callback receives the whole
+    batch (`vmap_method="broadcast_all"`), and NUTS's vmapped trees evaluate every chain
+    at each step anyway, so nothing is lost. The gradient is given to JAX by a custom
+    VJP, as the callback's output."""
+    batched = jax.jit(jax.vmap(jax.value_and_grad(log_density)))
+    t0 = time.perf_counter()
+    jax.block_until_ready(batched(z0))
+    compile_s = time.perf_counter() - t0
+
+    def on_host(z):
+        z = np.asarray(z)
+        value, gradient = batched(z.reshape(-1, z.shape[-1]))
+        return (np.asarray(value, dtype=z.dtype).reshape(z.shape[:-1]),
+                np.asarray(gradient, dtype=z.dtype).reshape(z.shape))
+
+    def value_and_gradient(z):
+        shapes = (jax.ShapeDtypeStruct(z.shape[:-1], z.dtype), jax.ShapeDtypeStruct(z.shape, z.dtype))
+        return jax.pure_callback(on_host, shapes, z, vmap_method="broadcast_all")
+
+    @jax.custom_vjp
+    def called_back(z):
+        return value_and_gradient(z)[0]
+
+    def forward(z):
+        value, gradient = value_and_gradient(z)
+        return value, gradient
+
+    def backward(gradient, cotangent):
+        return (cotangent[..., None] * gradient,)
+
+    called_back.defvjp(forward, backward)
+    return called_back, compile_s
 
 
 def _thin(flat, count):
