@@ -40,7 +40,9 @@ def backward_equation_moments(line, B, P, x_from, x_to, points=4001):
     return T1[0], T2[0]
 
 
-@pytest.mark.parametrize("B, start, P", [(0.88, "uniform", 300.0), (1.1, "uniform", 300.0),
+# (0.88: a 10 s compile, in the slow suite to keep the default one under 5 minutes.)
+@pytest.mark.parametrize("B, start, P", [pytest.param(0.88, "uniform", 300.0, marks=pytest.mark.slow),
+                                         (1.1, "uniform", 300.0),
                                          (0.8, "clustered", 60.0), (0.72, "clustered", 300.0)])
 def test_passage_moments_match_backward_equation(B, start, P):
     # Uniform starts below B_bif escape over a barrier; above it, they leave an unstable
@@ -283,28 +285,33 @@ def test_escape_point_is_smooth_through_the_fold():
     delta = 0.5 / np.sqrt(600.0)
 
     def escape(B):
-        return L.escape_point(LINE3, L._line_roots(LINE3, B), B, delta)
+        roots = L._line_roots(LINE3, B)
+        return L.escape_point(LINE3, roots, B, delta), roots.least
 
+    # One compiled program for every point: the fold's neighbourhood, the same shifted by
+    # +-step for central differences, and two points far from the fold.
+    grid = B_sn + np.linspace(-2e-3, 2e-3, 81)
+    step = 1e-8
+    B = jnp.asarray(np.concatenate([grid, grid + step, grid - step, [0.8, 0.7, B_sn + 1e-9]]))
+    (x, least), (slope, _) = jax.jit(jax.vmap(lambda b: jax.jvp(escape, (b,), (1.0,))))(B)
+    x, least, slope = np.asarray(x), np.asarray(least), np.asarray(slope)
+    k = grid.size
     # Away from the fold it is what it was: delta past the saddle (B = 0.8), and past the
     # ghost's bottleneck, the least rate, below the fold (B = 0.7); roots by mpmath.
-    x_s = float(mp.findroot(lambda x: h(x, 0.8), (0.15, 0.32), solver="illinois"))
-    assert float(jax.jit(escape)(0.8)) == pytest.approx(x_s + delta, abs=1e-12)
-    ghost = float(mp.findroot(lambda x: mp.diff(lambda y: h(y, 0.7), x), 0.125))
-    assert float(jax.jit(escape)(0.7)) == pytest.approx(ghost + delta, abs=1e-12)
+    x_s = float(mp.findroot(lambda y: h(y, 0.8), (0.15, 0.32), solver="illinois"))
+    assert x[3 * k] == pytest.approx(x_s + delta, abs=1e-12)
+    ghost = float(mp.findroot(lambda y: mp.diff(lambda z: h(z, 0.7), y), 0.125))
+    assert x[3 * k + 1] == pytest.approx(ghost + delta, abs=1e-12)
     # The fold granjax sees is mpmath's.
-    roots = jax.jit(L._line_roots)(LINE3, B_sn + 1e-9)
-    assert abs(float(roots.least) - x_fold) < 1e-6
+    assert abs(least[3 * k + 2] - x_fold) < 1e-6
     # Through the fold: the slope from autodiff matches central differences everywhere,
-    # and stays bounded and continuous; the saddle's own slope is 30 times steeper
-    # a step above the fold (and unbounded at it).
-    B = jnp.asarray(B_sn + np.linspace(-2e-3, 2e-3, 81))
-    slope = np.asarray(jax.jit(jax.vmap(jax.grad(escape)))(B))
-    step = 1e-8
-    fd = (np.asarray(jax.jit(jax.vmap(escape))(B + step)) - np.asarray(jax.jit(jax.vmap(escape))(B - step))) / (2 * step)
-    np.testing.assert_allclose(slope, fd, rtol=1e-4, atol=1e-3)
-    assert np.all(np.isfinite(slope)) and np.max(np.abs(np.diff(slope))) < 0.2 * np.max(np.abs(slope))
+    # and stays bounded and continuous; the saddle's own slope is 30 times steeper a
+    # step above the fold (and unbounded at it).
+    fd = (x[k:2 * k] - x[2 * k:3 * k]) / (2 * step)
+    np.testing.assert_allclose(slope[:k], fd, rtol=1e-4, atol=1e-3)
+    assert np.all(np.isfinite(slope[:k])) and np.max(np.abs(np.diff(slope[:k]))) < 0.2 * np.max(np.abs(slope[:k]))
     saddle_slope = float(jax.jit(jax.grad(lambda b: L._line_roots(LINE3, b).saddle_below))(B_sn + 1e-7))
-    assert abs(saddle_slope) > 30 * np.max(np.abs(slope))
+    assert abs(saddle_slope) > 30 * np.max(np.abs(slope[:k]))
 
 
 def test_clustered_run_likelihood_gradient_through_the_fold():
@@ -312,13 +319,13 @@ def test_clustered_run_likelihood_gradient_through_the_fold():
     # forward-mode derivative against central differences on both sides and at the fold.
     B_sn, _, _ = _ring3_fold_mpmath()
     counts = jnp.asarray([500.0, 52.0, 48.0])
-    f = jax.jit(lambda B: run_ll(LINE3, counts, B, True, 120.0, 0.5, 2.0))
-    d = jax.jit(lambda B: jax.jvp(lambda b: run_ll(LINE3, counts, b, True, 120.0, 0.5, 2.0), (B,), (1.0,))[1])
-    slopes = []
-    for B in (B_sn - 3e-4, B_sn - 1e-6, B_sn + 1e-6, B_sn + 3e-4):
-        step = 1e-7
-        fd = (float(f(B + step)) - float(f(B - step))) / (2 * step)
-        slopes.append(float(d(B)))
-        assert slopes[-1] == pytest.approx(fd, rel=1e-3, abs=1e-2), B
+    points = B_sn + np.asarray([-3e-4, -1e-6, 1e-6, 3e-4])
+    step = 1e-7
+    B = jnp.asarray(np.concatenate([points, points + step, points - step]))
+    ll = lambda b: run_ll(LINE3, counts, b, True, 120.0, 0.5, 2.0)  # noqa: E731
+    value, slope = (np.asarray(v) for v in jax.jit(jax.vmap(lambda b: jax.jvp(ll, (b,), (1.0,))))(B))
+    k = points.size
+    fd = (value[k:2 * k] - value[2 * k:]) / (2 * step)
+    np.testing.assert_allclose(slope[:k], fd, rtol=1e-3, atol=1e-2)
     # Continuous through the fold: the slopes either side of it agree.
-    assert abs(slopes[1] - slopes[2]) < 0.05 * max(abs(slopes[1]), 1.0)
+    assert abs(slope[1] - slope[2]) < 0.05 * max(abs(slope[1]), 1.0)
