@@ -17,7 +17,9 @@ weakly informative:
 
 Sampling (`sample_posterior`): the chains run in whitened coordinates z, θ = θ̂ + L z, with
 θ̂ and L L^T the maximum-likelihood fit's optimum and covariance (so the target is close
-to a standard normal and NUTS needs short trajectories), vmapped side by side; blackjax's
+to a standard normal and NUTS needs short trajectories), vmapped side by side, the log
+density and its gradient compiled once on their own and called back from the sampler's
+programs (`_separately_compiled`: otherwise each program compiles the likelihood); blackjax's
 window adaptation (step size for a mean acceptance of 0.9, and a diagonal mass matrix in
 z) per chain, then NUTS in chunks of steps with progress between them. (0.9, not blackjax's
 0.8: on the shipped ring of 3, 0.8 gave 40 divergent transitions in 4 x 1000 draws, 0.9
