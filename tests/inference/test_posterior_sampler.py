@@ -25,6 +25,7 @@ def gaussian_draws():
     return z, info
 
 
+@pytest.mark.slow  # 12 s of compiling and sampling: keeps the default suite under 5 minutes
 def test_nuts_recovers_a_known_gaussian(gaussian_draws):
     z, info = gaussian_draws
     assert z.shape == (4, 600, 3)
