@@ -75,8 +75,9 @@ def escape_point(line: ReactionLine, roots: LineRoots, B, delta):
     m = roots.least
     m_safe = jnp.where(roots.bottleneck, m, 0.5 / line.N)
     slope_curvature = jax.grad(jax.grad(rate))(m_safe)
-    ghost_D = -2 * rate(m_safe) / jnp.where(slope_curvature > 0, slope_curvature, 1.0)
-    ghost_D = jnp.where(slope_curvature > 0, ghost_D, -1.0)  # any D <= -D0 gives g = 0
+    convex = slope_curvature > 0
+    # (-1: any D <= -D0 gives g = 0, the ghost's bottleneck plus delta.)
+    ghost_D = jnp.where(convex, -2 * rate(m_safe) / jnp.where(convex, slope_curvature, 1.0), -1.0)
     D = jnp.where(roots.exists, (roots.saddle_below - m_safe) ** 2, ghost_D)
     D0 = (delta / 2) ** 2
     t = jnp.clip((D + D0) / (2 * D0), 0.0, 1.0)

@@ -285,7 +285,6 @@ def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0
     key = jax.random.key(seed)
     key, k_init, k_warm = jax.random.split(key, 3)
     z0 = 0.5 * jax.random.normal(k_init, (chains, p))
-    t0 = time.perf_counter()
     say(f"granjax posterior: compiling the log density and its gradient for {chains} chains")
     log_density, timings["compile_log_density_s"] = _separately_compiled(log_density, z0)
     t0 = time.perf_counter()
@@ -380,14 +379,11 @@ def _separately_compiled(log_density, z0):
     def called_back(z):
         return value_and_gradient(z)[0]
 
-    def forward(z):
-        value, gradient = value_and_gradient(z)
-        return value, gradient
-
     def backward(gradient, cotangent):
         return (cotangent[..., None] * gradient,)
 
-    called_back.defvjp(forward, backward)
+    # The forward pass's residual is the gradient the callback already returned.
+    called_back.defvjp(value_and_gradient, backward)
     return called_back, compile_s
 
 

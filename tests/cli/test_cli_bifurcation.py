@@ -36,7 +36,7 @@ def run_json(capsys, argv):
     return code, json.loads(out)
 
 
-@pytest.mark.slow  # 9-18 s of compiling: keeps the default suite under 5 minutes
+@pytest.mark.slow  # 18 s of compiling: keeps the default suite under 5 minutes
 def test_bifurcation_json_and_plot(capsys, tmp_path):
     png = tmp_path / "diagram.png"
     code, data = run_json(capsys, ["bifurcation", "--boxes", "3", "--json", "--plot", str(png)])

@@ -12,7 +12,7 @@ def granjax(*args, check=True):
     return done
 
 
-@pytest.mark.slow  # 9-18 s of compiling: keeps the default suite under 5 minutes
+@pytest.mark.slow  # 9 s of compiling: keeps the default suite under 5 minutes
 def test_sweep_json_keys_and_physics(tmp_path):
     plot = tmp_path / "sweep.png"
     out = granjax("sweep", "--boxes", "3", "--topology", "cyclic", "--B", "0.6:1.4:5",

@@ -265,8 +265,9 @@ def test_run_likelihood_gradient_through_B_bif():
 
 
 def _ring3_fold_mpmath():
-    """(B_sn, x_fold) of the ring of 3 with Eggers' law, where h = F(1-2x) - F(x) and
-    dh/dx vanish together, F(n) = n^2 exp(-9 B n^2): 40 digits, independent of granjax."""
+    """(B_sn, x_fold, h) of the ring of 3 with Eggers' law: the fold, where h = F(1-2x) - F(x)
+    and dh/dx vanish together, F(n) = n^2 exp(-9 B n^2), to 40 digits independently of
+    granjax, and h itself (mpmath)."""
     import mpmath as mp
 
     mp.mp.dps = 40
