@@ -19,7 +19,8 @@ Sampling (`sample_posterior`): the chains run in whitened coordinates z, θ = θ
 θ̂ and L L^T the maximum-likelihood fit's optimum and covariance (so the target is close
 to a standard normal and NUTS needs short trajectories), vmapped side by side, the log
 density and its gradient compiled once on their own and called back from the sampler's
-programs (`_separately_compiled`: otherwise each program compiles the likelihood); blackjax's
+programs (`_called_back`: otherwise each program compiles the likelihood), the fit's own
+compiled program when the posterior runs the fit (one start per chain); blackjax's
 window adaptation (step size for a mean acceptance of 0.9, and a diagonal mass matrix in
 z) per chain, then NUTS in chunks of steps with progress between them. (0.9, not blackjax's
 0.8: on the shipped ring of 3, 0.8 gave 40 divergent transitions in 4 x 1000 draws, 0.9
@@ -48,7 +49,7 @@ import numpy as np
 
 from .._bifurcation import bifurcation_B, locate_fold, single_peak_fold
 from .._model import PowerFlux, equal_walls
-from ._fit import (DRIVE_PARAMETERS, SQRT_SCALED, FitResult, Problem, build_problem, fit, negative_log_likelihood,
+from ._fit import (DRIVE_PARAMETERS, SQRT_SCALED, Evaluator, FitResult, Problem, build_problem, fit,
                    run_log_likelihoods, to_internal)
 
 
@@ -189,6 +190,51 @@ def _whitening(problem, fit_result, prior):
     return theta_hat, L
 
 
+LOG_SPIN_DOWN_SDS = 3.0  # the fit's sqrt(t_off) this many sd from 0: sample ln t_off instead
+
+
+class SamplerCoordinates:
+    r"""The coordinates φ the chains move in, and θ (the fit's internal coordinates) as a
+    function of them.
+
+    φ = θ, except for a square-root coordinate u = sqrt(t_off) whose fit lies more than
+    `LOG_SPIN_DOWN_SDS` standard errors from 0: there φ = ln t_off = 2 ln u. In u the
+    posterior is skewed (t_off = 2.0 ± 0.76 s at the shipped ring of 3's fit) and, since
+    the likelihood depends on u only through u², has a mirror mode at −u; in ln t_off it
+    has one mode. On the shipped ring of 3 (2 chains × 160 after 100 warm-up steps) the
+    adapted step sizes went from 0.17 and 0.61 in u to 0.27 and 0.31 in ln t_off (which of
+    the two, skew or mirror, cost the step size was not separated). The density of φ
+    carries the Jacobian, $\ln|du/dφ| = φ/2 + \text{const}$. Where the fit's t_off is
+    near 0 the chains stay in u (and the diagnostics fold ±u).
+
+    `centre`, `factor`: the whitening φ = centre + factor z (`phi`; the fit's optimum and
+    Cholesky factor carried to φ to first order)."""
+
+    def __init__(self, free, theta_hat, L):
+        theta_hat, L = np.asarray(theta_hat, dtype=float), np.asarray(L, dtype=float)
+        se = np.sqrt(np.sum(L**2, axis=1))
+        self.logged = np.array([name in SQRT_SCALED and abs(theta_hat[i]) > LOG_SPIN_DOWN_SDS * se[i]
+                                for i, name in enumerate(free)])
+        u_hat = np.where(self.logged, theta_hat, 1.0)  # (1 where not logged: no log of 0)
+        self.centre = np.where(self.logged, 2 * np.log(np.abs(u_hat)), theta_hat)
+        self.factor = np.where(self.logged, 2 / u_hat, 1.0)[:, None] * L  # dφ/du = 2/u
+        self.log_jacobian_gradient = np.where(self.logged, 0.5, 0.0)
+
+    def phi(self, z):
+        """φ at whitened positions z (..., p)."""
+        return self.centre + np.asarray(z) @ self.factor.T
+
+    def theta(self, phi):
+        """(θ, dθ/dφ) at φ (..., p): u = exp(φ/2) > 0 for the logged coordinates."""
+        phi = np.asarray(phi, dtype=float)
+        u = np.exp(np.where(self.logged, phi, 0.0) / 2)
+        return np.where(self.logged, u, phi), np.where(self.logged, u / 2, 1.0)
+
+    def log_jacobian(self, phi):
+        """ln|dθ/dφ| summed over the logged coordinates (up to a constant)."""
+        return np.sum(np.where(self.logged, np.asarray(phi) / 2, 0.0), axis=-1)
+
+
 def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_down=True,
                      default_shake_time_s=60.0, chains: int = 4, draws: int = 1000, warmup: int = 300,
                      seed: int = 0, prior: Prior | None = None, step_size: float | None = None,
@@ -216,30 +262,43 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
     t0 = time.perf_counter()
     if fit_result is None:
         say("granjax posterior: maximum-likelihood fit to place the chains")
+        # One start per chain: the fit's compiled likelihood (a batch of `starts`) is then
+        # the chains' log density too (`Evaluator` below), compiled once for both. No
+        # profile intervals: only the optimum and its covariance place the chains.
         fit_result = fit(dataset, flux=flux, topology=topology, free=problem.free, fixed=fixed,
-                         use_spin_down=use_spin_down, default_shake_time_s=default_shake_time_s, progress=progress)
+                         use_spin_down=use_spin_down, default_shake_time_s=default_shake_time_s, starts=chains,
+                         profile=(), progress=progress)
     timings["fit_s"] = time.perf_counter() - t0
     theta_hat, L = _whitening(problem, fit_result, prior)
-    centre, factor = jnp.asarray(theta_hat), jnp.asarray(L)
+    coordinates = SamplerCoordinates(problem.free, theta_hat, L)
     p = len(problem.free)
+    negative_log_likelihoods = Evaluator(problem, batch=chains)
+    prior_value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(prior.log_density)))
 
     def log_density(z):
-        theta = centre + factor @ z
-        value = -negative_log_likelihood(theta, problem) + prior.log_density(theta)
-        return jnp.where(jnp.isfinite(value), value, -jnp.inf)
+        """Host side, (chains, p) -> values and gradients in the whitened z."""
+        phi = coordinates.phi(z)
+        theta, dtheta = coordinates.theta(phi)
+        nll, nll_grad = negative_log_likelihoods(theta)
+        log_prior, prior_grad = (np.asarray(a) for a in prior_value_and_grad(theta))
+        value = log_prior - nll + coordinates.log_jacobian(phi)
+        gradient = ((prior_grad - nll_grad) * dtheta + coordinates.log_jacobian_gradient) @ coordinates.factor
+        bad = ~(np.isfinite(value) & np.all(np.isfinite(gradient), axis=1))
+        return np.where(bad, -np.inf, value), np.where(bad[:, None], 0.0, gradient)
 
-    z, run_info = run_nuts(log_density, p, chains=chains, draws=draws, warmup=warmup, seed=seed,
-                           step_size=step_size, max_tree_depth=max_tree_depth, chunk=chunk,
-                           target_acceptance=target_acceptance, say=say)
+    z, run_info = run_nuts_on_host(log_density, p, chains=chains, draws=draws, warmup=warmup, seed=seed,
+                                   step_size=step_size, max_tree_depth=max_tree_depth, chunk=chunk,
+                                   target_acceptance=target_acceptance, say=say)
     timings.update(run_info.pop("timings"))
-    theta = theta_hat + z @ np.asarray(L).T
+    theta = coordinates.theta(coordinates.phi(z))[0]
     divergences = run_info["divergences"]
     # Where the chains were when a transition diverged (internal coordinates): the place to
     # look for a kink or a cliff in the likelihood.
     divergent_at = theta[run_info["divergent"]]
     # Diagnostics on coordinates that are one-to-one with the physical parameters: the
     # likelihood depends on sqrt(t_off) = u only through u², so its chains may sit at +u
-    # or -u (both correct), which R-hat on u would call disagreement.
+    # or -u (both correct), which R-hat on u would call disagreement. (Chains that moved in
+    # ln t_off, `SamplerCoordinates`, have u > 0 already.)
     folded = theta.copy()
     for i, name in enumerate(problem.free):
         if name in SQRT_SCALED:
@@ -277,6 +336,22 @@ def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0
     a unit mass matrix; then `draws` steps in jitted chunks of `chunk`, with progress lines
     through `say`. Returns ((chains, draws, dimension) positions, info) with info's
     divergences, step sizes, mean leapfrog steps and timings."""
+    batched = jax.jit(jax.vmap(jax.value_and_grad(log_density)))
+
+    def on_host(z):
+        value, gradient = batched(z)
+        return np.asarray(value), np.asarray(gradient)
+
+    return run_nuts_on_host(on_host, dimension, chains=chains, draws=draws, warmup=warmup, seed=seed,
+                            step_size=step_size, max_tree_depth=max_tree_depth, chunk=chunk,
+                            target_acceptance=target_acceptance, say=say)
+
+
+def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=300, seed=0, step_size=None,
+                     max_tree_depth=8, chunk=50, target_acceptance=0.9, say=lambda msg: None):
+    """`run_nuts` with the log density given as a host function: `value_and_grad`, numpy
+    (chains, dimension) positions -> ((chains,) log densities, (chains, dimension)
+    gradients), called back from the sampler's programs (`_called_back`)."""
     import blackjax
     from blackjax.adaptation.base import get_filter_adapt_info_fn
 
@@ -285,8 +360,11 @@ def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0
     key = jax.random.key(seed)
     key, k_init, k_warm = jax.random.split(key, 3)
     z0 = 0.5 * jax.random.normal(k_init, (chains, p))
-    say(f"granjax posterior: compiling the log density and its gradient for {chains} chains")
-    log_density, timings["compile_log_density_s"] = _separately_compiled(log_density, z0)
+    say(f"granjax posterior: the log density and its gradient for {chains} chains (compiles first)")
+    t0 = time.perf_counter()
+    value_and_grad(np.asarray(z0))
+    timings["compile_log_density_s"] = time.perf_counter() - t0  # (and one evaluation)
+    log_density = _called_back(value_and_grad)
     t0 = time.perf_counter()
     if step_size is None and warmup > 0:
         say(f"granjax posterior: warm-up, {warmup} adaptation steps x {chains} chains (compiles first)")
@@ -326,6 +404,9 @@ def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0
         return jax.lax.scan(body, states, keys)
 
     positions, divergent, steps = [], [], []
+    # Chunks of equal length that add up to `draws` (to within one per chunk): a last,
+    # partial chunk of the full length would sample up to chunk - 1 draws for nothing.
+    chunk = -(-draws // -(-draws // chunk))
     t0 = time.perf_counter()
     compiled = run_chunk.lower(states, jax.random.split(key, (chunk, chains))).compile()
     timings["compile_sampling_s"] = time.perf_counter() - t0
@@ -349,25 +430,21 @@ def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0
                "mean_leapfrog_steps": float(np.mean(np.concatenate(steps))), "timings": timings}
 
 
-def _separately_compiled(log_density, z0):
-    """(log density, compile seconds): `log_density` and its gradient as one program,
-    compiled once for the chains' batch, that the sampler's programs call back into.
+def _called_back(value_and_grad):
+    """A JAX log density (with its gradient by a custom VJP) that calls the host function
+    `value_and_grad` (numpy (chains, p) -> (chains,) values, (chains, p) gradients).
 
-    Inlined, the likelihood is compiled into the warm-up's program and again into the
-    sampling's (73 s and 58 s on the shipped ring of 3, 2 cores, against 34 s for the
+    Inlined, the likelihood would be compiled into the warm-up's program and again into
+    the sampling's (73 s and 58 s on the shipped ring of 3, 2 cores, against 34 s for the
     batched value and gradient on its own); through `jax.pure_callback` each sampler
-    program holds only the call. Under the chains' vmap the callback receives the whole
-    batch (`vmap_method="broadcast_all"`), and NUTS's vmapped trees evaluate every chain
-    at each step anyway, so nothing is lost. The gradient is given to JAX by a custom
-    VJP, as the callback's output."""
-    batched = jax.jit(jax.vmap(jax.value_and_grad(log_density)))
-    t0 = time.perf_counter()
-    jax.block_until_ready(batched(z0))
-    compile_s = time.perf_counter() - t0
+    program holds only the call, and the likelihood's one program (the fit's) serves both.
+    Under the chains' vmap the callback receives the whole batch
+    (`vmap_method="broadcast_all"`), and NUTS's vmapped trees evaluate every chain at each
+    step anyway, so nothing is lost."""
 
     def on_host(z):
         z = np.asarray(z)
-        value, gradient = batched(z.reshape(-1, z.shape[-1]))
+        value, gradient = value_and_grad(z.reshape(-1, z.shape[-1]))
         return (np.asarray(value, dtype=z.dtype).reshape(z.shape[:-1]),
                 np.asarray(gradient, dtype=z.dtype).reshape(z.shape))
 
@@ -384,7 +461,7 @@ def _separately_compiled(log_density, z0):
 
     # The forward pass's residual is the gradient the callback already returned.
     called_back.defvjp(value_and_gradient, backward)
-    return called_back, compile_s
+    return called_back
 
 
 def _thin(flat, count):

@@ -36,8 +36,11 @@ def test_design_needs_runs():
 
 @pytest.mark.slow
 def test_a_step_size_far_too_large_is_refused_with_status_3():
+    # kappa and beta free, 2 chains, like the JSON check below: run in the same process
+    # after this one, it finds the fit's compiled likelihood ready.
     status, out, err = hostile_cli.run_case(["posterior", SHIPPED, "--json", "--quiet", "--step-size", "50",
-                                             "--warmup", "0", "--draws", "20", "--chains", "2"])
+                                             "--free", "kappa,beta", "--warmup", "0", "--draws", "20",
+                                             "--chains", "2"])
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert status == 3 and out == "", (status, err)
     assert len(lines) == 1 and lines[0].startswith("granjax posterior: error: the posterior failed its checks: ")

@@ -16,7 +16,8 @@ pytestmark = pytest.mark.slow
 @pytest.fixture(scope="module")
 def shipped():
     ds = gj.load_counts("data/seed_N3_simulated.csv")
-    result = fit(ds, progress=False)
+    # One start per chain: the fit's compiled likelihood is then the chains' log density.
+    result = fit(ds, starts=2, progress=False)
     post = sample_posterior(ds, fit_result=result, chains=2, draws=160, warmup=100, seed=3, progress=False,
                             check=False)
     return ds, result, post

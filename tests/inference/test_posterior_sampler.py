@@ -88,3 +88,42 @@ def test_prior_log_density_is_a_normal():
     assert abs(float(prior.log_density(theta)) - expected) < 1e-12
     g = jax.grad(prior.log_density)(theta)
     np.testing.assert_allclose(np.asarray(g), [-0.3, (2.0 - 1.4) / 0.25], rtol=1e-12)
+
+
+def test_sampler_coordinates_carry_a_square_root_coordinate_to_its_logarithm():
+    # u = sqrt(t_off) with u ~ N(0, 1) (either sign) is t = u^2 ~ chi-squared(1); in
+    # phi = ln t the density is then chi2_1(e^phi) e^phi (the change of variables done by
+    # hand). The sampler's density, log N(u(phi)) + log_jacobian(phi), must differ from
+    # it by a constant.
+    from scipy.stats import chi2, norm
+
+    from granjax._inference._posterior import SamplerCoordinates
+
+    coords = SamplerCoordinates(("kappa", "spin_down"), np.array([6.0, 0.7]), np.diag([0.1, 0.1]))
+    assert list(coords.logged) == [False, True]
+    phi = np.stack([np.full(9, 6.0), np.linspace(-3.0, 2.0, 9)], axis=1)
+    theta, dtheta = coords.theta(phi)
+    np.testing.assert_allclose(theta[:, 0], 6.0)
+    np.testing.assert_allclose(theta[:, 1] ** 2, np.exp(phi[:, 1]), rtol=1e-14)
+    ours = norm.logpdf(theta[:, 1]) + coords.log_jacobian(phi)
+    exact = chi2.logpdf(np.exp(phi[:, 1]), 1) + phi[:, 1]
+    assert np.ptp(ours - exact) < 1e-12
+    # dtheta/dphi and the Jacobian's gradient against central differences.
+    h = 1e-6
+    up, down = phi.copy(), phi.copy()
+    up[:, 1] += h
+    down[:, 1] -= h
+    np.testing.assert_allclose(dtheta[:, 1], (coords.theta(up)[0][:, 1] - coords.theta(down)[0][:, 1]) / (2 * h),
+                               rtol=1e-8)
+    np.testing.assert_allclose(coords.log_jacobian_gradient[1],
+                               (coords.log_jacobian(up) - coords.log_jacobian(down)) / (2 * h), rtol=1e-8)
+    # The whitening carried to phi: the centre is the fit's t_off in logs, the factor the
+    # first-order image of L (dphi/du = 2/u), for either sign of the fit's u.
+    for u_hat in (0.7, -0.7):
+        c = SamplerCoordinates(("kappa", "spin_down"), np.array([6.0, u_hat]), np.array([[0.1, 0.0], [0.02, 0.1]]))
+        np.testing.assert_allclose(c.centre, [6.0, np.log(0.49)])
+        np.testing.assert_allclose(c.factor, np.array([[0.1, 0.0], [0.02, 0.1]]) * np.array([[1.0], [2 / u_hat]]))
+    # A fit whose t_off is within LOG_SPIN_DOWN_SDS sd of 0 keeps the square root.
+    near = SamplerCoordinates(("kappa", "spin_down"), np.array([6.0, 0.2]), np.diag([0.1, 0.1]))
+    assert not near.logged.any()
+    np.testing.assert_array_equal(near.theta(phi)[0], phi)
