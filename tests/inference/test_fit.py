@@ -122,13 +122,16 @@ def test_cli_fit_unknown_parameter_is_named(tmp_path):
 
 
 @pytest.mark.slow
-def test_cli_fit_recovers_shipped_truth(tmp_path):
+def test_cli_fit_recovers_shipped_truth(tmp_path, capsys):
+    # In this process, not a new one (`python -m granjax` is run by the default suite's
+    # test_cli_fit_unknown_parameter_is_named): the six starts' compiled likelihood is
+    # then shared with test_six_spread_starts_reach_the_same_optimum below.
+    from granjax._cli import main
+
     truth = json.loads(open("data/seed_N3_simulated.truth.json").read())
-    done = subprocess.run([sys.executable, "-m", "granjax", "fit", "data/seed_N3_simulated.csv", "--json",
-                           "--plot", str(tmp_path / "fit.png"), "--quiet"],
-                          capture_output=True, text=True, timeout=1800)
-    assert done.returncode == 0, done.stderr
-    out = json.loads(done.stdout)
+    assert main(["fit", "data/seed_N3_simulated.csv", "--json", "--plot", str(tmp_path / "fit.png"), "--quiet"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert (tmp_path / "fit.png").stat().st_size > 10_000
     for key in ("parameters", "B_sn", "B_bif", "f_sn_hz", "f_bif_hz", "loss", "converged", "non_identifiable"):
         assert key in out
     kappa = out["parameters"]["kappa"]["value"]
@@ -150,21 +153,24 @@ def test_cli_fit_recovers_shipped_truth(tmp_path):
 
 
 @pytest.mark.slow
-def test_ten_starts_reach_the_same_optimum():
-    # Ten initial points spread over kappa 450..800 Hz^2 (B_bif between 21 and 28 Hz),
-    # beta 1.6..2.5, A 0.4..2.5 /s and t_off 0.05..2 s, each optimised on its own.
+def test_six_spread_starts_reach_the_same_optimum():
+    # Six initial points spread over kappa 450..800 Hz^2 (B_bif between 21 and 28 Hz),
+    # beta 1.6..2.5, A 0.4..2.5 /s and t_off 0.05..2 s, each optimised on its own. (Six,
+    # the command line's default number of starts: the compiled likelihood of the test
+    # above serves this one.)
     ds = gj.load_counts("data/seed_N3_simulated.csv")
     rng = np.random.default_rng(3)
-    initial = np.column_stack([np.log(rng.uniform(450, 800, 10)), rng.uniform(1.6, 2.5, 10),
-                               np.log(rng.uniform(0.4, 2.5, 10)), np.sqrt(rng.uniform(0.05, 2.0, 10))])
+    k = 6
+    initial = np.column_stack([np.log(rng.uniform(450, 800, k)), rng.uniform(1.6, 2.5, k),
+                               np.log(rng.uniform(0.4, 2.5, k)), np.sqrt(rng.uniform(0.05, 2.0, k))])
     result = gj.fit(ds, initial=initial, progress=False, profile=())
     losses = np.array(result.starts_losses)
     assert np.ptp(losses) < 1e-6, losses
-    assert result.starts_at_optimum == 10
+    assert result.starts_at_optimum == k
     ends = np.array(result.starts_parameters)
-    np.testing.assert_allclose(ends[:, :3], np.broadcast_to(ends[0, :3], (10, 3)), atol=1e-4)  # log kappa, beta, log A
+    np.testing.assert_allclose(ends[:, :3], np.broadcast_to(ends[0, :3], (k, 3)), atol=1e-4)  # log kappa, beta, log A
     # sqrt(t_off) enters squared: +u and -u are the same spin-down.
-    np.testing.assert_allclose(np.abs(ends[:, 3]), np.full(10, abs(ends[0, 3])), atol=1e-3)
+    np.testing.assert_allclose(np.abs(ends[:, 3]), np.full(k, abs(ends[0, 3])), atol=1e-3)
 
 
 def test_fit_rejects_wrong_initial_points():

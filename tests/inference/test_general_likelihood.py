@@ -4,6 +4,7 @@ fast path, the model's own equilibrium and stability analysis for the states on 
 reaction lines, symmetry identities, and finite differences for gradients."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -178,10 +179,11 @@ def test_run_likelihood_gradients_match_finite_differences_on_a_row():
         return L.run_log_likelihood(model, ch, c, B, clustered, -1, A_T, A_t_off, 2.0)
 
     theta = jnp.asarray([0.88, 2.05, 90.0, 0.7])
-    for clustered in (False, True):
-        # (Forward mode, as the fit differentiates: the 1-D drains have dynamic trip counts.)
-        grad = np.asarray(jax.jit(jax.jacfwd(ll), static_argnums=1)(theta, clustered))
-        f = jax.jit(ll, static_argnums=1)
+    # (Forward mode, as the fit differentiates: the 1-D drains have dynamic trip counts.
+    # The start is an argument, as in the fit, so both starts share one program each.)
+    gradient, f = jax.jit(jax.jacfwd(ll)), jax.jit(ll)
+    for clustered in (jnp.asarray(False), jnp.asarray(True)):
+        grad = np.asarray(gradient(theta, clustered))
         for i, h in enumerate((1e-5, 1e-5, 1e-3, 1e-5)):
             e = jnp.zeros(4).at[i].set(h)
             fd = (float(f(theta + e, clustered)) - float(f(theta - e, clustered))) / (2 * h)
@@ -237,16 +239,16 @@ def test_clustered_start_far_below_the_fold_has_a_finite_smooth_likelihood():
         model = gj.GranularModel(topology, gj.PowerFlux(A=1.0, alpha=alpha, beta=2.07))
         return L.run_log_likelihood(model, ch, counts, B, True, 0, 120.0, 0.5, 2.0)
 
-    f = jax.jit(ll)
+    f, slope = jax.jit(ll), jax.jit(jax.jacfwd(ll))  # (made once: each jit object compiles anew)
     for B in (0.45, 0.58, 0.66):
         values = np.array([float(f(a, B)) for a in (1.98, 1.999, 2.0, 2.001, 2.02)])
         assert np.all(np.isfinite(values)), (B, values)
         h = 1e-5
         fd = (float(f(2.0 + h, B)) - float(f(2.0 - h, B))) / (2 * h)
-        assert float(jax.jit(jax.jacfwd(ll))(2.0, B)) == pytest.approx(fd, rel=1e-4, abs=1e-6)
+        assert float(slope(2.0, B)) == pytest.approx(fd, rel=1e-4, abs=1e-6)
 
 
-@pytest.mark.slow  # 67 s; the default suite keeps line_roots' two rounding-noise tests
+@pytest.mark.slow  # 35 s; the default suite keeps line_roots' two rounding-noise tests
 def test_unequal_walls_every_channel_has_its_cluster_and_a_finite_run_law():
     # A row of 3 whose right wall is 20% higher has three different channels; the one of
     # the box behind the high wall has a projected rate that is rounding noise near x = 0.
@@ -258,11 +260,18 @@ def test_unequal_walls_every_channel_has_its_cluster_and_a_finite_run_law():
     model = gj.GranularModel(topology, gj.EggersFlux(A=1.0))
     ch = Channels.of(topology)
     grid = jnp.geomspace(1e-6, 1 / 3 * (1 - 1e-9), 20001)
+
+    # One program per channel, B an argument (run op by op, the nine cases took 28 s).
+    @functools.partial(jax.jit, static_argnums=0)
+    def cluster_and_rate(i, B):
+        line = ch.line(model, i)
+        x_c, _, exists = line_equilibria(line, B)
+        return x_c, exists, jax.vmap(lambda x: line.root_function(x, B))(grid)
+
     for B in (0.85, 0.95, 1.05):
         for i in range(len(ch.reps)):
-            line = ch.line(model, i)
-            x_c, _, exists = line_equilibria(line, B)
-            rate = np.asarray(jax.vmap(lambda x: line.root_function(x, B))(grid))
+            x_c, exists, rate = cluster_and_rate(i, B)
+            rate = np.asarray(rate)
             falls = np.flatnonzero((rate[:-1] > 0) & (rate[1:] <= 0))
             assert bool(exists) and falls.size, (B, i)
             lo, hi = float(grid[falls[0]]), float(grid[falls[0] + 1])

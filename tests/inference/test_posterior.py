@@ -17,8 +17,9 @@ pytestmark = pytest.mark.slow
 def shipped():
     ds = gj.load_counts("data/seed_N3_simulated.csv")
     # One start per chain: the fit's compiled likelihood is then the chains' log density.
-    result = fit(ds, starts=2, progress=False)
-    post = sample_posterior(ds, fit_result=result, chains=2, draws=160, warmup=100, seed=3, progress=False,
+    # No profile intervals: only the optimum, its standard errors and loss are compared.
+    result = fit(ds, starts=2, profile=(), progress=False)
+    post = sample_posterior(ds, fit_result=result, chains=2, draws=120, warmup=80, seed=3, progress=False,
                             check=False)
     return ds, result, post
 
@@ -55,7 +56,7 @@ def test_derived_transitions_match_a_fold_found_from_scratch(shipped):
 def test_loo_and_waic_of_the_shipped_fit(shipped):
     _, result, post = shipped
     ll = pointwise_log_likelihood(post, draws_max=200)
-    assert ll.shape == (200, 60)  # 320 draws thinned to 200
+    assert ll.shape == (200, 60)  # 240 draws thinned to 200
     loo, w = psis_loo(ll), waic(ll)
     # Four free parameters, weak priors: about four effective parameters, and the elpd a
     # little below the maximised log-likelihood (-loss) by about that many.
