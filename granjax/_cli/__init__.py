@@ -36,7 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from ._common import check_output_file, describe_error, enable_compilation_cache, enable_x64
+    from ._common import (check_output_file, describe_error, enable_compilation_cache, enable_x64,
+                          runs_only_granjax_laws)
 
     enable_x64()
     parser = build_parser()
@@ -50,10 +51,10 @@ def main(argv=None) -> int:
     try:
         if getattr(args, "plot", None):
             check_output_file(args.plot, "--plot")
-        # One persistent cache for every action. `fit` may run a user's flux law, which the
-        # exported programs' keys do not hash: it keeps only the XLA cache (keyed on the
-        # compiled program itself).
-        enable_compilation_cache(exported=args.action != "fit")
+        # One persistent cache for every action. A user's flux law (`--flux MODULE:NAME`
+        # or FILE.py:NAME, in fit, posterior, design) is code the exported programs' keys
+        # do not hash: with one, only the XLA cache (keyed on the compiled program itself).
+        enable_compilation_cache(exported=runs_only_granjax_laws(args))
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print(f"granjax {args.action}: interrupted", file=sys.stderr)

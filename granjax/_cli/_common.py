@@ -276,6 +276,16 @@ class Progress:
             print(f"{self.label}: {done}/{self.total} ({elapsed:.1f} s)", file=sys.stderr, flush=True)
 
 
+GRANJAX_FLUX_LAWS = ("eggers", "power")  # the --flux names that are granjax's own code
+
+
+def runs_only_granjax_laws(args) -> bool:
+    """Whether every flux law the action was given (`--flux`, and `posterior`'s
+    `--compare`) is one of granjax's own, whose source the exported programs' keys hash."""
+    laws = [getattr(args, "flux", None)] + (getattr(args, "compare", None) or "").split(",")
+    return all(law.strip() in GRANJAX_FLUX_LAWS for law in laws if law and law.strip())
+
+
 def enable_compilation_cache(*, exported: bool = True) -> None:
     # The command line runs the same few programs again and again: a persistent XLA cache
     # turns their compile time (seconds) into a load on every call after the first.
@@ -286,7 +296,13 @@ def enable_compilation_cache(*, exported: bool = True) -> None:
 
     import jax
 
+    from granjax._cli import _program_cache as _exported
+
     path = os.environ.get("GRANJAX_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "granjax-xla"))
+    if not exported or not path:
+        # (An earlier command in this process may have enabled them: a user's law must not
+        # be stored under a key that does not hash it.)
+        _exported.disable()
     if not path:  # GRANJAX_CACHE_DIR="" switches the cache off
         return
     try:
@@ -297,8 +313,5 @@ def enable_compilation_cache(*, exported: bool = True) -> None:
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     except Exception:  # an old jax without the option: just compile
         pass
-    if not exported:
-        return
-    from granjax._cli import _program_cache as _exported
-
-    _exported.enable(path)
+    if exported:
+        _exported.enable(path)

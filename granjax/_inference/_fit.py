@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._core import check_tolerance, first_crossing, pad_rows, refuse_derivatives, require_x64, round_up
+from .._core import check_tolerance, compiled, first_crossing, pad_rows, refuse_derivatives, require_x64, round_up
 from .._model import AbstractFlux, GranularModel, PowerFlux, Topology, equal_walls
 from ._likelihood import log_counts_under, run_law
 from ._reaction import Channels
@@ -427,7 +427,14 @@ def guess_kappa(dataset, gamma, B_bif=1.0):
     return float(B_bif * f_switch**gamma)
 
 
-_batched_value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(negative_log_likelihood), in_axes=(0, None)))
+def batched_value_and_grad(thetas, problem: Problem):
+    """(values (k,), gradients (k, p)) of `negative_log_likelihood` at the rows of `thetas`."""
+    return jax.vmap(jax.value_and_grad(negative_log_likelihood), in_axes=(0, None))(thetas, problem)
+
+
+# One compiled program per problem structure and batch (`compiled`: the command line may
+# store it as an exported program, so that a repeated `granjax fit` skips tracing it).
+_batched_value_and_grad = compiled(batched_value_and_grad)
 
 
 class Evaluator:

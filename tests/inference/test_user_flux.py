@@ -288,19 +288,26 @@ def test_cli_fit_with_a_user_law(tmp_path):
     assert (tmp_path / "fit.png").stat().st_size > 10_000
 
 
-def test_fit_command_line_keeps_no_exported_programs(tmp_path):
-    # `granjax fit` may run a user's law, which the exported programs' keys do not hash: it
-    # enables only the XLA cache (keyed on the compiled program itself); other actions both.
+def test_a_users_flux_law_keeps_no_exported_programs(tmp_path):
+    # A user's law is code the exported programs' keys do not hash: a command that runs one
+    # (`fit --flux FILE.py:NAME`, `posterior --compare ...`) enables only the XLA cache
+    # (keyed on the compiled program itself), even after an earlier command in the same
+    # process enabled both; with granjax's own laws, fit and the other actions use both.
     # A fit that fails on its data (after the cache is set up) shows which it enabled.
     bad = tmp_path / "one.csv"
     bad.write_text("frequency_hz,start,count_1,count_2,count_3\n25,uniform,200,200,200\n")
+    user = ["--flux", "experiments/user_flux_law.py:SoftWall", "--flux-param", "c=0.1"]
     code = ("import os, sys, jax\n"
             "from granjax._cli import main, _program_cache as e\n"
             f"assert main(['fit', {str(bad)!r}, '--quiet']) == 2\n"
+            "assert e._DIR is not None\n"
+            f"assert main(['fit', {str(bad)!r}, '--quiet', *{user!r}]) == 2\n"
             "assert e._DIR is None, e._DIR\n"
             "assert jax.config.jax_compilation_cache_dir == os.environ['GRANJAX_CACHE_DIR']\n"
             "main(['bifurcation', '--B-range', '0:1'])\n"  # refused, after the cache is set up
-            "assert e._DIR is not None\n")
+            "assert e._DIR is not None\n"
+            f"assert main(['posterior', {str(bad)!r}, '--quiet', '--compare', {user[1]!r}]) == 2\n"
+            "assert e._DIR is None, e._DIR\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                           env={**os.environ, "GRANJAX_CACHE_DIR": str(tmp_path)})
     assert done.returncode == 0, done.stderr
