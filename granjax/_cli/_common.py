@@ -20,6 +20,7 @@ class CLIError(ValueError):
 
 PLOT_SUFFIXES = (".png", ".pdf", ".svg", ".svgz", ".jpg", ".jpeg", ".eps", ".ps", ".tif", ".tiff",
                  ".webp")
+GRANJAX_FLUX_LAWS = ("eggers", "power")  # the --flux names that are granjax's own code
 
 
 def check_output_file(path: str, option: str) -> None:
@@ -224,7 +225,7 @@ def add_model_arguments(parser, *, topology_default: str = "cyclic") -> None:
         default=topology_default,
         help="cyclic (ring; N=2 is the single-wall pair), row, or pair",
     )
-    parser.add_argument("--flux", choices=("eggers", "power"), default="eggers",
+    parser.add_argument("--flux", choices=GRANJAX_FLUX_LAWS, default="eggers",
                         help="eggers: A n^2 exp(-N^2 B n^2); power: A n^alpha exp(-N^2 B n^beta)")
     parser.add_argument("--alpha", type=positive, default=None, help="power flux exponent alpha > 0 (needs --flux power)")
     parser.add_argument("--beta", type=positive, default=None, help="power flux exponent beta > 0 (needs --flux power)")
@@ -274,9 +275,6 @@ class Progress:
         if self.enabled:
             elapsed = time.perf_counter() - self.start
             print(f"{self.label}: {done}/{self.total} ({elapsed:.1f} s)", file=sys.stderr, flush=True)
-
-
-GRANJAX_FLUX_LAWS = ("eggers", "power")  # the --flux names that are granjax's own code
 
 
 def runs_only_granjax_laws(args) -> bool:

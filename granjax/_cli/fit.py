@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-from ._common import CLIError, emit_json, limit_error, integer, parse_number, positive, seed
+from ._common import GRANJAX_FLUX_LAWS, CLIError, emit_json, limit_error, integer, parse_number, positive, seed
 
 
 def register(subparsers) -> None:
@@ -95,7 +95,7 @@ def load_flux_law(spec: str, params: list[str]):
             raise CLIError("--flux-param A: the law's overall rate is the fit's `rate` parameter (fitted by "
                            "default; see --free), not a shape parameter")
         values[name] = parse_number(text, f"--flux-param {name}")
-    if spec in ("power", "eggers"):
+    if spec in GRANJAX_FLUX_LAWS:
         cls = gj.PowerFlux if spec == "power" else gj.EggersFlux
         target = cls
     else:

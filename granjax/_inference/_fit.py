@@ -427,14 +427,12 @@ def guess_kappa(dataset, gamma, B_bif=1.0):
     return float(B_bif * f_switch**gamma)
 
 
-def batched_value_and_grad(thetas, problem: Problem):
-    """(values (k,), gradients (k, p)) of `negative_log_likelihood` at the rows of `thetas`."""
-    return jax.vmap(jax.value_and_grad(negative_log_likelihood), in_axes=(0, None))(thetas, problem)
-
-
 # One compiled program per problem structure and batch (`compiled`: the command line may
 # store it as an exported program, so that a repeated `granjax fit` skips tracing it).
-_batched_value_and_grad = compiled(batched_value_and_grad)
+@compiled
+def _batched_value_and_grad(thetas, problem: Problem):
+    """(values (k,), gradients (k, p)) of `negative_log_likelihood` at the rows of `thetas`."""
+    return jax.vmap(jax.value_and_grad(negative_log_likelihood), in_axes=(0, None))(thetas, problem)
 
 
 class Evaluator:
