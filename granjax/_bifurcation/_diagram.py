@@ -81,12 +81,53 @@ class Diagram:
 
 @compiled
 def _run_padded(model, n0, B0, tangents, settings):
-    branches = jax.vmap(lambda n, B, t: _continuation(model, n, B, settings, t))(n0, B0, tangents)
-    # Detection branch by branch (lax.map), so that its conds really skip unused slots.
-    return branches, jax.lax.map(lambda b: detect_special_points(model, b), branches)
+    return jax.vmap(lambda n, B, t: _continuation(model, n, B, settings, t))(n0, B0, tangents)
 
 
-def _run(model, n0, B0, tangents, settings):
+# Detection runs on batches of this many branches, padded to one length, so that the uniform
+# branch and every continuation batch share one compiled detection program: detection is
+# most of the compile time of a diagram, and inlined in each program it compiled once per
+# program (3.3 s in the uniform branch's, most of 5.2 s in the continuation's, ring of 3).
+DETECTION_BATCH = 8
+
+
+@compiled
+def _detect_padded(model, branches):
+    # Branch by branch (lax.map), so that its conds really skip unused slots.
+    return jax.lax.map(lambda b: detect_special_points(model, b), branches)
+
+
+def _pad_branches(branches, length: int, batch: int):
+    """Host-numpy `Branch` batch padded to `length` points and `batch` runs with invalid
+    entries (valid=False), which detection never flags, so the padding changes no result."""
+
+    def pad(name, x):
+        x = np.asarray(x)
+        extra = [(0, batch - x.shape[0])] + [(0, 0)] * (x.ndim - 1)
+        if x.ndim >= 2:  # point buffers [k, S, ...]
+            extra[1] = (0, length - x.shape[1])
+        fill = False if name == "valid" else (0 if name == "n_valid" else None)
+        if fill is None:
+            # Repeat the last entry along each padded axis (finite, physical numbers).
+            return np.pad(x, extra, mode="edge")
+        return np.pad(x, extra, mode="constant", constant_values=fill)
+
+    return type(branches)(**{f.name: pad(f.name, getattr(branches, f.name)) for f in dataclasses.fields(branches)})
+
+
+def _detect(model, branches, length: int):
+    """`detect_special_points` on each run of a host-numpy `Branch` batch, in padded chunks."""
+    k = branches.B.shape[0]
+    chunks = []
+    for a in range(0, k, DETECTION_BATCH):
+        part = jax.tree_util.tree_map(lambda x: x[a:a + DETECTION_BATCH], branches)
+        sp = _detect_padded(model, _pad_branches(part, length, DETECTION_BATCH))
+        chunks.append(sp)
+    chunks = jax.device_get(chunks)
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:k], *chunks)
+
+
+def _run(model, n0, B0, tangents, settings, length):
     # Pad the batch to a power of two (at least 2), so that the uniform run, the switching
     # runs and the seed runs mostly share one compiled program.
     # Host numpy in, strong float64 out: weak-typed inputs would compile a second program.
@@ -95,7 +136,8 @@ def _run(model, n0, B0, tangents, settings):
     # Numpy, not eager jnp (each eager op is a dispatch of its own).
     pad = lambda x: pad_rows(np.asarray(x, np.float64), size)  # noqa: E731
     # One transfer to host numpy: indexing device arrays element by element is slow.
-    return jax.device_get(_run_padded(model, pad(n0), pad(B0), pad(tangents), _traced_floats(settings)))
+    branches = jax.device_get(_run_padded(model, pad(n0), pad(B0), pad(tangents), _traced_floats(settings)))
+    return branches, _detect(model, branches, length)
 
 
 # Fewest points of the uniform branch's grid (spacing 0.016 on the default range, finer
@@ -112,7 +154,7 @@ def _uniform_grid_size(settings) -> int:
 
 @compiled
 def _uniform_branch(model, settings, size):
-    """The uniform branch n = 1/N with its special points, as a batch of one run.
+    """The uniform branch n = 1/N, as a batch of one run (detection: `_detect`).
 
     n = 1/N is an equilibrium at every B on any wall graph (every wall carries F(1/N) both
     ways), so its branch is known and needs no continuation: its point data (stability,
@@ -131,8 +173,7 @@ def _uniform_branch(model, settings, size):
                     n_unstable=n_unstable, eigenvalue_near_zero=near_zero, sigma_min=sigma,
                     residual=residual, valid=valid, n_valid=jnp.sum(valid),
                     converged=jnp.all(residual < 10 * settings.newton_tol))
-    specials = detect_special_points(model, branch)
-    return jax.tree_util.tree_map(lambda x: x[None], (branch, specials))
+    return jax.tree_util.tree_map(lambda x: x[None], branch)
 
 
 def _traced_floats(settings):
@@ -232,7 +273,10 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
         settings = dataclasses.replace(settings, B_min=B_min, B_max=B_max)
     # Dispatched first (JAX runs them asynchronously): the uniform branch, and the seeds of
     # step 3, which depend on nothing computed here; the host prepares meanwhile.
-    uniform_run = _uniform_branch(model, _traced_floats(settings), _uniform_grid_size(settings))
+    grid = _uniform_grid_size(settings)
+    uniform_run = _uniform_branch(model, _traced_floats(settings), grid)
+    # One length for every branch handed to detection (see `_detect`).
+    length = max(grid, settings.max_points)
     # 3 (its Newton solves). Seeds: two-level guesses (`_diagram_seeds`), one per orbit of
     # (ordered) subsets. Equal walls, one-humped F: F(n_i) = F(n_j) across every wall allows
     # two levels only, and a two-level family is one curve in x (B = B(x) from F(x) = F(y))
@@ -254,7 +298,8 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
     partitions = subset_orbits(model.topology, unordered=True)
 
     # 1. The uniform branch.
-    br, sp = jax.device_get(uniform_run)
+    br = jax.device_get(uniform_run)
+    sp = _detect(model, br, length)
     converged &= bool(br.converged[0])
     B, n, u = _numpy_branch(br, sp, 0)
     families = [Family("uniform", (), 1, "uniform", B, n, u, [])]
@@ -297,7 +342,7 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
         for sel, z in z1:
             z_start[sel] = z
         tangents = np.concatenate([dirs, np.zeros((len(dirs), 1))], axis=1)
-        br, sp = _run(model, z_start[:, :-1], z_start[:, -1], tangents, settings)
+        br, sp = _run(model, z_start[:, :-1], z_start[:, -1], tangents, settings, length)
         converged &= bool(np.all(br.converged))
         for a in range(0, len(meta), 2):
             S, mult, _, u_bp = meta[a]
@@ -342,7 +387,7 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
                 return
             starts2 = np.array([z for z, _ in sec_starts])
             tang2 = np.array([w for _, w in sec_starts])
-            br, sp = _run(model, starts2[:, :-1], starts2[:, -1], tang2, settings)
+            br, sp = _run(model, starts2[:, :-1], starts2[:, -1], tang2, settings, length)
             converged &= bool(np.all(br.converged[: len(starts2)]))
             for a in range(0, len(starts2), 2):
                 Bp, npl, up = _numpy_branch(br, sp, a)
@@ -377,7 +422,7 @@ def bifurcation_diagram(model: GranularModel, B_min: float = 0.05, B_max: float 
             continue
         idx = [i for i in new for _ in (0, 1)]
         tang = np.array([sg * e_B for _ in new for sg in (-1.0, 1.0)])
-        br, sp = _run(model, seed_n[j][idx], np.full(len(idx), B_seed), tang, settings)
+        br, sp = _run(model, seed_n[j][idx], np.full(len(idx), B_seed), tang, settings, length)
         converged &= bool(np.all(br.converged[: len(idx)]))
         for a, i in enumerate(new):
             Bd, nd, ud = _numpy_branch(br, sp, 2 * a)
