@@ -53,9 +53,10 @@ def run(args) -> int:
         basins = basin_map(model, B, resolution=args.resolution, refine=args.refine, **limits)
     except ValueError as err:
         raise limit_error(err, {"max_lattice": "--max-lattice", "max_starts": "--max-starts"}) from None
-    eq = triangle_equilibria(model, B)
+    # One transfer to host numpy: indexing device arrays entry by entry is an eager
+    # program (compiled, on a new machine) per index.
+    eq = jax.device_get(triangle_equilibria(model, B))
     valid = np.asarray(eq.valid)
-    residual = np.asarray(jax.vmap(lambda y: jnp.max(jnp.abs(model.vector_field(y, B))))(eq.n))
     equilibria = []
     for k in np.flatnonzero(valid):
         eig = np.asarray(eq.eigenvalues[k])
@@ -66,7 +67,7 @@ def run(args) -> int:
             "n_unstable": int(eq.n_unstable[k]),
             "eigenvalues": eig.real,
             "eigenvalues_imag_max": float(np.max(np.abs(eig.imag))),
-            "residual": float(residual[k]),
+            "residual": float(eq.residual[k]),  # max|dn/dt| at the polished state
         })
     separatrices = uniform_basin_separatrices(model, B)
     uniform_by_separatrices = float(separatrices.fraction) if bool(separatrices.ok) else None

@@ -123,12 +123,13 @@ def sweep(
                         "`settle`), and for gradients `equilibrium` at the settled states.")
     check_settle_options("sweep", settle_options)
     N = model.n_boxes
-    B = check_positive_B("sweep", jnp.atleast_1d(as_float64("sweep", "B", B)))
-    n0 = as_float64("sweep", "n0", n0)
-    n0 = check_fractions("sweep", "n0", n0, N, atol=1e-9)
+    # Host numpy from here on: slicing and padding device arrays chunk by chunk would be an
+    # eager program per operation (each compiled once per shape, on a new machine).
+    B = np.atleast_1d(np.asarray(check_positive_B("sweep", B)))
+    n0 = np.asarray(check_fractions("sweep", "n0", as_float64("sweep", "n0", n0), N, atol=1e-9))
     M = max(B.shape[0], n0.shape[0] if n0.ndim == 2 else 1)
-    B = jnp.broadcast_to(B, (M,))
-    n0 = jnp.broadcast_to(n0, (M, N))
+    B = np.broadcast_to(B, (M,))
+    n0 = np.broadcast_to(n0, (M, N))
     options = tuple(sorted(settle_options.items()))
     n_devices = jax.device_count()
     chunk = min(chunk_size or default_chunk_size(), M)
@@ -143,7 +144,7 @@ def sweep(
         Bc, nc = pad_rows(Bc, chunk), pad_rows(nc, chunk)
         if n_devices > 1:
             Bc, nc = _shard([Bc, nc], n_devices)
-        out, _ = _settle_chunk(model, Bc, nc, jnp.asarray(stop - start), options, lanes, n_devices)
+        out, _ = _settle_chunk(model, Bc, nc, np.asarray(stop - start), options, lanes, n_devices)
         out = jax.tree_util.tree_map(lambda x: np.asarray(x)[: stop - start], out)
         pieces.append(out)
         if progress is not None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .._core import as_float64, check_n_boxes
@@ -75,7 +74,7 @@ class Topology(eqx.Module):
                 f"`Topology.from_walls` needs one factor per wall ({len(walls_t)}), "
                 f"got factors of shape {factors.shape}."
             )
-        if not isinstance(factors, jax.core.Tracer) and not bool(jnp.all(factors > 0)):
+        if not isinstance(factors, jax.core.Tracer) and not np.all(np.asarray(factors) > 0):
             raise ValueError(
                 f"`Topology.from_walls` wall factors must be > 0, got {np.asarray(factors).tolist()}."
             )
