@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     from ._common import (check_output_file, describe_error, enable_compilation_cache, enable_x64,
-                          runs_only_granjax_laws)
+                          quick_compile_options, runs_only_granjax_laws)
 
     enable_x64()
     parser = build_parser()
@@ -54,7 +54,8 @@ def main(argv=None) -> int:
         # One persistent cache for every action. A user's flux law (`--flux MODULE:NAME`
         # or FILE.py:NAME, in fit, posterior, design) is code the exported programs' keys
         # do not hash: with one, only the XLA cache (keyed on the compiled program itself).
-        enable_compilation_cache(exported=runs_only_granjax_laws(args))
+        enable_compilation_cache(exported=runs_only_granjax_laws(args),
+                                 compiler_options=quick_compile_options(args.action))
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print(f"granjax {args.action}: interrupted", file=sys.stderr)

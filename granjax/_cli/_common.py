@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 
@@ -284,7 +285,29 @@ def runs_only_granjax_laws(args) -> bool:
     return all(law.strip() in GRANJAX_FLUX_LAWS for law in laws if law and law.strip())
 
 
-def enable_compilation_cache(*, exported: bool = True) -> None:
+# XLA's CPU fusion emitters generate faster loops but compile them more slowly. An action
+# that runs each of its programs once or a few times from a new process gains by compiling
+# without them: `granjax bifurcation` (ring of 3) 7.9 -> 5.4 s of XLA compilation, empty
+# cache 13.0 -> 10.0 s; flow 18.0 -> 15.0 s; sensitivity 11.2 -> 10.1 s; the warm 4096-B
+# sweep runs ~14% slower (0.28 -> 0.32 s). Results agree to rounding (diagrams to 1.3e-15).
+# The fit, posterior and design, whose likelihood runs thousands of times, keep XLA's
+# defaults, and with them the fit's numbers to every digit. A user's own XLA_FLAGS setting
+# of the option wins.
+QUICK_COMPILE = {"xla_cpu_use_fusion_emitters": False}
+QUICK_COMPILE_ACTIONS = ("sweep", "bifurcation", "sensitivity", "flow", "ramp", "simulate")
+
+
+def quick_compile_options(action: str) -> dict:
+    """The XLA options the command line compiles `action`'s programs with (see QUICK_COMPILE)."""
+    import jax
+
+    if action not in QUICK_COMPILE_ACTIONS or jax.default_backend() != "cpu":
+        return {}
+    user = os.environ.get("XLA_FLAGS", "")
+    return {k: v for k, v in QUICK_COMPILE.items() if k not in user}
+
+
+def enable_compilation_cache(*, exported: bool = True, compiler_options: dict | None = None) -> None:
     # The command line runs the same few programs again and again: a persistent XLA cache
     # turns their compile time (seconds) into a load on every call after the first.
     # `exported=False`: the XLA cache only (keyed on the compiled program itself, so always
@@ -312,4 +335,4 @@ def enable_compilation_cache(*, exported: bool = True) -> None:
     except Exception:  # an old jax without the option: just compile
         pass
     if exported:
-        _exported.enable(path)
+        _exported.enable(path, compiler_options=compiler_options)

@@ -12,7 +12,9 @@ all of granjax's source, so an upgrade or an edit never reuses a stale program. 
 are written with `jax.export`'s own `serialize` and read with `deserialize`. A cache that
 fails (unwritable folder, unreadable file, a program that cannot be exported) is reported
 once on stderr and the program is compiled as usual. Only the command line enables it,
-with granjax's own flux laws: a user's law is not part of the hashed source.
+with granjax's own flux laws: a user's law is not part of the hashed source. XLA options
+given to `enable` apply to the loaded programs only (the command line's compile-bound
+actions compile them without XLA's CPU fusion emitters: see `_common.QUICK_COMPILE`).
 """
 
 from __future__ import annotations
@@ -34,11 +36,16 @@ from granjax._core import set_program_compiler
 _DIR: pathlib.Path | None = None
 _MEMORY: dict[str, object] = {}
 _REPORTED: list[str] = []
+# XLA options for compiling the loaded programs (`enable(compiler_options=...)`), and the
+# jitted callers of each artifact under them.
+_OPTIONS: tuple = ()
+_CALLERS: dict[tuple, object] = {}
 
 
-def enable(path: str) -> None:
-    """Store and load exported programs under `path`/exported."""
-    global _DIR
+def enable(path: str, *, compiler_options: dict | None = None) -> None:
+    """Store and load exported programs under `path`/exported; compile them with the XLA
+    `compiler_options` given (e.g. {"xla_cpu_use_fusion_emitters": False}), if any."""
+    global _DIR, _OPTIONS
     try:
         directory = pathlib.Path(path) / "exported"
         directory.mkdir(parents=True, exist_ok=True)
@@ -46,12 +53,14 @@ def enable(path: str) -> None:
         _report(f"cannot use {path!r} ({err})")
         return
     _DIR = directory
+    _OPTIONS = tuple(sorted((compiler_options or {}).items()))
     set_program_compiler(exported_jit)
 
 
 def disable() -> None:
-    global _DIR
+    global _DIR, _OPTIONS
     _DIR = None
+    _OPTIONS = ()
     set_program_compiler(None)
 
 
@@ -105,7 +114,10 @@ def exported_jit(fn):
         exported = _MEMORY[key]
         if exported is None:
             return jitted(*args)
-        return _from_plain(exported.call(*leaves))
+        caller = _CALLERS.get((key, _OPTIONS))
+        if caller is None:
+            caller = _CALLERS[(key, _OPTIONS)] = jax.jit(exported.call, compiler_options=dict(_OPTIONS) or None)
+        return _from_plain(caller(*leaves))
 
     return call
 

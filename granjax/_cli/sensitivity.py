@@ -23,6 +23,8 @@ def register(subparsers) -> None:
 
 def sensitivity_values(model):
     """(payload dict, fold) for a model with a PowerFlux or EggersFlux law."""
+    import jax
+
     import granjax as gj
     from granjax.bifurcation import power_fold_sensitivity
 
@@ -55,7 +57,8 @@ def sensitivity_values(model):
             "note": str(err).replace("`single_peak_fold` ", "").replace("`single_peak_fold`: ", ""),
         }
         return payload, None
-    vals, jac, f, ok = power_fold_sensitivity(power, fold)
+    # One host copy: indexing the device arrays would be an eager program per index.
+    vals, jac, f, ok = jax.device_get(power_fold_sensitivity(power, fold))
     payload = {
         **about,
         "B_sn": float(vals[0]),

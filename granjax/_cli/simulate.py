@@ -6,6 +6,8 @@ import sys
 
 import numpy as np
 
+from granjax._core import compiled
+
 from ._common import CLIError, check_B, real, Progress, add_model_arguments, emit_json, integer, model_from_arguments, non_negative, positive, seed
 
 
@@ -66,12 +68,19 @@ MAX_EVENTS = 2_000_000_000  # hops over all runs, by the bound below
 
 def _event_bound(model, B, P, time):
     """An upper bound on the hops of one run: P beads, each wall's flux at its largest."""
+    F_max = float(_largest_flux(model, np.asarray(B, np.float64)))
+    walls = len(model.topology.walls)
+    return 2 * walls * P * F_max * time
+
+
+@compiled
+def _largest_flux(model, B):
+    # One program (op by op the flux on the grid is eight eager ones, each compiled on a
+    # new machine); a program of granjax's, so the command line stores it with the others.
     import jax.numpy as jnp
 
     n = jnp.linspace(0.0, 1.0, 4097)
-    F_max = float(jnp.max(model.flux(n, B * jnp.min(model.topology.wall_factors), model.n_boxes)))
-    walls = len(model.topology.walls)
-    return 2 * walls * P * F_max * time
+    return jnp.max(model.flux(n, B * jnp.min(model.topology.wall_factors), model.n_boxes))
 
 
 def run(args) -> int:

@@ -83,5 +83,7 @@ def classify_eigenvalues(eigenvalues, tol: float = UNSTABLE_TOL):
     bifurcation, which is then neither stable nor counted as unstable. The one rule that
     `stability`, continuation's `Branch.n_unstable` and the diagram use.
     """
-    re = jnp.real(jnp.asarray(eigenvalues))
-    return jnp.sum(re > tol, axis=-1), jnp.all(re < 0, axis=-1)
+    # numpy in, numpy out: a host caller (the diagram's branch points) pays no eager program.
+    xp = np if isinstance(eigenvalues, np.ndarray) else jnp
+    re = xp.real(xp.asarray(eigenvalues))
+    return xp.sum(re > tol, axis=-1), xp.all(re < 0, axis=-1)

@@ -150,7 +150,7 @@ class PowerFlux(AbstractFlux):
     def __check_init__(self):
         for name in ("alpha", "beta"):
             value = getattr(self, name)
-            if not isinstance(value, jax.core.Tracer) and not bool(jnp.all(value > 0)):
+            if not isinstance(value, jax.core.Tracer) and not np.all(np.asarray(value) > 0):
                 raise ValueError(f"`PowerFlux({name}=...)` must be > 0, got {name}={value}.")
 
     def __call__(self, n, B, N: int):

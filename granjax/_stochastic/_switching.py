@@ -34,11 +34,13 @@ def default_threshold(N: int) -> float:
 
 def is_clustered(counts, threshold: float | None = None):
     """True where the fullest box holds more than `threshold` of the beads. Works on (..., N)."""
-    counts = jnp.asarray(counts)
+    # numpy in, numpy out (a host caller pays no eager program); anything else through jnp.
+    xp = np if isinstance(counts, np.ndarray) else jnp
+    counts = xp.asarray(counts)
     if threshold is None:
         threshold = default_threshold(counts.shape[-1])
-    P = jnp.sum(counts, axis=-1)
-    return jnp.max(counts, axis=-1) > threshold * P
+    P = xp.sum(counts, axis=-1)
+    return xp.max(counts, axis=-1) > threshold * P
 
 
 def _switched_mask(me: MasterEquation, start: str, threshold):

@@ -140,7 +140,21 @@ def test_bifurcation_json_same_with_the_start_up_cache(tmp_path):
     # The third call loaded what the second stored: nothing new, nothing rewritten.
     assert sorted((tmp_path / "exported").glob("*.bin")) == artifacts
     assert [a.stat().st_mtime_ns for a in artifacts] == stamps
-    assert plain == stored == loaded
+    assert stored == loaded
+    # With the cache, bifurcation's programs compile without XLA's CPU fusion emitters
+    # (`_common.QUICK_COMPILE`): the same diagram, to rounding.
+    assert _numbers_close(plain, stored, tol=1e-12)
+
+
+def _numbers_close(a, b, *, tol):
+    """The same JSON structure, strings and booleans; numbers within `tol` (absolute)."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_numbers_close(a[k], b[k], tol=tol) for k in a)
+    if isinstance(a, list):
+        return isinstance(b, list) and len(a) == len(b) and all(_numbers_close(x, y, tol=tol) for x, y in zip(a, b))
+    if isinstance(a, float) or isinstance(b, float):
+        return isinstance(a, (int, float)) and isinstance(b, (int, float)) and abs(a - b) <= tol
+    return a == b
 
 
 def test_console_script_exits_fast_with_the_actions_status(tmp_path):

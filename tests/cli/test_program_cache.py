@@ -66,3 +66,28 @@ def test_key_covers_library_versions(monkeypatch):
     monkeypatch.setattr(metadata, "version", real_version)
     cache._source_hash.cache_clear()
     assert cache._source_hash() == base
+
+
+def test_compiler_options_reach_xla_for_loaded_programs(fresh, tmp_path):
+    # An option XLA does not know is refused by XLA itself: proof that the options given to
+    # `enable` are the ones the loaded program is compiled with.
+    expected = np.asarray(2.0 * MODEL.flux(ARGS[1], ARGS[2], 3))
+    cache.enable(str(tmp_path), compiler_options={"xla_no_such_option": False})
+    with pytest.raises(Exception, match="xla_no_such_option"):
+        _double_flux(*ARGS)
+    cache.enable(str(tmp_path), compiler_options={"xla_cpu_use_fusion_emitters": False})
+    np.testing.assert_array_equal(_double_flux(*ARGS)["out"], expected)
+    cache.enable(str(tmp_path))  # the same artifact, XLA's defaults again
+    np.testing.assert_array_equal(_double_flux(*ARGS)["out"], expected)
+
+
+def test_quick_compile_only_for_compile_bound_actions(monkeypatch):
+    from granjax._cli._common import QUICK_COMPILE, quick_compile_options
+
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    assert quick_compile_options("bifurcation") == QUICK_COMPILE == {"xla_cpu_use_fusion_emitters": False}
+    for action in ("fit", "posterior", "design"):  # the likelihood runs thousands of times
+        assert quick_compile_options(action) == {}
+    # A user's own XLA_FLAGS setting of the option wins.
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
+    assert quick_compile_options("bifurcation") == {}
