@@ -55,7 +55,7 @@ def main(argv=None) -> int:
         # or FILE.py:NAME, in fit, posterior, design) is code the exported programs' keys
         # do not hash: with one, only the XLA cache (keyed on the compiled program itself).
         enable_compilation_cache(exported=runs_only_granjax_laws(args),
-                                 compiler_options=quick_compile_options(args.action))
+                                 compiler_options=quick_compile_options())
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print(f"granjax {args.action}: interrupted", file=sys.stderr)

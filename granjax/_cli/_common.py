@@ -285,23 +285,23 @@ def runs_only_granjax_laws(args) -> bool:
     return all(law.strip() in GRANJAX_FLUX_LAWS for law in laws if law and law.strip())
 
 
-# XLA's CPU fusion emitters generate faster loops but compile them more slowly. An action
-# that runs each of its programs once or a few times from a new process gains by compiling
-# without them: `granjax bifurcation` (ring of 3) 7.9 -> 5.4 s of XLA compilation, empty
-# cache 13.0 -> 10.0 s; flow 18.0 -> 15.0 s; sensitivity 11.2 -> 10.1 s; the warm 4096-B
-# sweep runs ~14% slower (0.28 -> 0.32 s). Results agree to rounding (diagrams to 1.3e-15).
-# The fit, posterior and design, whose likelihood runs thousands of times, keep XLA's
-# defaults, and with them the fit's numbers to every digit. A user's own XLA_FLAGS setting
-# of the option wins.
+# XLA's CPU fusion emitters: off for every program the command line loads. granjax's
+# programs are loops of small operations on a few numbers, for which XLA compiles faster
+# without them and, for the fit's likelihood, also runs faster. Measured on 2 cores, new
+# processes: `granjax bifurcation` (ring of 3) 7.9 -> 5.4 s of XLA compilation; the
+# shipped fit, empty cache 60.6 -> 52.8 s, repeated 28.1 -> 22-23.5 s; the warm 4096-B
+# sweep alone runs ~14% slower (0.28 -> 0.32 s in-process), which its shorter compile
+# repays. Results agree to rounding (diagrams to 1.3e-15; the fit's estimates move within
+# its own tolerance, ~1e-11 relative: its printed table is the same digit for digit).
+# CPU only; a user's own XLA_FLAGS setting of the option wins.
 QUICK_COMPILE = {"xla_cpu_use_fusion_emitters": False}
-QUICK_COMPILE_ACTIONS = ("sweep", "bifurcation", "sensitivity", "flow", "ramp", "simulate")
 
 
-def quick_compile_options(action: str) -> dict:
-    """The XLA options the command line compiles `action`'s programs with (see QUICK_COMPILE)."""
+def quick_compile_options() -> dict:
+    """The XLA options the command line compiles its loaded programs with (QUICK_COMPILE)."""
     import jax
 
-    if action not in QUICK_COMPILE_ACTIONS or jax.default_backend() != "cpu":
+    if jax.default_backend() != "cpu":
         return {}
     user = os.environ.get("XLA_FLAGS", "")
     return {k: v for k, v in QUICK_COMPILE.items() if k not in user}

@@ -13,8 +13,8 @@ are written with `jax.export`'s own `serialize` and read with `deserialize`. A c
 fails (unwritable folder, unreadable file, a program that cannot be exported) is reported
 once on stderr and the program is compiled as usual. Only the command line enables it,
 with granjax's own flux laws: a user's law is not part of the hashed source. XLA options
-given to `enable` apply to the loaded programs only (the command line's compile-bound
-actions compile them without XLA's CPU fusion emitters: see `_common.QUICK_COMPILE`).
+given to `enable` apply to the loaded programs only (the command line compiles them
+without XLA's CPU fusion emitters: see `_common.QUICK_COMPILE`).
 """
 
 from __future__ import annotations

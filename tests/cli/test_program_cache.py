@@ -81,13 +81,11 @@ def test_compiler_options_reach_xla_for_loaded_programs(fresh, tmp_path):
     np.testing.assert_array_equal(_double_flux(*ARGS)["out"], expected)
 
 
-def test_quick_compile_only_for_compile_bound_actions(monkeypatch):
+def test_quick_compile_options_and_a_users_xla_flags(monkeypatch):
     from granjax._cli._common import QUICK_COMPILE, quick_compile_options
 
     monkeypatch.delenv("XLA_FLAGS", raising=False)
-    assert quick_compile_options("bifurcation") == QUICK_COMPILE == {"xla_cpu_use_fusion_emitters": False}
-    for action in ("fit", "posterior", "design"):  # the likelihood runs thousands of times
-        assert quick_compile_options(action) == {}
+    assert quick_compile_options() == QUICK_COMPILE == {"xla_cpu_use_fusion_emitters": False}
     # A user's own XLA_FLAGS setting of the option wins.
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
-    assert quick_compile_options("bifurcation") == {}
+    assert quick_compile_options() == {}
