@@ -18,7 +18,7 @@ from jax.scipy.special import logsumexp
 
 from .._dynamics import LineRoots, line_roots
 from .._model import tangent_basis
-from .._stochastic import linear_noise_covariance
+from .._stochastic import linear_noise_covariance, linear_noise_step, noise_matrix
 from ._reaction import MIN_FRACTION, Channels, ReactionLine, cholesky_small, solve_spd_small
 
 
@@ -914,10 +914,13 @@ def _start_box_log_weights(start_box, N):
 
 def uniform_precision(line, channels: Channels, B, A_t_off, gamma, use_spin_down):
     r"""Precision (tangent basis, units of 1/fraction) of the counts of a run at the uniform
-    state: $G''(1/N)$ (floored near $B_\mathrm{bif}$) in every direction, each relaxation
-    mode of the wall graph then widened by the spin-down at its own rate
-    (`uniform_spin_down_variance` with the mode's Laplacian eigenvalue)."""
+    state. Equal walls: $G''(1/N)$ (floored near $B_\mathrm{bif}$) in every direction, each
+    relaxation mode of the wall graph then widened by the spin-down at its own rate
+    (`uniform_spin_down_variance` with the mode's Laplacian eigenvalue). Unequal walls:
+    the linear-noise covariance of the full model (`unequal_walls_uniform_precision`)."""
     N = channels.n_boxes
+    if not channels.equal:
+        return unequal_walls_uniform_precision(line.model, B, A_t_off, gamma, use_spin_down)
     g_u = soft_floor_curvature(curvature(line, jnp.asarray(1.0 / N), B))
     if not use_spin_down:
         return g_u * jnp.eye(N - 1)
@@ -925,6 +928,54 @@ def uniform_precision(line, channels: Channels, B, A_t_off, gamma, use_spin_down
     V = {r: uniform_spin_down_variance(line, 1.0 / g_u, B, A_t_off, gamma, mode_rate=r) for r in rates}
     modes = np.asarray(channels.modes)
     return sum(np.outer(q, q) / V[round(r, 12)] for r, q in zip(channels.mode_rates, modes))
+
+
+def unequal_walls_uniform_precision(model, B, A_t_off, gamma, use_spin_down):
+    r"""Precision (tangent basis, units of 1/fraction) of the counts at the uniform state
+    with any wall factors: the inverse of the linear-noise covariance Σ (Cov(n) = Σ/P).
+
+    At rest Σ solves $J Σ + Σ J + D = 0$ on the tangent space, with the Jacobian
+    $J = -\sum_w F'_w\, a_w a_w^\top$ and the noise $D = \sum_w 2F_w\, a_w a_w^\top$
+    ($a_w = Q^\top(e_i - e_j)$ for wall w = (i, j), $F_w$, $F'_w$ at n = 1/N and the wall's
+    own $c_w B$). Each wall has its own stiffness $g_w = F'_w/F_w$, so the mode across a
+    higher wall is softer and loses its stiffness first (a row of 3 with one wall 20%
+    higher: at B = 1/1.2, where the full model's uniform state goes unstable); the product
+    form's single $G''(1/N)$ holds only with equal walls, where this reduces to it
+    ($Σ = I/g$). Near that instability each $g_w$ is floored like $G''$
+    (`soft_floor_curvature`), i.e. $F'_w \to \hat g_w F_w$. With the spin-down, Σ then
+    follows $\dot Σ = J Σ + Σ J^\top + D$ through the stop, B(t) = B e^u with
+    $dt = (A t_\mathrm{off}/\gamma) e^{-u/\gamma} du$ on the grid of
+    `uniform_spin_down_variance` (unfloored J: past the instability the spread grows),
+    each step exact for its midpoint coefficients (`linear_noise_step`). With equal walls
+    the two paths agree (tested)."""
+    N = model.n_boxes
+    Q = jnp.asarray(tangent_basis(N))
+    uniform = jnp.full((N,), 1.0 / N)
+    incidence = jnp.asarray(model.topology.incidence)
+    B_wall = B * model.topology.wall_factors
+    F_w = model.flux(jnp.full(B_wall.shape, 1.0 / N), B_wall, N)
+    g_w = soft_floor_curvature(model.flux.log_derivative(jnp.full(B_wall.shape, 1.0 / N), B_wall, N))
+    J = Q.T @ (-(incidence * (g_w * F_w)) @ incidence.T) @ Q
+    D = Q.T @ noise_matrix(model, uniform, B) @ Q
+    k = N - 1
+    eye = jnp.eye(k)
+    lyapunov = jnp.kron(eye, J) + jnp.kron(J, eye)  # vec(JΣ + ΣJ), J symmetric
+    # (k² unknowns, at most 49: a dense solve, not the unrolled small Cholesky.)
+    sigma = jnp.linalg.solve(-lyapunov, D.reshape(-1)).reshape(k, k)
+    sigma = 0.5 * (sigma + sigma.T)
+    if use_spin_down:
+        scale = jnp.minimum(A_t_off, MAX_SPIN_DOWN) / gamma
+        du = SPIN_DOWN_LOG_RANGE / UNIFORM_SPIN_DOWN_STEPS
+        u = (jnp.arange(UNIFORM_SPIN_DOWN_STEPS) + 0.5) * du
+
+        def step(S, u_k):
+            B_k = B * jnp.exp(u_k)
+            J_k = Q.T @ jax.jacfwd(model.vector_field)(uniform, B_k) @ Q
+            D_k = Q.T @ noise_matrix(model, uniform, B_k) @ Q
+            return linear_noise_step(S, J_k, D_k, scale * jnp.exp(-u_k / gamma) * du), None
+
+        sigma, _ = jax.lax.scan(step, sigma, u)
+    return solve_spd_small(sigma, eye)
 
 
 def _pair_run_law(line, law, P, B, clustered_start, S, log_H, node_log_scale, A_t_off, gamma, use_spin_down):

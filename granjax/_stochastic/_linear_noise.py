@@ -70,12 +70,18 @@ def linear_noise_covariance(model, path, B, duration, C0=None):
 
     def step(C, ends):
         n = 0.5 * (ends[0] + ends[1])
-        J = jax.jacfwd(model.vector_field)(n, B)
-        D = noise_matrix(model, n, B)
-        F = _expm_taylor(jnp.block([[-J, D], [zeros, J.T]]) * dt)
-        Phi = F[N:, N:].T
-        C = Phi @ C @ Phi.T + Phi @ F[:N, N:]
-        return 0.5 * (C + C.T), None
+        return linear_noise_step(C, jax.jacfwd(model.vector_field)(n, B), noise_matrix(model, n, B), dt), None
 
     C, _ = jax.lax.scan(step, zeros if C0 is None else C0, (path[:-1], path[1:]))
     return C
+
+
+def linear_noise_step(C, J, D, dt):
+    r"""C after model time dt of $\dot C = J C + C J^	op + D$ with J and D frozen: the exact
+    solution by Van Loan's block exponential (`linear_noise_covariance`), symmetrised.
+    Any square size (box space, or a tangent basis). Pure; jit/vmap/grad safe."""
+    N = C.shape[-1]
+    F = _expm_taylor(jnp.block([[-J, D], [jnp.zeros_like(J), J.T]]) * dt)
+    Phi = F[N:, N:].T
+    C = Phi @ C @ Phi.T + Phi @ F[:N, N:]
+    return 0.5 * (C + C.T)

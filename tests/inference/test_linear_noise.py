@@ -131,3 +131,53 @@ def test_a_kept_clusters_count_widths_are_the_jump_processes(topology, B):
     ratio = counts.var(axis=0)[low] / widths[True][low]
     assert np.all((ratio > 0.8) & (ratio < 1.25)), ratio
     assert np.max(counts.var(axis=0)[low] / widths[False][low]) > 1.3
+
+
+def _row3(walls):
+    return gj.GranularModel(gj.Topology.from_walls(3, [(0, 1), (1, 2)], walls, name="row"))
+
+
+def test_unequal_walls_uniform_covariance_is_the_master_equations_and_the_product_form_is_not():
+    # Row of 3, the middle-to-right wall 20% higher, B = 0.45 (no cluster at any P here):
+    # the exact stationary law of P = 90 beads (dense master equation) against the
+    # linear-noise Lyapunov solution and against the equal-wall product form at the same B.
+    from granjax.stochastic import MasterEquation, master_stationary
+
+    B, P = 0.45, 90
+    Q = np.asarray(tangent_basis(3))
+
+    def exact(model):
+        me = MasterEquation(model, P)
+        p = np.asarray(master_stationary(me, B))
+        n = np.asarray(me.states) / P
+        d = n - p @ n
+        return Q.T @ ((d.T * p) @ d * P) @ Q
+
+    high = _row3([1.0, 1.2])
+    lyapunov = np.linalg.inv(np.asarray(L.unequal_walls_uniform_precision(high, jnp.asarray(B), 1.0, 2.0, False)))
+    product_form = np.eye(2) / float(L.curvature(Channels.of(gj.Topology.row(3)).line(high, 0), jnp.asarray(1 / 3), B))
+    reference = exact(high)
+    err = lambda S: np.linalg.norm(S - reference) / np.linalg.norm(reference)  # noqa: E731
+    # O(1/P) finite-size error (the same size as with equal walls, checked next); the
+    # product form misses the anisotropy: the mode across the high wall is softer.
+    assert err(lyapunov) < 0.08, (lyapunov, reference)
+    assert err(product_form) > 2.5 * err(lyapunov), (product_form, lyapunov, reference)
+    eq = _row3([1.0, 1.0])
+    lyapunov_eq = np.linalg.inv(np.asarray(L.unequal_walls_uniform_precision(eq, jnp.asarray(B), 1.0, 2.0, False)))
+    ref_eq = exact(eq)
+    assert np.linalg.norm(lyapunov_eq - ref_eq) / np.linalg.norm(ref_eq) < 0.08
+
+
+@pytest.mark.parametrize("topology", [gj.Topology.row(3), gj.Topology.cyclic(4)])
+def test_uniform_precision_of_equal_walls_is_the_same_by_the_linear_noise_path(topology):
+    # The general (unequal-walls) path run on equal walls against the product-form path:
+    # at rest G''(1/N) I exactly; through the spin-down, the matrix Lyapunov recursion
+    # against the per-mode scalar one (two implementations; 1e-5 is the block
+    # exponential's Taylor error).
+    model = gj.GranularModel(topology)
+    channels = Channels.of(topology)
+    line = channels.line(model, 0)
+    for B, A_t_off, spin in ((0.6, 1.0, False), (0.6, 1.5, True), (0.95, 3.0, True), (1.2, 0.5, True)):
+        general = L.unequal_walls_uniform_precision(model, jnp.asarray(B), A_t_off, 2.0, spin)
+        product = L.uniform_precision(line, channels, jnp.asarray(B), A_t_off, 2.0, spin)
+        np.testing.assert_allclose(np.asarray(general), np.asarray(product), rtol=1e-5, atol=1e-9)
