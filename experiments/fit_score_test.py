@@ -1,0 +1,66 @@
+"""Where the likelihood is misspecified: a per-condition score test at the truth.
+
+If the model is right, every run's score at the true parameters has mean zero,
+E[d log p(counts_i | theta) / d theta] = 0, whatever the run's condition. This script
+simulates datasets with `fit_geometries.simulate` (exact jump process, P = 600, both
+starts, spin-down on), evaluates each run's score at the truth (forward mode,
+`run_log_likelihoods`, the fit's coordinates: log kappa, beta, log rate, sqrt spin_down)
+and prints, per condition (frequency, start U/C), the mean score with its t statistic
+over seeds x repetitions, and the condition's share of the variance of the dataset's
+total beta score (what makes the intervals too narrow when it is heavy-tailed).
+
+    python experiments/fit_score_test.py [--geometry row3_high] [--seeds 10] [--first-seed 100]
+"""
+
+import jax
+
+
+jax.config.update("jax_enable_x64", True)
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import fit_geometries as fg  # noqa: E402
+from granjax.inference import build_problem, run_log_likelihoods, to_internal  # noqa: E402
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--geometry", default="row3_high", choices=sorted(fg.GEOMETRIES))
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--first-seed", type=int, default=100)
+    args = parser.parse_args()
+    topology = fg.GEOMETRIES[args.geometry]()
+    truth = {**fg.TRUTH, "gamma": 2.0}
+    score = jax.jit(jax.jacfwd(run_log_likelihoods))
+    scores, keys, t0 = [], None, time.perf_counter()
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
+        dataset = fg.simulate(topology, seed)
+        problem = build_problem(dataset, topology=topology)
+        theta = jnp.array([to_internal(n, truth[n]) for n in problem.free])
+        scores.append(np.asarray(score(theta, problem)))  # (runs, free)
+        keys = list(zip(np.round(np.asarray(dataset.frequency_hz), 3),
+                        ["C" if c else "U" for c in np.asarray(problem.clustered)]))
+        print(f"seed {seed}: {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+    S = np.stack(scores)  # (seeds, runs, free)
+    free = problem.free
+    beta = free.index("beta") if "beta" in free else 0
+    total = S.sum(axis=1)
+    print(f"{args.geometry}, {args.seeds} seeds; free {free}")
+    print("dataset total score: mean", np.round(total.mean(0), 2), " sd", np.round(total.std(0, ddof=1), 2))
+    print(f"{'f_hz':>8} {'st':>2} " + " ".join(f"{n:>16}" for n in free) + "  beta-var share")
+    for c in sorted(set(keys)):
+        idx = [i for i, k in enumerate(keys) if k == c]
+        x = S[:, idx, :].reshape(-1, len(free))
+        m, se = x.mean(0), x.std(0, ddof=1) / np.sqrt(len(x))
+        share = S[:, idx, beta].sum(1).var(ddof=1) / total[:, beta].var(ddof=1)
+        print(f"{c[0]:>8} {c[1]:>2} " + " ".join(f"{mm:+8.3f} t={mm / max(ss, 1e-300):+5.1f}" for mm, ss in zip(m, se))
+              + f"  {share:6.2f}")
+
+
+if __name__ == "__main__":
+    main()
