@@ -37,7 +37,7 @@ NAMESPACES = {
                     "to_cartesian", "triangle_equilibria", "uniform_basin_rays", "uniform_basin_separatrices"},
     "stochastic": {"JumpPath", "LangevinPath", "MAX_STATES", "MasterEquation", "STARTS", "apparent_ratio",
                    "apparent_transition", "constant_schedule", "escape_rate", "evolve", "experiment",
-                   "function_schedule", "hop_rates", "is_clustered", "linear_noise_covariance", "master_stationary",
+                   "function_schedule", "hop_rates", "is_clustered", "linear_noise_covariance", "linear_noise_step", "master_stationary",
                    "mean_first_passage_time", "noise_matrix", "product_form_stationary", "ramp_schedule", "simulate_jump",
                    "simulate_langevin", "simulate_runs", "spin_down_schedule", "start_counts", "state_space",
                    "switched_fraction", "switching_probability"},

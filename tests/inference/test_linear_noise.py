@@ -181,3 +181,29 @@ def test_uniform_precision_of_equal_walls_is_the_same_by_the_linear_noise_path(t
         general = L.unequal_walls_uniform_precision(model, jnp.asarray(B), A_t_off, 2.0, spin)
         product = L.uniform_precision(line, channels, jnp.asarray(B), A_t_off, 2.0, spin)
         np.testing.assert_allclose(np.asarray(general), np.asarray(product), rtol=1e-5, atol=1e-9)
+
+
+def test_linear_noise_step_is_the_exact_frozen_solution_under_jit_vmap_and_grad():
+    # Reference: C(dt) = e^{J dt} C0 e^{J^T dt} + int_0^dt e^{J s} D e^{J^T s} ds, the
+    # integral by 400-point Gauss-Legendre with scipy's expm (an independent route).
+    from granjax.stochastic import linear_noise_step
+
+    rng = np.random.default_rng(3)
+    J = -np.eye(3) + 0.3 * rng.standard_normal((3, 3))
+    R = rng.standard_normal((3, 3))
+    D, C0 = R @ R.T, np.eye(3) * 0.2
+    dt = 0.7
+    s, w = np.polynomial.legendre.leggauss(400)
+    s, w = 0.5 * dt * (s + 1), 0.5 * dt * w
+    integral = sum(wk * scipy.linalg.expm(J * sk) @ D @ scipy.linalg.expm(J * sk).T for sk, wk in zip(s, w))
+    E = scipy.linalg.expm(J * dt)
+    reference = E @ C0 @ E.T + integral
+    step = jax.jit(linear_noise_step)
+    np.testing.assert_allclose(np.asarray(step(jnp.asarray(C0), jnp.asarray(J), jnp.asarray(D), dt)),
+                               reference, rtol=1e-5)
+    batch = jax.vmap(step, in_axes=(None, None, None, 0))(jnp.asarray(C0), jnp.asarray(J), jnp.asarray(D),
+                                                          jnp.array([dt, 0.5 * dt]))
+    np.testing.assert_allclose(np.asarray(batch[0]), reference, rtol=1e-5)
+    trace = lambda h: jnp.trace(linear_noise_step(jnp.asarray(C0), jnp.asarray(J), jnp.asarray(D), h))  # noqa: E731
+    fd = (trace(dt + 1e-6) - trace(dt - 1e-6)) / 2e-6
+    np.testing.assert_allclose(float(jax.grad(trace)(dt)), float(fd), rtol=1e-6)
