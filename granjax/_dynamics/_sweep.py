@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .._core import as_float64, check_fractions, check_positive_B, compiled, pad_rows, require_x64, round_up
+from .._core import check_fractions, check_positive_B, compiled, pad_rows, require_x64, round_up
 from ._integrate import Settled, check_settle_options
 from ._lanes import _settle_groups, default_lanes
 from .._model import GranularModel, STARTS
@@ -126,7 +126,7 @@ def sweep(
     # Host numpy from here on: slicing and padding device arrays chunk by chunk would be an
     # eager program per operation (each compiled once per shape, on a new machine).
     B = np.atleast_1d(np.asarray(check_positive_B("sweep", B)))
-    n0 = np.asarray(check_fractions("sweep", "n0", as_float64("sweep", "n0", n0), N, atol=1e-9))
+    n0 = np.asarray(check_fractions("sweep", "n0", n0, N, atol=1e-9))
     M = max(B.shape[0], n0.shape[0] if n0.ndim == 2 else 1)
     B = np.broadcast_to(B, (M,))
     n0 = np.broadcast_to(n0, (M, N))

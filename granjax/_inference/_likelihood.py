@@ -952,8 +952,8 @@ def unequal_walls_uniform_precision(model, B, A_t_off, gamma, use_spin_down):
     Q = jnp.asarray(tangent_basis(N))
     uniform = jnp.full((N,), 1.0 / N)
     incidence = jnp.asarray(model.topology.incidence)
+    F_w, _ = model.wall_fluxes(uniform, B)  # each wall's F(1/N; c_w B), both ways alike
     B_wall = B * model.topology.wall_factors
-    F_w = model.flux(jnp.full(B_wall.shape, 1.0 / N), B_wall, N)
     g_w = soft_floor_curvature(model.flux.log_derivative(jnp.full(B_wall.shape, 1.0 / N), B_wall, N))
     J = Q.T @ (-(incidence * (g_w * F_w)) @ incidence.T) @ Q
     D = Q.T @ noise_matrix(model, uniform, B) @ Q

@@ -77,7 +77,7 @@ def linear_noise_covariance(model, path, B, duration, C0=None):
 
 
 def linear_noise_step(C, J, D, dt):
-    r"""C after model time dt of $\dot C = J C + C J^	op + D$ with J and D frozen: the exact
+    r"""C after model time dt of $\dot C = J C + C J^\top + D$ with J and D frozen: the exact
     solution by Van Loan's block exponential (`linear_noise_covariance`), symmetrised.
     Any square size (box space, or a tangent basis). Pure; jit/vmap/grad safe."""
     N = C.shape[-1]
