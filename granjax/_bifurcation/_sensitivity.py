@@ -66,13 +66,20 @@ def _bifurcation_B(model):
 
 def single_peak_fold(model: GranularModel, *, settings: ContinuationSettings | None = None,
                      eps: float = 1e-3) -> Fold:
-    """Find the fold of the single-peak family (box 1 high) from scratch (host-side).
+    r"""Find the fold of the single-peak family (box 1 high) from scratch (host-side).
 
-    Switches branch at the uniform branch point $B_{bif}$ onto the two-level direction
-    with box 1 high, continues that branch (it runs down in B to the fold, then turns
-    towards the clustered state) and refines the first fold with `locate_fold`.
-    Starting at the branch point, not at a clustered state, keeps every N well scaled
-    (deep in the clustered regime the low fractions are ~exp(-N^2 B/2)).
+    With equal walls the family lies on the line $n(x)$ (box 1 at $1 - (N-1)x$, the
+    others at x): a steady state has the same F in every box, so each point of the family
+    is where $F(1 - (N-1)x; B) = F(x; B)$, on any wall graph. Its B as a function of x,
+    $B^*(x)$, runs from $B_{bif}$ at the branch point ($x \to 1/N$) and its first extremum
+    going down in x is the fold the continuation from the branch point meets first
+    (`_line_fold_guess`: $B^*$ on a geometric grid of x, each a Newton solve in ln B
+    warm-started from its neighbour). `locate_fold` then refines it on the full model's
+    Moore–Spence system, so the result is the full model's fold to Newton's tolerance.
+
+    With `settings` (a `ContinuationSettings`) the family is instead continued from the
+    branch point (switching onto the two-level direction, `eps` off the branch point)
+    and its first fold refined: the general path, which the default is tested against.
     **Raises:** `RuntimeError` if no fold is found.
     """
     require_x64("single_peak_fold")
@@ -81,17 +88,63 @@ def single_peak_fold(model: GranularModel, *, settings: ContinuationSettings | N
         raise RuntimeError("`single_peak_fold`: no B_bif found (F'(1/N; B) = 0 did not converge).")
     B_bif = float(B_bif)
     if settings is None:
-        # As arrays, not Python floats: a float field is static to the compiled program,
-        # so each flux law (each B_bif) would compile it again (~7 s a call).
-        settings = ContinuationSettings(B_min=jnp.asarray(B_bif / 60), B_max=jnp.asarray(1.5 * B_bif),
-                                        ds_max=jnp.asarray(B_bif / 30))
-    fold = _first_fold(model, jnp.asarray(B_bif, dtype=jnp.float64), settings, eps)
+        fold = _line_fold(model, jnp.asarray(B_bif, dtype=jnp.float64))
+        where = f"on the line of one high box (x from 1/N down to {LINE_FOLD_SPAN:g}/N)"
+    else:
+        fold = _first_fold(model, jnp.asarray(B_bif, dtype=jnp.float64), settings, eps)
+        where = f"for B in [{float(settings.B_min):g}, {float(settings.B_max):g}]"
     if not bool(fold.converged):
-        raise RuntimeError(
-            f"`single_peak_fold` found no fold on the single-peak branch for B in "
-            f"[{float(settings.B_min):g}, {float(settings.B_max):g}]."
-        )
+        raise RuntimeError(f"`single_peak_fold` found no fold on the single-peak branch {where}.")
     return fold
+
+
+LINE_FOLD_NODES = 512  # geometric grid of x over (LINE_FOLD_SPAN/N, 1/N): steps of 2.7% in x
+LINE_FOLD_SPAN = 1e-6
+LINE_FOLD_NEWTON = 12  # Newton steps in ln B per node (one suffices for the power family,
+# where ln F(hi) - ln F(x) is linear in B)
+
+
+def _line_fold_guess(model, B_bif):
+    """(x, B, found) at the first extremum of B*(x) down the single-peak line (see
+    `single_peak_fold`); the Newton solves are warm-started along the grid."""
+    N = model.n_boxes
+    c = model.topology.wall_factors[0]  # equal walls: every wall sees c B
+    x = (1.0 / N) * jnp.geomspace(1 - 1e-3, LINE_FOLD_SPAN, LINE_FOLD_NODES)
+
+    def gap(log_B, xi):
+        # ln F(high) - ln F(low): zero on the family (and trivially at x = 1/N).
+        F = model.flux(jnp.stack([1 - (N - 1) * xi, xi]), c * jnp.exp(log_B), N)
+        return jnp.log(F[0]) - jnp.log(F[1])
+
+    def solve(log_B, xi):
+        for _ in range(LINE_FOLD_NEWTON):
+            value, slope = jax.value_and_grad(gap)(log_B, xi)
+            log_B = log_B - value / jnp.where(slope != 0, slope, 1.0)
+        good = jnp.isfinite(log_B) & (jnp.abs(gap(log_B, xi)) < 1e-9)
+        return log_B, good
+
+    def step(log_B, xi):
+        new, good = solve(log_B, xi)
+        # A failed node keeps its neighbour's guess, so the walk goes on from a sane B.
+        return jnp.where(good, new, log_B), (new, good)
+
+    _, (log_B, good) = jax.lax.scan(step, jnp.log(B_bif), x)
+    B = jnp.exp(log_B)
+    rise = jnp.diff(B)
+    # The first turn of B*(x) from its direction at the branch point, among good nodes.
+    turn = (jnp.sign(rise[1:]) != jnp.sign(rise[0])) & good[1:-1] & good[2:] & good[:-2]
+    k = jnp.argmax(turn) + 1
+    return x[k], B[k], jnp.any(turn) & jnp.all(good | (jnp.arange(LINE_FOLD_NODES) > k))
+
+
+@compiled
+def _line_fold(model, B_bif):
+    x, B, found = _line_fold_guess(model, B_bif)
+    N = model.n_boxes
+    n = jnp.full(N, x).at[0].set(1 - (N - 1) * x)
+    v = jnp.full(N, -1.0).at[0].set(N - 1.0)
+    fold = _locate_fold(model, n, B, v / jnp.linalg.norm(v))
+    return eqx.tree_at(lambda f: f.converged, fold, fold.converged & found)
 
 
 @compiled
