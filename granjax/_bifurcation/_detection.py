@@ -72,7 +72,7 @@ def locate_fold(model: GranularModel, B_guess, n_guess, v_guess, *, max_steps: i
     flux parameters, by the implicit function theorem
     $dy^*/d\theta = -(\partial_y G)^{-1}\partial_\theta G$ (`implicit_root`). The
     guesses come from a branch (`Branch.tangent[:N]` near the fold is a good `v_guess`).
-    Newton stops when its step is below `atol + rtol * max|y|` or after `max_steps`.
+    Newton stops when each step component is below `atol + rtol * |y_i|` or after `max_steps`.
     Pure; jit/vmap safe; failures show as `converged=False`.
     """
     require_x64("locate_fold")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 
@@ -285,26 +284,13 @@ def runs_only_granjax_laws(args) -> bool:
     return all(law.strip() in GRANJAX_FLUX_LAWS for law in laws if law and law.strip())
 
 
-# XLA's CPU fusion emitters: off for every program the command line loads. granjax's
-# programs are loops of small operations on a few numbers, for which XLA compiles faster
-# without them and, for the fit's likelihood, also runs faster. Measured on 2 cores, new
-# processes: `granjax bifurcation` (ring of 3) 7.9 -> 5.4 s of XLA compilation; the
-# shipped fit, empty cache 60.6 -> 52.8 s, repeated 28.1 -> 22-23.5 s; the warm 4096-B
-# sweep alone runs ~14% slower (0.28 -> 0.32 s in-process), which its shorter compile
-# repays. Results agree to rounding (diagrams to 1.3e-15; the fit's estimates move within
-# its own tolerance, ~1e-11 relative: its printed table is the same digit for digit).
-# CPU only; a user's own XLA_FLAGS setting of the option wins.
-QUICK_COMPILE = {"xla_cpu_use_fusion_emitters": False}
-
-
 def quick_compile_options() -> dict:
-    """The XLA options the command line compiles its loaded programs with (QUICK_COMPILE)."""
-    import jax
+    """The XLA options the command line compiles its loaded programs with: the library's
+    own (`granjax._core.compile_options`, XLA's CPU fusion emitters off), so a program
+    loaded from the cache and one compiled in-process are the same program."""
+    from granjax._core import compile_options
 
-    if jax.default_backend() != "cpu":
-        return {}
-    user = os.environ.get("XLA_FLAGS", "")
-    return {k: v for k, v in QUICK_COMPILE.items() if k not in user}
+    return compile_options()
 
 
 def enable_compilation_cache(*, exported: bool = True, compiler_options: dict | None = None) -> None:

@@ -14,7 +14,7 @@ fails (unwritable folder, unreadable file, a program that cannot be exported) is
 once on stderr and the program is compiled as usual. Only the command line enables it,
 with granjax's own flux laws: a user's law is not part of the hashed source. XLA options
 given to `enable` apply to the loaded programs only (the command line compiles them
-without XLA's CPU fusion emitters: see `_common.QUICK_COMPILE`).
+without XLA's CPU fusion emitters: see `granjax._core.compile_options`).
 """
 
 from __future__ import annotations

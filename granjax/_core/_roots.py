@@ -95,31 +95,34 @@ def implicit_root(G, y, args):
     return root(jax.lax.stop_gradient(y), dynamic)
 
 
-def newton_system(G, y0, args, *, max_steps: int, rtol: float, atol: float):
+def newton_system(G, y0, args, *, max_steps: int, rtol: float, atol: float, with_status: bool = False):
     r"""Newton's method on a small square system $G(y, \mathrm{args}) = 0$ from `y0`.
 
     Steps $y \leftarrow y - G_y^{-1} G$ (dense Jacobian by forward mode, LU solve) until
-    the step is below `atol + rtol * max|y|` or after `max_steps`; a non-finite step
-    (singular Jacobian) stops the iteration where it is. **Returns** y, not
+    every component of the step is below `atol + rtol * |y_i|` or after `max_steps`; a
+    non-finite step (singular Jacobian) stops the iteration where it is. **Returns** y, not
     differentiable (`args` is held constant inside the loop): pass it through
     `implicit_root` for derivatives. Convergence is the caller's to judge, by the
-    residual at y.
+    residual at y. With `with_status=True`, `(y, steps, ok)`: the Newton steps taken and
+    whether the last was finite and below the tolerance (Newton's own success).
     """
     dynamic, static = eqx.partition(args, eqx.is_inexact_array)
     args = eqx.combine(jax.lax.stop_gradient(dynamic), static)
 
     def body(carry):
-        y, _, k = carry
+        y, _, _, k = carry
         step = jnp.linalg.solve(jax.jacfwd(G)(y, args), G(y, args))
         finite = jnp.all(jnp.isfinite(step))
         y_new = jnp.where(finite, y - step, y)
-        done = ~finite | (jnp.max(jnp.abs(step)) <= atol + rtol * jnp.max(jnp.abs(y_new)))
-        return y_new, done, k + 1
+        # Per component, as optimistix's Newton: a nearly empty box (1e-14 in a deep
+        # cluster) converges to its own scale, not to the largest component's.
+        small = finite & jnp.all(jnp.abs(step) <= atol + rtol * jnp.abs(y_new))
+        return y_new, ~finite | small, small, k + 1
 
     y0 = jax.lax.stop_gradient(y0)
-    y, _, _ = jax.lax.while_loop(lambda c: ~c[1] & (c[2] < max_steps), body,
-                                 (y0, jnp.array(False), jnp.array(0)))
-    return y
+    y, _, ok, steps = jax.lax.while_loop(lambda c: ~c[1] & (c[3] < max_steps), body,
+                                         (y0, jnp.array(False), jnp.array(False), jnp.array(0)))
+    return (y, steps, ok) if with_status else y
 
 
 def first_crossing(x, y, level):

@@ -1,4 +1,4 @@
-"""Equilibria by Newton's method (optimistix) with implicit gradients, and their stability."""
+"""Equilibria by Newton's method with implicit gradients, and their stability."""
 
 from __future__ import annotations
 
@@ -6,10 +6,9 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from .._core import (TINY_B, UNSTABLE_TOL, as_float64, check_fractions, check_positive_B, classify_eigenvalues, eigvals,
-                     is_concrete, require_x64)
+                     implicit_root, is_concrete, newton_system, require_x64)
 from .._model import GranularModel, mass_residual, tangent_jacobian
 
 
@@ -39,8 +38,10 @@ def equilibrium(
 ) -> Equilibrium:
     r"""Solve $dn/dt = 0$ on $\sum n = 1$ by Newton's method, from `n_guess`.
 
-    Differentiable in `B` and in every array leaf of `model` (flux parameters, wall
-    factors) by implicit differentiation (`optimistix.ImplicitAdjoint`): at a regular
+    Newton's steps (`newton_system`: dense Jacobian, LU) stop when every component of
+    the step is below `atol + rtol * |n_k|` (converged) or is not finite (a singular
+    Jacobian: failed). Differentiable in `B` and in every array leaf of `model` (flux
+    parameters, wall factors) by implicit differentiation (`implicit_root`): at a regular
     root, $dn^*/d\theta = -(\partial_n r)^{-1}\partial_\theta r$. Pure; jit and vmap safe;
     never raises on solver failure — failures show as `converged=False` per element.
 
@@ -65,22 +66,18 @@ def equilibrium(
             f"`equilibrium(n_guess=...)` needs every fraction > 0, got {np.asarray(n_guess).tolist()}: "
             "an empty box is a singular point of Newton's method; start inside the simplex "
             "(e.g. from `settle(...).final`, or a guess such as [0.9, 0.05, 0.05]).")
-    solver = optx.Newton(rtol=rtol, atol=atol)
-    sol = optx.root_find(
-        mass_residual,
-        solver,
-        n_guess,
-        args=(model, B),
-        max_steps=max_steps,
-        adjoint=optx.ImplicitAdjoint(),
-        throw=False,
-    )
-    n = sol.value
+    # (The package's one Newton, shared with the folds: optimistix's root_find gave the
+    # same roots to rounding and cost ~0.4 s of tracing and compiling in every program
+    # that polishes an equilibrium, the sweep's lanes engine among them.)
+    args = (model, B)
+    n, steps, newton_ok = newton_system(mass_residual, n_guess, args, max_steps=max_steps, rtol=rtol, atol=atol,
+                                        with_status=True)
+    n = implicit_root(mass_residual, n, args)
     residual = jnp.max(jnp.abs(model.vector_field(n, B)))
     on_simplex = (jnp.min(n) >= -1e-12) & (jnp.abs(jnp.sum(n) - 1.0) < 1e-12)
     B_ok = (B >= TINY_B) & jnp.isfinite(B)
-    converged = (sol.result == optx.RESULTS.successful) & (residual < residual_tol) & on_simplex & B_ok
-    return Equilibrium(n=n, converged=converged, residual=residual, steps=sol.stats["num_steps"])
+    converged = newton_ok & (residual < residual_tol) & on_simplex & B_ok
+    return Equilibrium(n=n, converged=converged, residual=residual, steps=steps)
 
 
 class Stability(eqx.Module):

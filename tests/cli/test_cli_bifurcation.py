@@ -141,8 +141,8 @@ def test_bifurcation_json_same_with_the_start_up_cache(tmp_path):
     assert sorted((tmp_path / "exported").glob("*.bin")) == artifacts
     assert [a.stat().st_mtime_ns for a in artifacts] == stamps
     assert stored == loaded
-    # With the cache, bifurcation's programs compile without XLA's CPU fusion emitters
-    # (`_common.QUICK_COMPILE`): the same diagram, to rounding.
+    # Loaded from the cache or compiled in-process, bifurcation's programs compile with the
+    # same options (`granjax._core.compile_options`): the same diagram, to rounding.
     assert _numbers_close(plain, stored, tol=1e-12)
 
 

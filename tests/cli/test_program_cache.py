@@ -82,10 +82,13 @@ def test_compiler_options_reach_xla_for_loaded_programs(fresh, tmp_path):
 
 
 def test_quick_compile_options_and_a_users_xla_flags(monkeypatch):
-    from granjax._cli._common import QUICK_COMPILE, quick_compile_options
+    from granjax._cli._common import quick_compile_options
+    from granjax._core import compile_options
+    from granjax._core._programs import CPU_COMPILE_OPTIONS
 
     monkeypatch.delenv("XLA_FLAGS", raising=False)
-    assert quick_compile_options() == QUICK_COMPILE == {"xla_cpu_use_fusion_emitters": False}
+    # The command line's loaded programs and the library's compiled ones: the same options.
+    assert quick_compile_options() == compile_options() == CPU_COMPILE_OPTIONS == {"xla_cpu_use_fusion_emitters": False}
     # A user's own XLA_FLAGS setting of the option wins.
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
     assert quick_compile_options() == {}
