@@ -1,6 +1,9 @@
 """Benchmark: N = 3 cyclic sweep over 4096 B values from both starts, to steady state.
 
 Timed, in one process:
+- first, before anything else is compiled: `granjax.sweep` of `--count` B from the uniform
+  start, its first call (trace, compile and run) and warm, against the scipy loop on
+  those starts (issue 15's in-process targets);
 - `granjax.sweep` (persistent lanes, `granjax/_lanes.py`): compile time of its one chunk
   shape, warm time (best of `--repeats`, range printed), lane utilisation;
 - the baseline it replaced: a vmapped `settle` over chunks of 256 (jit of vmap of the
@@ -121,6 +124,17 @@ def main():
     model = gj.GranularModel(gj.Topology.cyclic(3))
     B = np.linspace(0.5, 1.5, args.count)
     u = np.asarray(gj.initial_state(model, "uniform", key=jax.random.key(0)))
+    # --- the first call, before anything else in this process is compiled (issue 15:
+    # `gj.sweep` of `count` B from the uniform start, trace + compile + run) ---
+    uniform_starts = np.repeat(u[None], args.count, 0)
+    t0 = time.perf_counter()
+    gj.sweep(model, B, uniform_starts)
+    first_call_s = time.perf_counter() - t0
+    first_call_warm = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        gj.sweep(model, B, uniform_starts)
+        first_call_warm.append(time.perf_counter() - t0)
     c = np.asarray(gj.initial_state(model, "clustered"))
     M = 2 * args.count
     all_B = jnp.asarray(np.concatenate([B, B]))
@@ -166,6 +180,8 @@ def main():
 
     report = {
         "device": str(jax.devices()[0]),
+        "first_call_s": first_call_s,
+        "first_call_warm_s": min(first_call_warm),
         "elements": M,
         "converged_fraction": float(ok.mean()),
         "lanes": lanes,
@@ -232,6 +248,14 @@ def main():
         "speedup_including_compile": scipy_s / (compile_s + warm_s),
         "subset_agreement_with_scipy": float(agree),
     })
+    # The same scipy loop on the uniform starts alone, for the first call's comparison.
+    uniform_idx = np.linspace(0, args.count - 1, args.subset // 2).astype(int)
+    t0 = time.perf_counter()
+    for i in uniform_idx:
+        scipy_settle(float(B[i]), u, rtol=1e-8, atol=1e-10, steady_tol=1e-7, t_max=1e7)
+    scipy_uniform_s = (time.perf_counter() - t0) * args.count / len(uniform_idx)
+    report.update({"scipy_uniform_loop_s_scaled": scipy_uniform_s,
+                   "first_call_warm_speedup": scipy_uniform_s / min(first_call_warm)})
     if "baseline_warm_s" in report:
         report["baseline_speedup_warm"] = scipy_s / report["baseline_warm_s"]
         report["baseline_speedup_including_compile"] = scipy_s / (report["baseline_compile_s"] + report["baseline_warm_s"])
@@ -248,6 +272,9 @@ def main():
                 print(f"{k:>36}: {v}")
         print(f"targets: warm >= 200x scipy loop ({report['speedup_warm']:.0f}x), "
               f">= 10x including compile ({report['speedup_including_compile']:.1f}x)")
+        print(f"issue 15: first call of gj.sweep ({args.count} B, uniform start) {first_call_s:.2f} s (target < 2 s), "
+              f"warm {report['first_call_warm_s']:.3f} s = {report['first_call_warm_speedup']:.0f}x the scipy loop "
+              f"({scipy_uniform_s:.1f} s; target >= 100x)")
 
 
 if __name__ == "__main__":
