@@ -50,8 +50,12 @@ def set_program_compiler(compiler: Callable | None) -> None:
 
 
 def _inside_a_trace() -> bool:
-    # jax's own test (what jax.jit asks before refusing options on a nested program).
-    return not jax._src.core.trace_state_clean()
+    # jax's own test (what jax.jit asks before refusing options on a nested program). A
+    # jax without it: the program without options, which is right everywhere.
+    try:
+        return not jax._src.core.trace_state_clean()
+    except AttributeError:
+        return True
 
 
 def compiled(fn):
