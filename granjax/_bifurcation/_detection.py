@@ -50,7 +50,8 @@ def _fold_residual(y, args):
 
     One row of $J v$ is redundant ($\mathbf 1^T J = 0$ by mass conservation) and is
     replaced by $\sum v = 0$, which keeps v in the tangent space of the simplex. The
-    system is square and nonsingular at a generic fold, as the implicit function theorem needs (`implicit_root`).
+    system is square and nonsingular at a generic fold, as the implicit function theorem
+    needs (`implicit_root`).
     """
     model, ell = args
     N = model.n_boxes
