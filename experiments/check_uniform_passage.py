@@ -2,7 +2,7 @@
 passage law, channel by channel.
 
 For a geometry of `fit_geometries` and one B: the exact jump process (P beads, vectorised
-Gillespie over the topology's walls and wall factors) from the uniform state, recording
+Gillespie on `granjax.stochastic.hop_rates`, any walls and wall factors) from the uniform state, recording
 when a box first holds as many beads as the likelihood's exit point of its channel
 (`run_law`'s x_exit: delta past the saddle on the line of that box) and which box it was;
 beside it, per box and in total, the likelihood's probability of having passed by each
@@ -30,6 +30,7 @@ import scipy.linalg  # noqa: E402
 import fit_geometries as fg  # noqa: E402
 import granjax as gj  # noqa: E402
 from granjax.inference import Channels  # noqa: E402
+from granjax.stochastic import hop_rates, start_counts  # noqa: E402
 from granjax._inference._likelihood import (_channel_law, diffusivity, passage_probability,  # noqa: E402
                                             potential_at_nodes)
 
@@ -37,21 +38,17 @@ from granjax._inference._likelihood import (_channel_law, diffusivity, passage_p
 def jump_first_passage(model, P, B, thresholds, t_max, runs, rng):
     """(time, box) of the first hop that brings some box k up to thresholds[k] beads."""
     N = model.n_boxes
-    walls = np.asarray(model.topology.walls)
-    factors = np.asarray(model.topology.wall_factors)
-    src = np.concatenate([walls[:, 0], walls[:, 1]])
-    dst = np.concatenate([walls[:, 1], walls[:, 0]])
-    B_hop = B * np.concatenate([factors, factors])
-    # One compiled flux for the whole batch (every run, every step: one shape, one program).
-    flux = jax.jit(lambda n, b: model.flux(n, b, N))
-    m = np.full((runs, N), P // N)
-    m[:, : P - N * (P // N)] += 1
+    src, dst, _ = model.topology.hops
+    # The jump process's own hop rates, compiled once for the whole batch (every run,
+    # every step: one shape, one program).
+    rates_of = jax.jit(lambda m: hop_rates(model, jnp.asarray(B), m, P))
+    m = np.repeat(start_counts("uniform", N, P)[None], runs, axis=0)
     t = np.zeros(runs)
     hit, which = np.full(runs, np.inf), np.full(runs, -1)
     alive = np.ones(runs, bool)
     rows = np.arange(runs)
     while alive.any():
-        rates = P * np.asarray(flux(m[:, src] / P, B_hop[None, :]))
+        rates = np.asarray(rates_of(jnp.asarray(m, jnp.float64)))
         total = rates.sum(1)
         t = np.where(alive, t + rng.exponential(1 / total), t)
         k = (np.cumsum(rates, 1) < (rng.random(runs) * total)[:, None]).sum(1)
