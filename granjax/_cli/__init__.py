@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     from ._common import (check_output_file, describe_error, enable_compilation_cache, enable_x64,
-                          quick_compile_options, runs_only_granjax_laws)
+                          runs_only_granjax_laws)
 
     enable_x64()
     parser = build_parser()
@@ -54,8 +54,11 @@ def main(argv=None) -> int:
         # One persistent cache for every action. A user's flux law (`--flux MODULE:NAME`
         # or FILE.py:NAME, in fit, posterior, design) is code the exported programs' keys
         # do not hash: with one, only the XLA cache (keyed on the compiled program itself).
-        enable_compilation_cache(exported=runs_only_granjax_laws(args),
-                                 compiler_options=quick_compile_options())
+        # The loaded programs get the options the library compiles its own with, so a
+        # program from the cache and one compiled in-process are the same program.
+        from granjax._core import compile_options
+
+        enable_compilation_cache(exported=runs_only_granjax_laws(args), compiler_options=compile_options())
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print(f"granjax {args.action}: interrupted", file=sys.stderr)

@@ -284,15 +284,6 @@ def runs_only_granjax_laws(args) -> bool:
     return all(law.strip() in GRANJAX_FLUX_LAWS for law in laws if law and law.strip())
 
 
-def quick_compile_options() -> dict:
-    """The XLA options the command line compiles its loaded programs with: the library's
-    own (`granjax._core.compile_options`, XLA's CPU fusion emitters off), so a program
-    loaded from the cache and one compiled in-process are the same program."""
-    from granjax._core import compile_options
-
-    return compile_options()
-
-
 def enable_compilation_cache(*, exported: bool = True, compiler_options: dict | None = None) -> None:
     # The command line runs the same few programs again and again: a persistent XLA cache
     # turns their compile time (seconds) into a load on every call after the first.

@@ -79,16 +79,3 @@ def test_compiler_options_reach_xla_for_loaded_programs(fresh, tmp_path):
     np.testing.assert_array_equal(_double_flux(*ARGS)["out"], expected)
     cache.enable(str(tmp_path))  # the same artifact, XLA's defaults again
     np.testing.assert_array_equal(_double_flux(*ARGS)["out"], expected)
-
-
-def test_quick_compile_options_and_a_users_xla_flags(monkeypatch):
-    from granjax._cli._common import quick_compile_options
-    from granjax._core import compile_options
-    from granjax._core._programs import CPU_COMPILE_OPTIONS
-
-    monkeypatch.delenv("XLA_FLAGS", raising=False)
-    # The command line's loaded programs and the library's compiled ones: the same options.
-    assert quick_compile_options() == compile_options() == CPU_COMPILE_OPTIONS == {"xla_cpu_use_fusion_emitters": False}
-    # A user's own XLA_FLAGS setting of the option wins.
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
-    assert quick_compile_options() == {}

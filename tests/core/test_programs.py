@@ -29,7 +29,8 @@ def test_the_options_reach_xla(monkeypatch):
 
 
 def test_a_users_xla_flags_win(monkeypatch):
+    # (The command line hands the same options to the programs it loads from its cache.)
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=true")
     assert compile_options() == {}
     monkeypatch.delenv("XLA_FLAGS")
-    assert compile_options() == {"xla_cpu_use_fusion_emitters": False}
+    assert compile_options() == _programs.CPU_COMPILE_OPTIONS == {"xla_cpu_use_fusion_emitters": False}
