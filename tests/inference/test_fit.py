@@ -266,3 +266,28 @@ def test_open_profile_interval_ends_are_explained():
     assert notes["beta"].startswith("open upper end: the profile stayed below the 95% level out to 3")
     assert notes["c"].startswith("open lower and upper end")
     assert notes["rate"] == "no interval: the data do not pin this parameter down"
+
+
+@pytest.mark.slow  # two likelihood compilations (~40 s on 2 cores)
+def test_threaded_evaluator_rows_are_the_unbatched_likelihood():
+    # Evaluator's rows run as two programs on two host threads: each row must be the
+    # likelihood of that row alone (jit of the plain function, no vmap, no threads), in
+    # order, with the padding dropped; 5 rows on 2 workers of 2 rows = 3 programs.
+    from granjax._inference._fit import Evaluator
+
+    problem = build_problem(_small_dataset())
+    base = np.array([np.log(640.0), 2.05, np.log(0.8), np.sqrt(0.6)])
+    thetas = base + np.outer(np.arange(5), [0.02, -0.03, 0.05, 0.1])
+    evaluate = Evaluator(problem, batch=4, workers=2)
+    assert (evaluate.batch, evaluate.workers) == (2, 2)
+    values, grads = evaluate(thetas)
+    values2, _ = evaluate(thetas[::-1])  # a second call: all programs on the threads
+    assert evaluate.calls == 6
+    single = jax.jit(jax.value_and_grad(negative_log_likelihood))
+    for i, theta in enumerate(thetas):
+        v, g = single(jnp.asarray(theta), problem)
+        np.testing.assert_allclose(values[i], v, rtol=1e-12)
+        np.testing.assert_allclose(grads[i], g, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(values2[::-1], values, rtol=1e-12)
+    with pytest.raises(ValueError, match="workers=0"):
+        Evaluator(problem, batch=4, workers=0)
