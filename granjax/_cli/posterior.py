@@ -18,7 +18,10 @@ SURPRISE_SHOWN = 5
 
 def add_sampler_options(p) -> None:
     p.add_argument("--draws", type=integer(low=20, high=100_000), default=1000, help="draws per chain after warm-up")
-    p.add_argument("--chains", type=integer(low=1, high=64), default=4, help="chains, run side by side (vmap)")
+    p.add_argument("--chains", type=integer(low=1, high=64), default=4, help="chains")
+    p.add_argument("--chain-method", choices=("sequential", "vectorized"), default=None,
+                   help="chains one after another (the default on a CPU, where a vmapped batch costs about "
+                   "the sum of its rows) or vmapped side by side (the default on an accelerator)")
     p.add_argument("--warmup", type=integer(low=0, high=100_000), default=300,
                    help="window-adaptation steps per chain (step size and diagonal mass matrix)")
     p.add_argument("--target-acceptance", type=real(low=0.5, high=0.99), default=0.9, metavar="A",
@@ -58,7 +61,7 @@ def sample(args, dataset, law, free, topology):
                                 use_spin_down=not args.no_spin_down, default_shake_time_s=args.shake_time,
                                 chains=args.chains, draws=args.draws, warmup=args.warmup, seed=args.seed,
                                 step_size=args.step_size, target_acceptance=args.target_acceptance,
-                                progress=not args.quiet)
+                                chain_method=args.chain_method, progress=not args.quiet)
     except PosteriorCheckError as err:
         print(f"granjax {args.action}: error: {err}", file=sys.stderr)
         return None

@@ -438,7 +438,7 @@ def _batched_value_and_grad(thetas, problem: Problem):
 
 
 def host_workers() -> int:
-    """The CPU cores this process may run on (the default `Evaluator` worker count)."""
+    """The CPU cores this process may run on."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
@@ -451,7 +451,8 @@ class Evaluator:
     the fit reuses a single compilation. Counts the batched calls it makes.
 
     A batch of `batch` rows runs as `workers` programs of ceil(batch / workers) rows side
-    by side, one host thread each (default: one per CPU core, `host_workers`). Why: XLA
+    by side, one host thread each (default: one per CPU core, `host_workers`, on a CPU; 1
+    on an accelerator, where a batch costs about one row). Why: XLA
     runs one program of these small operations on one core, whatever its batch (on 2
     cores the shipped ring of 3's 4 rows take 52 ms as one program and 32 ms as two of 2
     rows on two threads); JAX releases the GIL while a program runs. Rows are independent
@@ -460,7 +461,9 @@ class Evaluator:
 
     def __init__(self, problem: Problem, batch: int, workers: int | None = None):
         self.problem = problem
-        workers = host_workers() if workers is None else int(workers)
+        if workers is None:
+            workers = host_workers() if jax.default_backend() == "cpu" else 1
+        workers = int(workers)
         if workers < 1:
             raise ValueError(f"Evaluator(workers={workers}): need at least 1")
         self.workers = min(workers, int(batch))

@@ -17,10 +17,11 @@ weakly informative:
 
 Sampling (`sample_posterior`): the chains run in whitened coordinates z, θ = θ̂ + L z, with
 θ̂ and L L^T the maximum-likelihood fit's optimum and covariance (so the target is close
-to a standard normal and NUTS needs short trajectories), vmapped side by side, the log
-density and its gradient compiled once on their own and called back from the sampler's
-programs (`_called_back`: otherwise each program compiles the likelihood), the fit's own
-compiled program when the posterior runs the fit (one start per chain); blackjax's
+to a standard normal and NUTS needs short trajectories), chain after chain on a CPU and
+vmapped side by side on an accelerator (`chain_method`, `run_nuts_on_host`: what each
+costs), the log density and its gradient compiled once on their own and called back from
+the sampler's programs (`_called_back`: otherwise each program compiles the likelihood),
+the fit's own compiled program when the posterior runs the fit; blackjax's
 window adaptation (step size for a mean acceptance of 0.9, and a diagonal mass matrix in
 z) per chain, then NUTS in chunks of steps with progress between them. (0.9, not blackjax's
 0.8: on the shipped ring of 3, 0.8 gave 40 divergent transitions in 4 x 1000 draws, 0.9
@@ -49,7 +50,7 @@ import numpy as np
 
 from .._bifurcation import bifurcation_B, locate_fold, single_peak_fold
 from .._model import PowerFlux, equal_walls
-from ._fit import (DRIVE_PARAMETERS, SQRT_SCALED, Evaluator, FitResult, Problem, build_problem, fit,
+from ._fit import (DRIVE_PARAMETERS, SQRT_SCALED, Evaluator, FitResult, Problem, build_problem, fit, host_workers,
                    run_log_likelihoods, to_internal)
 
 
@@ -240,18 +241,23 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
                      seed: int = 0, prior: Prior | None = None, step_size: float | None = None,
                      fit_result: FitResult | None = None, derived_draws_max: int = 400,
                      max_tree_depth: int = 8, chunk: int = 50, target_acceptance: float = 0.9,
-                     progress: bool = True, check: bool = True) -> Posterior:
+                     chain_method: str | None = None, progress: bool = True, check: bool = True) -> Posterior:
     """NUTS posterior of the fit's free parameters (see the module docstring).
 
     The data, law, topology and free parameters are as in `fit`; `fit_result` (a `fit` of
     the same problem) saves the maximum-likelihood fit that places the chains. `step_size`
     fixes NUTS's step size (no adaptation; identity mass matrix in the whitened
     coordinates) — for checks of the diagnostics, not for use. `derived_draws_max`: the
-    derived quantities are computed on that many evenly thinned draws. **Raises**
+    derived quantities are computed on that many evenly thinned draws. `chain_method`:
+    "sequential" or "vectorized" (`run_nuts_on_host`; default by backend). **Raises**
     `PosteriorCheckError` when the diagnostics fail (unless `check=False`)."""
     for name, value, low in (("chains", chains, 1), ("draws", draws, 4), ("warmup", warmup, 0), ("chunk", chunk, 1)):
         if int(value) != value or value < low:
             raise ValueError(f"sample_posterior({name}={value!r}): need an integer >= {low}")
+    chain_method = default_chain_method() if chain_method is None else chain_method
+    if chain_method not in CHAIN_METHODS:
+        raise ValueError(f"sample_posterior(chain_method={chain_method!r}): use one of {', '.join(CHAIN_METHODS)}")
+    vectorized = chain_method == "vectorized"
     say = (lambda msg: print(msg, file=sys.stderr, flush=True)) if progress else (lambda msg: None)
     problem = build_problem(dataset, free=free, fixed=fixed, use_spin_down=use_spin_down,
                             default_shake_time_s=default_shake_time_s, flux=flux, topology=topology)
@@ -262,21 +268,26 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
     t0 = time.perf_counter()
     if fit_result is None:
         say("granjax posterior: maximum-likelihood fit to place the chains")
-        # One start per chain: the fit's compiled likelihood (a batch of `starts`) is then
-        # the chains' log density too (`Evaluator` below), compiled once for both. No
-        # profile intervals: only the optimum and its covariance place the chains.
+        # The fit's compiled likelihood is then the chains' too (`Evaluator` below),
+        # compiled once for both: vectorized, one start per chain (a program of the
+        # chains' batch); sequential, one start per CPU core (at least 2, at most one per
+        # chain), which the fit's Evaluator runs as programs of one row on its threads,
+        # the program each chain calls. No profile intervals: only the optimum and its
+        # covariance place the chains.
+        starts = chains if vectorized else max(2, min(chains, host_workers()))
         fit_result = fit(dataset, flux=flux, topology=topology, free=problem.free, fixed=fixed,
-                         use_spin_down=use_spin_down, default_shake_time_s=default_shake_time_s, starts=chains,
+                         use_spin_down=use_spin_down, default_shake_time_s=default_shake_time_s, starts=starts,
                          profile=(), progress=progress)
     timings["fit_s"] = time.perf_counter() - t0
     theta_hat, L = _whitening(problem, fit_result, prior)
     coordinates = SamplerCoordinates(problem.free, theta_hat, L)
     p = len(problem.free)
-    negative_log_likelihoods = Evaluator(problem, batch=chains)
+    # One program of the chains' batch, or of one chain's position, on the calling thread.
+    negative_log_likelihoods = Evaluator(problem, batch=chains if vectorized else 1, workers=1)
     prior_value_and_grad = jax.jit(jax.vmap(jax.value_and_grad(prior.log_density)))
 
     def log_density(z):
-        """Host side, (chains, p) -> values and gradients in the whitened z."""
+        """Host side, (k, p) -> values and gradients in the whitened z (k = 1: one chain)."""
         phi = coordinates.phi(z)
         theta, dtheta = coordinates.theta(phi)
         nll, nll_grad = negative_log_likelihoods(theta)
@@ -288,7 +299,7 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
 
     z, run_info = run_nuts_on_host(log_density, p, chains=chains, draws=draws, warmup=warmup, seed=seed,
                                    step_size=step_size, max_tree_depth=max_tree_depth, chunk=chunk,
-                                   target_acceptance=target_acceptance, say=say)
+                                   target_acceptance=target_acceptance, chain_method=chain_method, say=say)
     timings.update(run_info.pop("timings"))
     theta = coordinates.theta(coordinates.phi(z))[0]
     divergences = run_info["divergences"]
@@ -310,6 +321,7 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
         "r_hat_max": float(np.max(r_hat)), "ess_min": float(np.min(ess)), "divergences": divergences,
         "step_size": run_info["step_size"], "mean_leapfrog_steps": run_info["mean_leapfrog_steps"],
         "chains": chains, "draws": draws, "warmup": warmup if step_size is None else 0,
+        "chain_method": chain_method,
         "divergent_at": divergent_at,
     }
     flat = theta.reshape(-1, p)
@@ -327,44 +339,96 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
     return posterior
 
 
+CHAIN_METHODS = ("sequential", "vectorized")
+
+
+def default_chain_method() -> str:
+    """"sequential" on a CPU, "vectorized" on an accelerator (see `run_nuts_on_host`)."""
+    return "sequential" if jax.default_backend() == "cpu" else "vectorized"
+
+
 def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0, step_size=None,
-             max_tree_depth=8, chunk=50, target_acceptance=0.9, say=lambda msg: None):
-    """NUTS on `log_density` (a function of a (dimension,) array), `chains` chains side by
-    side (vmap), started from N(0, 0.5²): blackjax's window adaptation (`warmup` steps;
-    step size for a mean acceptance of `target_acceptance`, and a diagonal mass matrix,
-    per chain) or, with `step_size`, that step size and
-    a unit mass matrix; then `draws` steps in jitted chunks of `chunk`, with progress lines
-    through `say`. Returns ((chains, draws, dimension) positions, info) with info's
-    divergences, step sizes, mean leapfrog steps and timings."""
+             max_tree_depth=8, chunk=50, target_acceptance=0.9, chain_method=None, say=lambda msg: None):
+    """NUTS on `log_density` (a function of a (dimension,) array), `chains` chains, each
+    started from N(0, 0.5²): blackjax's window adaptation (`warmup` steps; step size for a
+    mean acceptance of `target_acceptance`, and a diagonal mass matrix, per chain) or,
+    with `step_size`, that step size and a unit mass matrix; then `draws` steps in jitted
+    chunks of `chunk`, with progress lines through `say`; the chains one after another or
+    vmapped side by side (`chain_method`, see `run_nuts_on_host`). Returns ((chains,
+    draws, dimension) positions, info) with info's divergences, step sizes, mean leapfrog
+    steps and timings."""
     batched = jax.jit(jax.vmap(jax.value_and_grad(log_density)))
 
     def on_host(z):
-        value, gradient = batched(z)
+        value, gradient = batched(jnp.asarray(z))
         return np.asarray(value), np.asarray(gradient)
 
     return run_nuts_on_host(on_host, dimension, chains=chains, draws=draws, warmup=warmup, seed=seed,
                             step_size=step_size, max_tree_depth=max_tree_depth, chunk=chunk,
-                            target_acceptance=target_acceptance, say=say)
+                            target_acceptance=target_acceptance, chain_method=chain_method, say=say)
 
 
 def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=300, seed=0, step_size=None,
-                     max_tree_depth=8, chunk=50, target_acceptance=0.9, say=lambda msg: None):
+                     max_tree_depth=8, chunk=50, target_acceptance=0.9, chain_method=None,
+                     say=lambda msg: None):
     """`run_nuts` with the log density given as a host function: `value_and_grad`, numpy
-    (chains, dimension) positions -> ((chains,) log densities, (chains, dimension)
-    gradients), called back from the sampler's programs (`_called_back`)."""
+    (k, dimension) positions -> ((k,) log densities, (k, dimension) gradients), called
+    back from the sampler's programs (`_called_back`), k = 1 (sequential) or `chains`
+    (vectorized).
+
+    `chain_method` (as NumPyro's): "vectorized" runs the chains side by side, one vmapped
+    warm-up program and one vmapped chunk program; "sequential" runs each chain through
+    the same two programs unbatched, one chain after another. Default (`default_chain_method`):
+    sequential on a CPU, vectorized on an accelerator. Why: NUTS's trees differ in length
+    from chain to chain and draw to draw and a vmapped tree runs until the longest chain's
+    is done, which pays where a batch costs about one row (an accelerator), not where it
+    costs about the sum of its rows (XLA on a CPU). Measured on the shipped ring of 3 (2
+    cores, 4 chains at fixed step sizes 0.29, 0.81, 0.51, 0.24, the adapted ones, 30
+    draws each): 1120 leapfrog steps in all against 434 lockstep steps of the 4 vmapped
+    chains (1.55x the work); vectorized 51-55 s, sequential 38-41 s. (Not the chains on
+    host threads: each chain's program waits inside its callback for the likelihood's
+    program, and two such waits hold the XLA CPU threads the likelihood needs: it
+    deadlocked, with asynchronous dispatch on or off.) Every chain's random streams are
+    split from `seed` by chain in both methods, so they give the same chains up to
+    rounding."""
     import blackjax
     from blackjax.adaptation.base import get_filter_adapt_info_fn
 
+    chain_method = default_chain_method() if chain_method is None else chain_method
+    if chain_method not in CHAIN_METHODS:
+        raise ValueError(f"chain_method={chain_method!r}: use one of {', '.join(CHAIN_METHODS)}")
+    vectorized = chain_method == "vectorized"
     p = int(dimension)
     timings = {}
     key = jax.random.key(seed)
     key, k_init, k_warm = jax.random.split(key, 3)
     z0 = 0.5 * jax.random.normal(k_init, (chains, p))
-    say(f"granjax posterior: the log density and its gradient for {chains} chains (compiles first)")
+    warm_keys = jax.random.split(k_warm, chains)
+    chain_keys = jax.random.split(key, chains)
+    say(f"granjax posterior: the log density and its gradient (compiles first); {chains} chains, {chain_method}")
     t0 = time.perf_counter()
-    value_and_grad(np.asarray(z0))
+    value_and_grad(np.asarray(z0 if vectorized else z0[:1]))
     timings["compile_log_density_s"] = time.perf_counter() - t0  # (and one evaluation)
     log_density = _called_back(value_and_grad)
+
+    def per_chain(fn, *args):
+        """fn over the chains (leading axis of args): one vmapped call, or chain by chain
+        (outputs stacked)."""
+        if vectorized:
+            return jax.block_until_ready(fn(*args))
+        # One chain's program at a time, waited for: under asynchronous dispatch the next
+        # would start at once, and two programs that each wait inside a callback for the
+        # likelihood's program hold the CPU threads it needs (a deadlock, seen in tests).
+        outs = [jax.block_until_ready(fn(*(jax.tree.map(lambda a: a[c], x) for x in args))) for c in range(chains)]
+        return jax.tree.map(lambda *a: jnp.stack(a), *outs)
+
+    def program(fn, *args):
+        """fn compiled ahead of time (so that compiling is timed on its own), for the
+        chains' batch or for one chain."""
+        fn = jax.vmap(fn) if vectorized else fn
+        example = args if vectorized else tuple(jax.tree.map(lambda a: a[0], x) for x in args)
+        return jax.jit(fn).lower(*example).compile()
+
     t0 = time.perf_counter()
     if step_size is None and warmup > 0:
         say(f"granjax posterior: warm-up, {warmup} adaptation steps x {chains} chains (compiles first)")
@@ -372,18 +436,18 @@ def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=
                                            initial_step_size=0.5, target_acceptance_rate=target_acceptance,
                                            adaptation_info_fn=get_filter_adapt_info_fn(),
                                            max_num_doublings=max_tree_depth)
-        run = jax.jit(jax.vmap(lambda k, z: adapt.run(k, z, num_steps=warmup)[0]))
-        keys = jax.random.split(k_warm, chains)
+
+        def warm_one(k, z):
+            result = adapt.run(k, z, num_steps=warmup)[0]
+            return result.state, result.parameters["step_size"], result.parameters["inverse_mass_matrix"]
+
         t1 = time.perf_counter()
-        run = run.lower(keys, z0).compile()  # ahead of time, so that compiling is timed on its own
+        warm = program(warm_one, warm_keys, z0)
         timings["compile_warmup_s"] = time.perf_counter() - t1
-        result = run(keys, z0)
-        states = result.state
-        step_sizes = jnp.asarray(result.parameters["step_size"])
-        inverse_mass = jnp.asarray(result.parameters["inverse_mass_matrix"])
+        states, step_sizes, inverse_mass = per_chain(warm, warm_keys, z0)
     else:
-        init = jax.vmap(lambda z: blackjax.nuts(log_density, step_size=1.0, inverse_mass_matrix=jnp.ones(p)).init(z))
-        states = init(z0)
+        init = program(lambda z: blackjax.nuts(log_density, step_size=1.0, inverse_mass_matrix=jnp.ones(p)).init(z), z0)
+        states = per_chain(init, z0)
         step_sizes = jnp.full((chains,), 1.0 if step_size is None else float(step_size))
         inverse_mass = jnp.ones((chains, p))
     jax.block_until_ready(states)
@@ -391,56 +455,54 @@ def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=
     say(f"granjax posterior: warm-up done ({timings['warmup_s']:.1f} s); step sizes "
         f"{', '.join(f'{float(s):.3g}' for s in step_sizes)}")
 
-    def one_step(state, k, eps, imm):
+    def run_chunk(state, keys, eps, imm):
         kernel = blackjax.nuts(log_density, step_size=eps, inverse_mass_matrix=imm, max_num_doublings=max_tree_depth)
-        return kernel.step(k, state)
 
-    @jax.jit
-    def run_chunk(states, keys):
-        def body(states, k):
-            new, info = jax.vmap(one_step)(states, k, step_sizes, inverse_mass)
+        def body(state, k):
+            new, info = kernel.step(k, state)
             return new, (new.position, info.is_divergent, info.num_integration_steps)
 
-        return jax.lax.scan(body, states, keys)
+        return jax.lax.scan(body, state, keys)
 
-    positions, divergent, steps = [], [], []
     # Chunks of equal length that add up to `draws` (to within one per chunk): a last,
     # partial chunk of the full length would sample up to chunk - 1 draws for nothing.
     chunk = -(-draws // -(-draws // chunk))
+    split = jax.vmap(lambda k: jax.random.split(k, 2))
+    chunk_keys = jax.vmap(lambda k: jax.random.split(k, chunk))
     t0 = time.perf_counter()
-    compiled = run_chunk.lower(states, jax.random.split(key, (chunk, chains))).compile()
+    compiled = program(run_chunk, states, chunk_keys(chain_keys), step_sizes, inverse_mass)
     timings["compile_sampling_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    positions, divergent, steps = [], [], []
     done = 0
     while done < draws:
-        key, sub = jax.random.split(key)
-        states, (z, div, n_steps) = compiled(states, jax.random.split(sub, (chunk, chains)))
+        pair = split(chain_keys)
+        chain_keys, sub = pair[:, 0], pair[:, 1]
+        states, (z, div, n_steps) = per_chain(compiled, states, chunk_keys(sub), step_sizes, inverse_mass)
         take = min(chunk, draws - done)
-        positions.append(np.asarray(z)[:take])
-        divergent.append(np.asarray(div)[:take])
-        steps.append(np.asarray(n_steps)[:take])
+        positions.append(np.asarray(z)[:, :take])
+        divergent.append(np.asarray(div)[:, :take])
+        steps.append(np.asarray(n_steps)[:, :take])
         done += take
         say(f"granjax posterior: {done}/{draws} draws x {chains} chains, "
-            f"{int(np.sum(np.concatenate(divergent)))} divergent ({time.perf_counter() - t0:.1f} s)")
+            f"{int(np.sum(np.concatenate(divergent, axis=1)))} divergent ({time.perf_counter() - t0:.1f} s)")
     timings["sampling_s"] = time.perf_counter() - t0
-    z = np.transpose(np.concatenate(positions), (1, 0, 2))  # (chains, draws, p)
-    divergent = np.transpose(np.concatenate(divergent), (1, 0))  # (chains, draws)
+    z = np.concatenate(positions, axis=1)  # (chains, draws, p)
+    divergent = np.concatenate(divergent, axis=1)  # (chains, draws)
     return z, {"divergences": int(np.sum(divergent)), "divergent": divergent,
-               "step_size": [float(s) for s in step_sizes],
-               "mean_leapfrog_steps": float(np.mean(np.concatenate(steps))), "timings": timings}
+               "step_size": [float(s) for s in step_sizes], "chain_method": chain_method,
+               "mean_leapfrog_steps": float(np.mean(np.concatenate(steps, axis=1))), "timings": timings}
 
 
 def _called_back(value_and_grad):
     """A JAX log density (with its gradient by a custom VJP) that calls the host function
-    `value_and_grad` (numpy (chains, p) -> (chains,) values, (chains, p) gradients).
+    `value_and_grad` (numpy (k, p) -> (k,) values, (k, p) gradients).
 
     Inlined, the likelihood would be compiled into the warm-up's program and again into
     the sampling's (73 s and 58 s on the shipped ring of 3, 2 cores, against 34 s for the
     batched value and gradient on its own); through `jax.pure_callback` each sampler
     program holds only the call, and the likelihood's one program (the fit's) serves both.
-    Under the chains' vmap the callback receives the whole batch
-    (`vmap_method="broadcast_all"`), and NUTS's vmapped trees evaluate every chain at each
-    step anyway, so nothing is lost."""
+    Under a vmap the callback receives the whole batch (`vmap_method="broadcast_all"`)."""
 
     def on_host(z):
         z = np.asarray(z)

@@ -127,3 +127,20 @@ def test_sampler_coordinates_carry_a_square_root_coordinate_to_its_logarithm():
     near = SamplerCoordinates(("kappa", "spin_down"), np.array([6.0, 0.2]), np.diag([0.1, 0.1]))
     assert not near.logged.any()
     np.testing.assert_array_equal(near.theta(phi)[0], phi)
+
+
+@pytest.mark.slow  # compile-bound (6 s): keeps the default suite under 5 minutes
+def test_sequential_and_vectorized_chains_are_the_same_chains():
+    # Each chain's random streams are split from the seed by chain in both methods, so
+    # chain after chain (unbatched programs) and side by side (vmapped programs) must give
+    # the same warm-up, step sizes and draws, to rounding.
+    runs = {m: run_nuts(_gaussian, 3, chains=3, draws=40, warmup=40, seed=4, chain_method=m, chunk=20)
+            for m in ("sequential", "vectorized")}
+    (z_s, info_s), (z_v, info_v) = runs["sequential"], runs["vectorized"]
+    assert z_s.shape == z_v.shape == (3, 40, 3)
+    np.testing.assert_allclose(info_s["step_size"], info_v["step_size"], rtol=1e-9)
+    np.testing.assert_allclose(z_s, z_v, rtol=1e-8, atol=1e-10)
+    assert info_s["mean_leapfrog_steps"] == info_v["mean_leapfrog_steps"]
+    assert (info_s["chain_method"], info_v["chain_method"]) == ("sequential", "vectorized")
+    with pytest.raises(ValueError, match="chain_method='parallel'"):
+        run_nuts(_gaussian, 3, chains=2, draws=10, warmup=0, chain_method="parallel")
