@@ -4,8 +4,9 @@ after 300 warm-up steps by default) and a design of 10 runs, from a cold start.
 Reports separately: the maximum-likelihood fit that places the chains, the compile of the
 warm-up and of the sampling programs (ahead of time), warm-up and sampling run times, the
 derived quantities, and the design. Baseline in the same process: one evaluation of the
-log density's value and gradient for all chains at once (the sampler's unit of work), so
-the sampling time is also given in leapfrog-step equivalents.
+log density's value and gradient for one chain ("sequential" chains, the CPU default) or
+for all chains at once ("vectorized"): the sampler's unit of work, so the sampling time is
+also given in units of it.
 
     python experiments/bench_posterior.py [--draws 1000] [--chains 4] [--warmup 300] [--no-design]
 
@@ -35,14 +36,18 @@ def main():
     parser.add_argument("--chains", type=int, default=4)
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--no-design", action="store_true")
+    parser.add_argument("--chain-method", choices=("sequential", "vectorized"), default=None)
     args = parser.parse_args()
     ds = gj.load_counts(SHIPPED)
     t_start = time.perf_counter()
-    post = sample_posterior(ds, chains=args.chains, draws=args.draws, warmup=args.warmup, check=False)
+    post = sample_posterior(ds, chains=args.chains, draws=args.draws, warmup=args.warmup,
+                            chain_method=args.chain_method, check=False)
+    method = post.diagnostics["chain_method"]
     total_s = time.perf_counter() - t_start
-    # Baseline: the batched value and gradient the chains need per leapfrog step.
+    # Baseline: the value and gradient the sampler needs per leapfrog step (one chain's,
+    # or the chains' batch).
     problem = build_problem(ds)
-    thetas = jnp.asarray(post.flat_theta()[: args.chains])
+    thetas = jnp.asarray(post.flat_theta()[: args.chains if method == "vectorized" else 1])
     batched = jax.jit(jax.vmap(jax.value_and_grad(negative_log_likelihood), in_axes=(0, None)))
     jax.block_until_ready(batched(thetas, problem))
     t0 = time.perf_counter()
@@ -54,8 +59,8 @@ def main():
     report = {
         "dataset": SHIPPED, "chains": args.chains, "draws": args.draws, "warmup": args.warmup,
         "total_s": total_s, **{k: t[k] for k in sorted(t)},
-        "batched_gradient_s": evaluation_s,
-        "sampling_in_gradients": t["sampling_s"] / evaluation_s,
+        "chain_method": method, "unit_gradient_s": evaluation_s,
+        "sampling_in_units": t["sampling_s"] / evaluation_s,
         "mean_leapfrog_steps": post.diagnostics["mean_leapfrog_steps"],
         "r_hat_max": post.diagnostics["r_hat_max"], "ess_min": post.diagnostics["ess_min"],
         "divergences": post.diagnostics["divergences"], "passed": post.passed,
