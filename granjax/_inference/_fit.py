@@ -481,17 +481,14 @@ class Evaluator:
         rows = round_up(k, self.batch)
         padded = pad_rows(thetas, rows)
         pieces = [padded[i:i + self.batch] for i in range(0, rows, self.batch)]
-        if self.calls == 0 or self.workers == 1 or len(pieces) == 1:
-            results = [self._one(pieces[0])]
-            pieces = pieces[1:]
+        if self.workers == 1 or len(pieces) == 1:
+            results = [self._one(piece) for piece in pieces]
         else:
-            results = []
-        if pieces and self.workers > 1:
+            # The very first program alone, on this thread: it compiles, once.
+            results = [] if self.calls else [self._one(pieces.pop(0))]
             if self._pool is None:
                 self._pool = concurrent.futures.ThreadPoolExecutor(self.workers, thread_name_prefix="granjax-fit")
             results += list(self._pool.map(self._one, pieces))
-        else:
-            results += [self._one(piece) for piece in pieces]
         self.calls += len(results)
         return (np.concatenate([v for v, _ in results])[:k], np.concatenate([g for _, g in results])[:k])
 
