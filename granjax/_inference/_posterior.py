@@ -254,9 +254,7 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
     for name, value, low in (("chains", chains, 1), ("draws", draws, 4), ("warmup", warmup, 0), ("chunk", chunk, 1)):
         if int(value) != value or value < low:
             raise ValueError(f"sample_posterior({name}={value!r}): need an integer >= {low}")
-    chain_method = default_chain_method() if chain_method is None else chain_method
-    if chain_method not in CHAIN_METHODS:
-        raise ValueError(f"sample_posterior(chain_method={chain_method!r}): use one of {', '.join(CHAIN_METHODS)}")
+    chain_method = resolve_chain_method(chain_method, "sample_posterior")
     vectorized = chain_method == "vectorized"
     say = (lambda msg: print(msg, file=sys.stderr, flush=True)) if progress else (lambda msg: None)
     problem = build_problem(dataset, free=free, fixed=fixed, use_spin_down=use_spin_down,
@@ -342,9 +340,14 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
 CHAIN_METHODS = ("sequential", "vectorized")
 
 
-def default_chain_method() -> str:
-    """"sequential" on a CPU, "vectorized" on an accelerator (see `run_nuts_on_host`)."""
-    return "sequential" if jax.default_backend() == "cpu" else "vectorized"
+def resolve_chain_method(chain_method: str | None, caller: str) -> str:
+    """`chain_method`, checked; None: "sequential" on a CPU, "vectorized" on an
+    accelerator (see `run_nuts_on_host`)."""
+    if chain_method is None:
+        return "sequential" if jax.default_backend() == "cpu" else "vectorized"
+    if chain_method not in CHAIN_METHODS:
+        raise ValueError(f"{caller}(chain_method={chain_method!r}): use one of {', '.join(CHAIN_METHODS)}")
+    return chain_method
 
 
 def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0, step_size=None,
@@ -378,7 +381,7 @@ def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=
 
     `chain_method` (as NumPyro's): "vectorized" runs the chains side by side, one vmapped
     warm-up program and one vmapped chunk program; "sequential" runs each chain through
-    the same two programs unbatched, one chain after another. Default (`default_chain_method`):
+    the same two programs unbatched, one chain after another. Default (`resolve_chain_method`):
     sequential on a CPU, vectorized on an accelerator. Why: NUTS's trees differ in length
     from chain to chain and draw to draw and a vmapped tree runs until the longest chain's
     is done, which pays where a batch costs about one row (an accelerator), not where it
@@ -394,9 +397,7 @@ def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=
     import blackjax
     from blackjax.adaptation.base import get_filter_adapt_info_fn
 
-    chain_method = default_chain_method() if chain_method is None else chain_method
-    if chain_method not in CHAIN_METHODS:
-        raise ValueError(f"chain_method={chain_method!r}: use one of {', '.join(CHAIN_METHODS)}")
+    chain_method = resolve_chain_method(chain_method, "run_nuts")
     vectorized = chain_method == "vectorized"
     p = int(dimension)
     timings = {}
