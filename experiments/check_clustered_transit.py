@@ -5,19 +5,23 @@ A clustered start at B a little below B_sn drains through the fold's ghost, slow
 with a large spread in timing; a little above, it keeps its cluster or escapes. The
 script simulates `--runs` exact runs (ring of 3 by default, P = 600, no spin-down) from
 the clustered start and prints the histogram of the fullest box's fraction at the end
-beside the likelihood's (`run_law`): its kept state (one node, the deterministic drain's
-end) with P(kept), and P(escaped) placed at the uniform state.
+beside the likelihood's (`run_law`), by default (kept runs at the deterministic drain's
+end, escaped ones at the uniform state) and with a clustered start's timing
+(`escape_drain=True, kept_lag=True`: kept runs spread along the drain by their lag,
+escaped ones on their way back), with the total variation distance between the
+histograms and the mean log-likelihood of the exact runs under each.
 
     python experiments/check_clustered_transit.py [--geometry ring3] [--B 0.66,0.679,0.70]
         [--time 60,120] [--runs 1000]
 
-Found (2026-12-20, ring of 3, B_sn = 0.728): at B = 0.679 and T = 60 the jump process's
-fullest box is spread over 0.33-0.8 (32% below 0.4, 25% in 0.4-0.5, 19% in 0.5-0.6, 19%
-in 0.6-0.7, 5% in 0.7-0.8) while the law puts 99.6% on one node at 0.448; at B = 0.70, 68%
-are in 0.7-0.8 and 1.3% below 0.5, while the law sends 31% to the uniform state. This
-condition held 85% of the variance of the beta score in `fit_score_test.py --geometry
-ring3 --kappa 500 --shake-time 60 --coverage-design`, and the short protocols' intervals
-of beta covered 9 of 17 seeds (`fit_coverage.py --protocols`).
+Found (2026-12-23, ring of 3, B_sn = 0.728, 800 runs, T = 60): at B = 0.679 the jump
+process's fullest box is spread over 0.33-0.8 (33% below 0.4, 24% in 0.4-0.5, 19% in
+0.5-0.6, 19% in 0.6-0.7, 4% in 0.7-0.8); the default law puts 72% at 0.448 (total
+variation 0.475), the timing reading 0.102. B = 0.70: 0.318 and 0.225; B = 0.72: 0.271
+and 0.348 (the lag is applied to the whole drain). Before the passage-time quadrature
+was fixed (2026-12-20) the default law put 99.6% at 0.448 at B = 0.679: this condition
+held 85% of the variance of the beta score in `fit_score_test.py --geometry ring3
+--kappa 500 --shake-time 60 --coverage-design`.
 """
 
 import jax
@@ -33,7 +37,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax.inference import Channels, run_law  # noqa: E402
+from granjax.inference import Channels, run_law, run_log_likelihood  # noqa: E402
 from granjax.stochastic import experiment  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
@@ -61,16 +65,33 @@ def main():
             counts = np.asarray(experiment(model, P, start="clustered", time=T, key=jax.random.key(1),
                                            runs=args.runs, B=jnp.asarray([B])))[0]
             jump = np.histogram(counts.max(axis=1) / P, bins=EDGES)[0] / args.runs
-            law = run_law(model, channels, float(P), B, True, T, 0.0, 2.0, use_spin_down=False)
-            box = channels.orbit[0]
-            kept_state = np.asarray(law.counted[box])[-1]
-            p_kept, p_escaped = float(np.exp(law.log_p_kept[0])), float(np.exp(law.log_p_escaped[0]))
-            model_hist = np.zeros(len(EDGES) - 1)
-            model_hist[np.searchsorted(EDGES, kept_state.max(), side="right") - 1] += p_kept
-            model_hist[np.searchsorted(EDGES, 1.0 / model.n_boxes, side="right") - 1] += p_escaped
             print(f"B = {B:.3f}, T = {T:g}: jump {np.round(jump, 3)}")
-            print(f"{'':>17}law  {np.round(model_hist, 3)}  (kept {p_kept:.3f} at fullest "
-                  f"{kept_state.max():.3f}, escaped {p_escaped:.3f})")
+            for label, timing in (("default", False), ("timing", True)):
+                law = run_law(model, channels, float(P), B, True, T, 0.0, 2.0, use_spin_down=False,
+                              escape_drain=timing, kept_lag=timing)
+                hist = law_histogram(law, channels, model.n_boxes)
+                score = np.mean(np.asarray(jax.jit(jax.vmap(lambda c: run_log_likelihood(
+                    model, channels, c, B, True, 0, T, 0.0, 2.0, use_spin_down=False, escape_drain=timing,
+                    kept_lag=timing)))(jnp.asarray(counts))))
+                print(f"{label:>17}  {np.round(hist, 3)}  (total variation {0.5 * np.abs(hist - jump).sum():.3f}, "
+                      f"mean log-likelihood of the exact runs {score:.2f})")
+
+
+def law_histogram(law, channels, N):
+    """The law's distribution of the fullest box's fraction over EDGES (start in box 1):
+    kept runs over their nodes, escaped ones on their way back (`_return_fresh_nodes`,
+    with `escape_drain`) or at the uniform state."""
+    box = channels.orbit[0]
+    hist = np.zeros(len(EDGES) - 1)
+    bin_of = lambda x: np.searchsorted(EDGES, x, side="right") - 1  # noqa: E731
+    p_kept, p_escaped = float(np.exp(law.log_p_kept[0])), float(np.exp(law.log_p_escaped[0]))
+    np.add.at(hist, bin_of(np.asarray(law.counted[box]).max(axis=1)), p_kept * np.exp(np.asarray(law.log_w[box])))
+    near = float(np.exp(law.log_returned_uniform[box])) if law.returned else 1.0
+    hist[bin_of(1.0 / N)] += p_escaped * near
+    if law.returned:
+        np.add.at(hist, bin_of(np.asarray(law.returned[box]).max(axis=1)),
+                  p_escaped * np.exp(np.asarray(law.log_w_returned[box])))
+    return hist
 
 
 if __name__ == "__main__":

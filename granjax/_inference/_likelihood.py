@@ -85,6 +85,29 @@ def escape_point(line: ReactionLine, roots: LineRoots, B, delta):
     return m_safe + delta + g
 
 
+def bottleneck_phase(line: ReactionLine, roots: LineRoots, B):
+    r"""How far a clustered start's escape point has moved from delta short of the
+    uniform state to the fold's ghost m: $t = 1 - r(m)/r(0^+)$, smoothstepped, with r the
+    line's rate and $r(0^+)$ its value at the start (all beads in one box).
+
+    `line_roots` reports a bottleneck once the rate's interior minimum is lower than
+    $r(0^+)$ (its golden section looks for the least rate on (0, 1/N)): there t = 0,
+    so the escape point does not jump where the ghost is first seen (a jump there put a
+    kink of ~2 in the log-likelihood of a short protocol's clustered runs at B = 0.706);
+    at the fold r(m) = 0 and t = 1. 1 where a cluster exists, and where $r(0^+)$ is
+    below rounding (a projected rate, which vanishes with the low boxes' mobility: there
+    the least rate is at x -> 0 unless an interior minimum exists, as before)."""
+    top = 1.0 / line.N
+    m = jnp.where(roots.bottleneck, roots.least, 0.5 * top)
+    r_m = line.root_function(m, B)
+    r_0 = line.root_function(jnp.asarray(1e-14), B)
+    scale = jnp.max(jnp.abs(jnp.stack([line.root_function(jnp.asarray(q * top), B) for q in (0.25, 0.5, 0.75)])))
+    resolved = r_0 > 1e-6 * scale
+    t = jnp.clip(1.0 - r_m / jnp.where(resolved, r_0, 1.0), 0.0, 1.0)
+    phase = jnp.where(resolved, t * t * (3 - 2 * t), 1.0)
+    return jnp.where(roots.exists, 1.0, jnp.where(roots.bottleneck, phase, 0.0))
+
+
 MAX_TIME_STEP = 0.5  # model time units; RK4 is stable for |h'| dt < 2.8 and |h'| <~ 3 here;
 # halving it changes the shipped data's log-likelihood by 1e-6
 RK4_HORIZON = 1000.0  # beyond this, implicit Euler on geometric steps (L-stable, cheap)
@@ -336,9 +359,27 @@ PASSAGE_NODES = 96
 LOG_ZERO = -1e4  # log of an empty integral: finite, so that gradients stay finite
 
 
-def _log_trapezoid_cells(log_f, widths):
-    """log of the trapezoid cells 0.5 (f_i + f_{i+1}) w_i, from log f."""
-    return jnp.logaddexp(log_f[1:], log_f[:-1]) + jnp.log(0.5 * widths)
+def _log_exponential_cells(log_f, widths):
+    r"""log of the cells $\int_{x_i}^{x_{i+1}} f\,dx$ with log f linear in x on each
+    cell (exponential fitting): $w_i\,(f_{i+1} - f_i)/(\ln f_{i+1} - \ln f_i)$, the
+    logarithmic mean of the ends times the width.
+
+    Why not the trapezoid rule: the integrands are $e^{\mp P\Phi}$, and where a run
+    passes with no barrier (a clustered start through the fold's ghost) $P\Phi$ changes
+    by several units per cell; the trapezoid then overestimates each cell (the mean of
+    the ends of a convex exponential). At P = 600 and 96 nodes it put the ring of 3's
+    mean passage 36-47% late and its coefficient of variation 27-34% low below the fold;
+    exponential fitting is within 1% there (tests/inference/test_likelihood.py)."""
+    hi = jnp.maximum(log_f[1:], log_f[:-1])
+    d = jnp.abs(log_f[1:] - log_f[:-1])
+    small = d < 1e-6
+    d_safe = jnp.where(small, 1.0, d)
+    # log((1 - e^-d)/d), -d/2 + O(d^2) as d -> 0.
+    shrink = jnp.where(small, -0.5 * d, jnp.log(-jnp.expm1(-d_safe)) - jnp.log(d_safe))
+    # A cell that starts from an empty integral (LOG_ZERO: a running sum's first entry)
+    # grows from zero, linearly, not exponentially: the trapezoid there.
+    empty = jnp.minimum(log_f[1:], log_f[:-1]) <= 0.5 * LOG_ZERO
+    return jnp.where(empty, jnp.logaddexp(log_f[1:], log_f[:-1]) + jnp.log(0.5), hi + shrink) + jnp.log(widths)
 
 
 def _log_cumulative(log_cells):
@@ -356,30 +397,36 @@ def _log_cumulative(log_cells):
 def passage_time_moments(line: ReactionLine, B, P, x_from, x_to, nodes: int = PASSAGE_NODES):
     r"""Mean and second moment of the first-passage time from `x_from` to `x_to` (model
     time units) of the line's diffusion $dx = h\,dt + \sqrt{2D/P}\,dW$, reflected at
-    `x_from`: with $w = (P/D)\,e^{-P\Phi}$ and all integrals taken from `x_from` outward,
+    `x_from`. Each moment solves a backward equation $(D/P)\,u'' + h\,u' = -s$ with
+    $u(x_\mathrm{to}) = 0$ and $u'(x_\mathrm{from}) = 0$, whose solution is, with
+    $w = (P/D)\,e^{-P\Phi}$ and the inner integral taken from `x_from`,
 
-    $$T_1(x) = \int_x^{x_\mathrm{to}} dy\, e^{P\Phi(y)} \int^{y} w\,dz, \qquad
-      T_2 = 2\int^{x_\mathrm{to}} dy\, e^{P\Phi(y)} \int^{y} w\,T_1\,dz,$$
+    $$u(x) = \int_x^{x_\mathrm{to}} dy\, e^{P\Phi(y)} \int^{y} w\,s\,dz:$$
 
-    exact for a 1-D diffusion (the backward equations $(D/P) T_n'' + h T_n' = -n T_{n-1}$).
-    They hold through every regime: Kramers escape over a barrier (then $T_2 \approx 2T_1^2$,
-    an exponential law), a passage with no barrier left (near and beyond a fold, or away
-    from an unstable state: $T_2 \approx T_1^2$, nearly deterministic) and the marginal cases
-    between, where Kramers' prefactor would vanish. Trapezoid rule in log space on nodes
-    evenly spaced in sqrt(x). Returns (log T_1, log T_2).
+    the mean $T_1$ with $s = 1$, and the variance $V = T_2 - T_1^2$ with
+    $s = 2 (D/P)\,T_1'^2$ (from $L T_2 = -2T_1$ and $L(T_1^2) = 2 T_1 L T_1 + 2(D/P)T_1'^2$),
+    so that $w s = 2\,e^{-P\Phi} T_1'^2$ and $T_1' = -e^{P\Phi} \int^y w$. The variance
+    is integrated directly: as $T_2 - T_1^2$ it would be the difference of two nearly
+    equal quadratures where the passage is nearly deterministic (CV ~ 0.1 at P = 600
+    below the fold). Exact for a 1-D diffusion and through every regime: Kramers escape
+    over a barrier (then $T_2 \approx 2T_1^2$, an exponential law), a passage with no
+    barrier left (near and beyond a fold, or away from an unstable state: $T_2 \approx
+    T_1^2$, nearly deterministic) and the marginal cases between, where Kramers' prefactor
+    would vanish. Exponential fitting in log space (`_log_exponential_cells`) on nodes
+    evenly spaced in sqrt(x). Returns (log T_1, log T_2), $T_2 = T_1^2 + V$.
     """
     root = jnp.linspace(jnp.sqrt(x_from), jnp.sqrt(x_to), nodes)
     x = root**2
     widths = jnp.abs(jnp.diff(x))
     phi = P * potential_at_nodes(line, x, B)
     log_w = -phi + jnp.log(P / jax.vmap(lambda v: diffusivity(line, v, B))(x))
-    log_inner = _log_cumulative(_log_trapezoid_cells(log_w, widths))
-    log_outer = phi + log_inner
+    log_inner = _log_cumulative(_log_exponential_cells(log_w, widths))
+    log_outer = phi + log_inner  # log |T_1'|
     # T_1(x_i) = integral of the outer integrand from x_i to x_to: a reversed running sum.
-    log_T1 = _log_cumulative(_log_trapezoid_cells(log_outer, widths)[::-1])[::-1]
-    log_inner2 = _log_cumulative(_log_trapezoid_cells(log_w + log_T1, widths))
-    log_T2 = jnp.log(2.0) + logsumexp(_log_trapezoid_cells(phi + log_inner2, widths))
-    return log_T1[0], log_T2
+    log_T1 = _log_cumulative(_log_exponential_cells(log_outer, widths)[::-1])[::-1]
+    log_inner_V = _log_cumulative(_log_exponential_cells(jnp.log(2.0) - phi + 2 * log_outer, widths))
+    log_V = logsumexp(_log_exponential_cells(phi + log_inner_V, widths))
+    return log_T1[0], jnp.logaddexp(2 * log_T1[0], log_V)
 
 
 def passage_time_law(log_T1, log_T2):
@@ -406,6 +453,17 @@ def passage_probability(shape, log_scale, t):
     carried as a logarithm: over a high barrier it overflows (e^{P ΔΦ})."""
     z = jnp.exp(shape * (jnp.log(jnp.maximum(t, 1e-300)) - log_scale))
     return jnp.where(t > 0, -jnp.expm1(-z), 0.0)
+
+
+def _log_passage_probability(shape, log_scale, t):
+    """log P(passage time <= t) under the Weibull law, from log z = k (log t - log λ)
+    (log z - z/2 where z is small, so that it never underflows); LOG_ZERO for t <= 0."""
+    positive = t > 0
+    log_z = shape * (jnp.log(jnp.where(positive, t, 1.0)) - log_scale)
+    small = log_z < -20.0
+    z = jnp.exp(jnp.where(small, -20.0, jnp.minimum(log_z, 700.0)))
+    log_G = jnp.where(small, log_z - 0.5 * jnp.exp(jnp.minimum(log_z, -20.0)), jnp.log(-jnp.expm1(-z)))
+    return jnp.where(positive, jnp.maximum(log_G, LOG_ZERO), LOG_ZERO)
 
 
 # Nodes of the switching-time mixture (uniform start, runs that clustered). They are
@@ -436,14 +494,58 @@ def switch_time_nodes(line: ReactionLine, B, x_start, x_end, x_attractor, shape,
     r0, r1 = jnp.sqrt(jnp.maximum(x_start, 1e-30)), jnp.sqrt(jnp.maximum(x_end, 1e-30))
     root = r0 + (r1 - r0) * u
     x = root**2
-    rate = jnp.abs(jax.vmap(lambda xi: line.h(xi, B))(x))
+    return x, drain_time_log_weights(line_drain_clock(line, B, x, x_attractor), shape, log_scale, S)
+
+
+def line_drain_clock(line: ReactionLine, B, x, x_attractor):
+    r"""Time the drain $dx/dt = h(x)$ takes from `x[0]` to each node of `x` (monotone
+    nodes): $\int dx'/|h|$ by the trapezoid rule in $\ln|x - x^*|$, x* the attractor the
+    drain heads for."""
+    rate = jnp.maximum(jnp.abs(jax.vmap(lambda xi: line.h(xi, B))(x)), 1e-300)
     # dt = |dx|/|h| = |x - x*| dw/|h| with w = log|x - x*|: near the attractor x* the
     # integrand |x - x*|/|h| tends to 1/|h'(x*)|, smooth, where 1/|h| itself diverges.
     gap = jnp.maximum(jnp.abs(x - x_attractor), 1e-300)
     w = jnp.log(gap)
-    g = gap / jnp.maximum(rate, 1e-300)
-    clock = jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (g[1:] + g[:-1]) * jnp.abs(jnp.diff(w)))])
-    return x, drain_time_log_weights(clock, shape, log_scale, S)
+    g = gap / rate
+    return jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (g[1:] + g[:-1]) * jnp.abs(jnp.diff(w)))])
+
+
+MAX_LAG = 1e8  # model time: τ_det is clamped at S + MAX_LAG (overflow, and no difference beyond)
+LAG_SMOOTHING = 0.5  # model time: the width of the smoothed cut of t_eff at τ_det
+
+
+def kept_lag_log_weights(clock, tau_det, shape, log_scale, S):
+    r"""log weights of a clustered start that has not escaped by S, over nodes along its
+    drain reached at times `clock` (from 0 to S at the last node).
+
+    Where the passage has no barrier (below the fold: the caller phases this in with
+    $1 - w$, w the channel's barrier weight), a run's fluctuations mostly shift
+    its timing: it follows the deterministic drain X(t) late or early, and when its
+    passage time τ to the escape point is later than the deterministic one, τ_det, by
+    $\tau - \tau_\mathrm{det}$, at the end it is at $X(t_\mathrm{eff})$ with
+    $t_\mathrm{eff} = S + \tau_\mathrm{det} - \tau$. Kept runs have τ > S, so node i
+    carries $P(t_\mathrm{eff} \in \text{its cell} \mid \tau > S)$ from the passage law's
+    survival function; runs with $t_\mathrm{eff} > S$ (ahead of the deterministic drain,
+    between its end and the escape point) go to the last node. τ_det is clamped at
+    S + MAX_LAG. The time shift means nothing over a barrier (where τ is Kramers'
+    exponential law and kept runs sit in the cluster's well, at the drain's end): hence
+    the caller's phasing."""
+    tau_det = jnp.minimum(tau_det, S + MAX_LAG)
+    clock = jnp.minimum(clock, S)
+    mids = 0.5 * (clock[1:] + clock[:-1])
+    # Cell i holds t_eff in [mids[i-1], mids[i]] (the first from -inf, the last to +inf):
+    # tau in [S + tau_det - mids[i], S + tau_det - mids[i-1]], cut at S; its weight is
+    # R(lo) - R(hi) with R(t) = P(tau > t | tau > S) = exp(-(z(t) - z(S))), z = (t/λ)^k.
+    # (max(S, .) smoothed over LAG_SMOOTHING: a hard max put a kink in the likelihood
+    # wherever tau_det crossed a node's clock.)
+    edge = S + LAG_SMOOTHING * jax.nn.softplus((tau_det - mids) / LAG_SMOOTHING)
+    z = lambda t: jnp.exp(jnp.minimum(shape * (jnp.log(t) - log_scale), 700.0))  # noqa: E731
+    z_S = z(S)
+    R = jnp.exp(-jnp.maximum(z(edge) - z_S, 0.0))  # at the cell boundaries, first to last
+    R_lo = jnp.concatenate([R, jnp.ones(1)])  # the last cell reaches down to tau = S
+    R_hi = jnp.concatenate([jnp.zeros(1), R])  # the first cell reaches up to tau = infinity
+    weights = jnp.maximum(R_lo - R_hi, 0.0)
+    return jnp.log(jnp.maximum(weights, 1e-300))
 
 
 def drain_time_log_weights(clock, shape, log_scale, S):
@@ -454,8 +556,10 @@ def drain_time_log_weights(clock, shape, log_scale, S):
     clock = jnp.minimum(clock, S)
     # Cell edges: midpoints of the clock, then [0, ., ..., S].
     edges = jnp.concatenate([jnp.zeros(1), 0.5 * (clock[1:] + clock[:-1]), jnp.full((1,), S)])
-    G_S = passage_probability(shape, log_scale, S)
-    cdf = (G_S - passage_probability(shape, log_scale, S - edges)) / jnp.maximum(G_S, 1e-300)
+    # 1 - G(S - D)/G(S) from log G: over a high barrier G underflows (the ratio does not,
+    # and as a quotient of underflowed numbers its derivative would be 0/0).
+    cdf = -jnp.expm1(_log_passage_probability(shape, log_scale, S - edges)
+                     - _log_passage_probability(shape, log_scale, S))
     weights = jnp.maximum(jnp.diff(jnp.clip(cdf, 0.0, 1.0)), 0.0)
     return jnp.log(jnp.maximum(weights, 1e-300))
 
@@ -565,7 +669,8 @@ def drain_nodes(line: ReactionLine, path, S, shape, log_scale, nodes: int = SWIT
     `drain_path`), evenly spaced in $\sqrt{\bar x}$ with $\bar x = (1 - n_k)/(N-1)$ the mean
     low-box fraction of the line's box k, each at the drain time where the path passes it
     (linear interpolation between stored steps), weighted by `drain_time_log_weights`.
-    Returns (states (nodes, N), log_weights)."""
+    Returns (states (nodes, N), log_weights, the nodes' mean low-box fractions, their
+    drain times)."""
     N = line.N
     steps = path.shape[0] - 1
     times = jnp.linspace(0.0, 1.0, steps + 1) * S
@@ -581,7 +686,7 @@ def drain_nodes(line: ReactionLine, path, S, shape, log_scale, nodes: int = SWIT
     clock = clock.at[-1].set(S)
     states = jax.vmap(lambda c: jnp.interp(clock, times, c), out_axes=1)(path.T)
     states = states.at[-1].set(path[-1])
-    return states, drain_time_log_weights(clock, shape, log_scale, S)
+    return states, drain_time_log_weights(clock, shape, log_scale, S), x, clock
 
 
 def spin_down_state(model, n, B0, A_t_off, gamma):
@@ -639,9 +744,10 @@ class ChannelLaw(eqx.Module):
     exists: jax.Array
     x_start: jax.Array
     barrier_weight: jax.Array  # 1 - exp(-P ΔΦ): 1 deep in Kramers' regime, 0 without a barrier
+    x_return: jax.Array  # where a clustered start counts as escaped (its passage's end)
 
 
-def _channel_law(line, counts_P, B, clustered_start, langer):
+def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True):
     N = line.N
     P = counts_P
     uniform = 1.0 / N
@@ -655,7 +761,11 @@ def _channel_law(line, counts_P, B, clustered_start, langer):
     # point, so that the well-side quantities below stay finite and x_return follows.)
     x_c = jnp.where(roots.bottleneck, x_c, uniform - 2 * delta)
     x_exit = uniform_exit(line, roots.saddle, delta)
-    x_return = jnp.minimum(jnp.where(roots.bottleneck, escape_point(line, roots, B, delta), x_c + delta), uniform)
+    # The escape point moves continuously from delta short of the uniform state to the
+    # ghost's as the bottleneck deepens (`bottleneck_phase`).
+    phase = bottleneck_phase(line, roots, B) if ghost_phase else jnp.where(roots.bottleneck, 1.0, 0.0)
+    x_escape = jnp.where(roots.bottleneck, escape_point(line, roots, B, delta), x_c + delta)
+    x_return = jnp.minimum(phase * x_escape + (1 - phase) * (uniform - delta), uniform)
     x_from = jnp.where(clustered_start, 0.5 / P, uniform)
     x_to = jnp.where(clustered_start, x_return, x_exit)
     shape, log_scale = passage_time_law(*passage_time_moments(line, B, P, x_from, x_to))
@@ -681,15 +791,36 @@ def _channel_law(line, counts_P, B, clustered_start, langer):
         # The line model's count: the uniform start's one line carries the escapes of all
         # N boxes (its hazard is split evenly between them).
         log_scale = log_scale + jnp.where(clustered_start, 0.0, jnp.log(N)) / shape
-    return ChannelLaw(shape, log_scale, x_c, x_s, exists, jnp.where(clustered_start, 0.0, x_exit), weight)
+    return ChannelLaw(shape, log_scale, x_c, x_s, exists, jnp.where(clustered_start, 0.0, x_exit), weight,
+                      x_return)
 
 
-def _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale):
+def _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale, kept_lag=False):
     """Fast path where the flow keeps the line (pair, ring of 3): the 1-D drain and its
-    nodes (low-box fraction x), equal to the full ODE there."""
+    nodes (low-box fraction x), equal to the full ODE there. A clustered start's kept
+    runs: at the last node, or with `kept_lag` spread by their timing
+    (`kept_lag_log_weights`)."""
     x_end = _flow_on_line(line, law.x_start, lambda t: B, S)
     x_nodes, log_w = switch_time_nodes(line, B, law.x_start, x_end, law.x_c, law.shape, node_log_scale, S)
-    return x_nodes, _only_last_if(clustered_start, log_w)
+    if not kept_lag:
+        return x_nodes, _only_last_if(clustered_start, log_w)
+    clock = line_drain_clock(line, B, x_nodes, law.x_c)
+    return x_nodes, _kept_or_switched(line, law, B, S, clustered_start, x_nodes, clock, log_w)
+
+
+def _kept_or_switched(line, law, B, S, clustered_start, x_nodes, clock, log_w):
+    # A clustered start's kept runs by their timing; a uniform start's switched ones as given.
+    # τ_det: the passage law's mean (the deterministic drain's time to the escape point up
+    # to the noise's O(1/P) shift, and smooth in every parameter, where a clock along the
+    # nodes would jump as a bottleneck narrows between two of them).
+    log_mean = law.log_scale + jax.scipy.special.gammaln(1 + 1 / law.shape)
+    tau_det = jnp.exp(jnp.minimum(log_mean, jnp.log(S + MAX_LAG)))
+    lag = kept_lag_log_weights(clock, tau_det, law.shape, law.log_scale, S)
+    # Over a barrier (weight w -> 1) the kept runs are at the drain's end, next to the cluster.
+    w = jnp.clip(law.barrier_weight, 0.0, 1.0)
+    last = jnp.where(jnp.arange(log_w.shape[0]) == log_w.shape[0] - 1, 0.0, -jnp.inf)
+    kept = jnp.logaddexp(jnp.log1p(-jnp.minimum(w, 1 - 1e-16)) + lag, jnp.log(jnp.maximum(w, 1e-300)) + last)
+    return jnp.where(clustered_start, kept, log_w)
 
 
 def _only_last_if(clustered_start, log_w):
@@ -710,50 +841,126 @@ def _anchor_shift(fn, nodes, stride=SPIN_DOWN_STRIDE):
     return jax.vmap(lambda s: jnp.interp(grid, anchors, s), in_axes=1, out_axes=1)(shift)
 
 
-def _channel_nodes(model, line, law, B, S, clustered_start, node_log_scale, A_t_off, gamma, use_spin_down,
-                   linear_noise=True):
-    """(counted states (nodes, N), precisions g per box (nodes, N), log weights) of one
-    channel's clustered runs, in the frame of its box."""
+def _spun_down(model, line, node_sets, B, A_t_off, gamma):
+    """Spin-down of each set of nodes (line fractions (SWITCH_NODES,) on an invariant
+    line, else states (SWITCH_NODES, N)) by `_anchor_shift`'s interpolation, all the
+    sets' anchors in one vmapped spin-down (one loop, not one per set)."""
+    if line.invariant:
+        fn = lambda x: x - spin_down(line, x, B, A_t_off, gamma)  # noqa: E731
+    else:
+        fn = lambda n: n - spin_down_state(model, n, B, A_t_off, gamma)  # noqa: E731
+    anchors = jnp.arange(0, SWITCH_NODES, SPIN_DOWN_STRIDE)
+    shifts = jax.vmap(fn)(jnp.concatenate([nodes[anchors] for nodes in node_sets]))
+    grid = jnp.arange(SWITCH_NODES)
+    out = []
+    for k, nodes in enumerate(node_sets):
+        shift = shifts[k * anchors.shape[0]:(k + 1) * anchors.shape[0]]
+        if shift.ndim == 1:
+            shift = jnp.interp(grid, anchors, shift)
+        else:
+            shift = jax.vmap(lambda v: jnp.interp(grid, anchors, v), in_axes=1, out_axes=1)(shift)
+        out.append(nodes - shift)
+    return out
+
+
+def _counted_and_widths(model, line, fresh_nodes, counted_nodes, B, use_spin_down):
+    """(counted states, product-form precisions g, thinned by the spin-down in the low
+    boxes, and the fresh states) from fresh and spun-down nodes."""
     low = np.arange(line.N) != line.box
     if line.invariant:
-        x_fresh, log_w = _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale)
-        x_counted = x_fresh
-        if use_spin_down:
-            x_counted = x_fresh - _anchor_shift(lambda x: x - spin_down(line, x, B, A_t_off, gamma), x_fresh)
-        fresh = jax.vmap(line.state)(x_fresh)
-        counted = jax.vmap(line.state)(jnp.maximum(x_counted, MIN_FRACTION))
-        thinning = (x_fresh / jnp.maximum(x_counted, MIN_FRACTION))[:, None]
+        fresh = jax.vmap(line.state)(fresh_nodes)
+        counted = jax.vmap(line.state)(jnp.maximum(counted_nodes, MIN_FRACTION))
+        thinning = (fresh_nodes / jnp.maximum(counted_nodes, MIN_FRACTION))[:, None]
+    else:
+        fresh = fresh_nodes
+        thinning = fresh / jnp.maximum(counted_nodes, MIN_FRACTION)
+        counted = jnp.maximum(counted_nodes, MIN_FRACTION)
+    g = curvature(line, fresh, B)
+    if use_spin_down:
+        # Beads leave the low boxes during spin-down: their spread thins with their mean.
+        g = jnp.where(low, g * thinning, g)
+    return counted, g, fresh
+
+
+def _channel_nodes(model, line, law, B, S, P, clustered_start, node_log_scale, A_t_off, gamma, use_spin_down,
+                   linear_noise=True, kept_lag=False, escape_drain=False):
+    """One channel's nodes, in the frame of its box: (counted states (nodes, N),
+    precisions g (nodes, N), log weights) of its clustered runs, and with `escape_drain`
+    `_return_fresh_nodes`' (counted, g, log weights, log weight read as uniform) of an escaped
+    clustered start (else None)."""
+    low = np.arange(line.N) != line.box
+    path = None
+    if line.invariant:
+        kept, log_w = _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale, kept_lag)
     else:
         n0 = jnp.where(clustered_start, model.clustered_state(line.box), line.state(law.x_start))
         path = drain_path(model, n0, B, S)
-        fresh, log_w = drain_nodes(line, path, S, law.shape, node_log_scale)
-        log_w = _only_last_if(clustered_start, log_w)
-        counted = fresh
-        if use_spin_down:
-            # Each anchor is a full N-box spin-down, the costliest part of the general path.
-            counted = fresh - _anchor_shift(lambda n: n - spin_down_state(model, n, B, A_t_off, gamma), fresh,
-                                            GENERAL_SPIN_DOWN_STRIDE)
-        thinning = fresh / jnp.maximum(counted, MIN_FRACTION)
-        counted = jnp.maximum(counted, MIN_FRACTION)
-    g = curvature(line, fresh, B)
+        kept, log_w, x_mean, clock = drain_nodes(line, path, S, law.shape, node_log_scale)
+        if kept_lag:
+            log_w = _kept_or_switched(line, law, B, S, clustered_start, x_mean, clock, log_w)
+        else:
+            log_w = _only_last_if(clustered_start, log_w)
+    sets = [kept]
+    if escape_drain:
+        back, log_w_back = _return_fresh_nodes(model, line, law, B, S, P)
+        sets.append(back)
+    # Spin-down: each anchor of the general path is a full N-box spin-down, its costliest part.
+    spun = _spun_down(model, line, sets, B, A_t_off, gamma) if use_spin_down else sets
+    counted, g, fresh = _counted_and_widths(model, line, kept, spun[0], B, use_spin_down)
     if linear_noise:
         # A clustered start that stayed is at the last node; its low boxes have the spread
         # of the filling (linear noise along the drain from the exact start), not yet the
         # product-form law's (about half of it in a nearly empty box while it drains).
-        kept = path if not line.invariant else drain_path(model, model.clustered_state(line.box), B, S)
-        C = linear_noise_covariance(model, kept[::LINEAR_NOISE_STRIDE], B, S)
+        filling = path if path is not None else drain_path(model, model.clustered_state(line.box), B, S)
+        C = linear_noise_covariance(model, filling[::LINEAR_NOISE_STRIDE], B, S)
         g_kept = jnp.where(low, 1.0 / jnp.maximum(jnp.diagonal(C), MIN_LINEAR_NOISE_VARIANCE), g[-1])
+        if use_spin_down:
+            thinned = fresh[-1] / jnp.maximum(counted[-1], MIN_FRACTION)
+            g_kept = jnp.where(low, g_kept * thinned, g_kept)
         last = (jnp.arange(g.shape[0]) == g.shape[0] - 1)[:, None]
         g = jnp.where(clustered_start & last, g_kept[None, :], g)
-    if use_spin_down:
-        # Beads leave the low boxes during spin-down: their spread thins with their mean.
-        g = jnp.where(low, g * thinning, g)
-    return counted, g, log_w
+    returned = None
+    if escape_drain:
+        c_back, g_back, fresh_back = _counted_and_widths(model, line, back, spun[1], B, use_spin_down)
+        delta = 0.5 / jnp.sqrt(P)
+        x_mean = (1.0 - fresh_back[:, line.box]) / (line.N - 1)
+        offset = (x_mean - (1.0 / line.N - 2 * delta)) / (0.5 * delta)
+        returned = (c_back, g_back, log_w_back + jax.nn.log_sigmoid(-offset),
+                    logsumexp(log_w_back + jax.nn.log_sigmoid(offset)))
+    return counted, g, log_w, returned
+
+
+def _return_fresh_nodes(model, line, law, B, S, P):
+    r"""Where an escaped clustered start is at the end, before the spin-down: it left at
+    a time s (its channel's passage law conditioned on s <= S) from its escape point
+    `law.x_return` and has drained towards the uniform state for S - s since, as a
+    uniform start that switched drains towards its cluster (`switch_time_nodes`, or
+    `drain_nodes` on the full ODE). Near and below the fold the drain from the escape
+    point takes tens of seconds: reading every escaped run as the uniform state (what
+    this replaces) misread runs still on their way. `_channel_nodes` reads a node within
+    about one count's spread of the uniform state ($\bar x > 1/N - 2\delta$, $\delta =
+    1/(2\sqrt P)$, $\bar x$ its mean low-box fraction; phased in over $\delta/2$) by the
+    uniform state's law, which carries the spin-down's widening of each mode.
+
+    Returns (nodes: line fractions on an invariant line, else states; log weights)."""
+    N = line.N
+    if line.invariant:
+        # The nodes end where a full drain from the escape point gets in S, so that they
+        # move with the parameters. (Nodes up to a fixed point near the uniform state,
+        # those past S unweighted, saved the drain's integration but put a kink in the
+        # likelihood wherever S crossed a node: NaN uncertainties in most short-protocol
+        # fits.)
+        x_end = _flow_on_line(line, law.x_return, lambda t: B, S)
+        return switch_time_nodes(line, B, law.x_return, x_end, 1.0 / N, law.shape, law.log_scale, S)
+    path = drain_path(model, line.state(law.x_return), B, S)
+    states, log_w, _, _ = drain_nodes(line, path, S, law.shape, law.log_scale)
+    return states, log_w
 
 
 def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, start_box, A_T, A_t_off, gamma,
                        *, use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
-                       linear_noise: bool = True):
+                       linear_noise: bool = True, escape_drain: bool = False, kept_lag: bool = False,
+                       ghost_phase: bool = True):
     r"""log p(counts | model) for one run (see the module docstring).
 
     `model`: a `GranularModel` at unit rate (A T is the shaking time in model units);
@@ -763,14 +970,24 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     `lattice=False` drops the integer-count cell from the widths (`lattice_precision`),
     which the line model also left out; `linear_noise=False` gives a kept clustered start
     the product-form law's widths instead of the filling's (`linear_noise_covariance`),
-    as the line model did.
+    as the line model did. A clustered start's timing, off by default (docs/likelihood.md,
+    "A clustered start's timing": each brings a short run's law much closer to the exact
+    process's near the fold but, with the ghost's detection in `line_roots` a switch in
+    B, leaves the likelihood too rough for the fit's finite-difference Hessian):
+    `escape_drain=True` reads an escaped clustered start on its way back to the uniform
+    state (`_return_fresh_nodes`) instead of at it; `kept_lag=True` spreads a kept one
+    along its drain by its timing (`kept_lag_log_weights`) instead of putting it at the
+    drain's end. `ghost_phase=False` moves a clustered start's escape point to the
+    ghost's bottleneck at once where the ghost is detected (the line model's, a jump in
+    B) instead of continuously (`bottleneck_phase`).
 
     The composition of `run_law` (everything that depends on the run's conditions) and
     `log_counts_under` (the density of its counts); runs measured under the same
     conditions share the first (the fit computes it once per condition)."""
     P = jnp.sum(counts).astype(jnp.float64)
     law = run_law(model, channels, P, B, clustered_start, A_T, A_t_off, gamma,
-                  use_spin_down=use_spin_down, langer=langer, lattice=lattice, linear_noise=linear_noise)
+                  use_spin_down=use_spin_down, langer=langer, lattice=lattice, linear_noise=linear_noise,
+                  escape_drain=escape_drain, kept_lag=kept_lag, ghost_phase=ghost_phase)
     return log_counts_under(law, model, channels, counts, start_box)
 
 
@@ -790,6 +1007,10 @@ class RunLaw(eqx.Module):
     g: tuple  # per channel: (nodes, N) precisions; pair: (nodes,) width factors
     log_w: tuple  # per channel: (nodes,) log weights of the nodes
     uniform_precision: jax.Array  # (N-1, N-1); pair: () width factor of the uniform reading
+    returned: tuple  # N >= 3, per channel: (nodes, N) counted states of an escaped clustered start
+    g_returned: tuple  # per channel: (nodes, N) their precisions
+    log_w_returned: tuple  # per channel: (nodes,) log weights of those read there
+    log_returned_uniform: jax.Array  # (channels,) log weight of those read as the uniform state
     x_well: jax.Array  # pair only: the well the cluster's law is translated from
     log_Z: jax.Array  # pair only: `pair_well_log_normaliser`
     floor: bool = eqx.field(static=True, default=False)
@@ -797,7 +1018,8 @@ class RunLaw(eqx.Module):
 
 def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamma, *,
             use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
-            linear_noise: bool = True) -> RunLaw:
+            linear_noise: bool = True, escape_drain: bool = False, kept_lag: bool = False,
+            ghost_phase: bool = True) -> RunLaw:
     """The part of `run_log_likelihood` that does not depend on the counts (only on their
     total P): equilibria, escape laws, drains, spin-down, widths and outcome
     probabilities, as a `RunLaw`."""
@@ -806,7 +1028,7 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
     S = A_T
     sizes = channels.orbit_sizes()
     lines = [channels.line(model, i) for i in range(len(channels.reps))]
-    laws = [_channel_law(line, P, B, clustered_start, langer) for line in lines]
+    laws = [_channel_law(line, P, B, clustered_start, langer, ghost_phase) for line in lines]
     # Cumulative hazards at S, per box of each channel; a uniform start's channels compete.
     log_H = [law.shape * (jnp.log(S) - law.log_scale) for law in laws]
     log_H_total = logsumexp(jnp.stack([jnp.log(float(m)) + h for m, h in zip(sizes, log_H)]))
@@ -817,16 +1039,15 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
         return _pair_run_law(lines[0], laws[0], P, B, clustered_start, S, log_H[0], node_scales[0], A_t_off,
                              gamma, use_spin_down)
     tiny = 1e-300
-    parts = [_channel_nodes(model, line, law, B, S, clustered_start, scale, A_t_off, gamma, use_spin_down,
-                            linear_noise)
+    parts = [_channel_nodes(model, line, law, B, S, P, clustered_start, scale, A_t_off, gamma, use_spin_down,
+                            linear_noise, kept_lag, escape_drain)
              for line, law, scale in zip(lines, laws, node_scales)]
-    counted, gs, log_ws = [], [], []
-    for c, g, log_w in parts:
-        if lattice:
-            g = lattice_precision(soft_floor_curvature(g), P)
-        counted.append(c)
-        gs.append(g)
-        log_ws.append(log_w)
+    precision = (lambda g: lattice_precision(soft_floor_curvature(g), P)) if lattice else (lambda g: g)  # noqa: E731
+    counted = [c for c, _, _, _ in parts]
+    gs = [precision(g) for _, g, _, _ in parts]
+    log_ws = [log_w for _, _, log_w, _ in parts]
+    returned = [r for _, _, _, r in parts if r is not None]
+    log_returned_uniform = [r[3] for r in returned]
     box_H = jnp.stack([log_H[channels.orbit[j]] for j in range(N)])
     exists = jnp.stack([laws[channels.orbit[j]].exists for j in range(N)])
     # Uniform start: it clustered in box j with the share of j's hazard over a barrier;
@@ -847,6 +1068,9 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
         log_p_escaped=jnp.log(jnp.maximum(-jnp.expm1(-H), tiny)), log_p_kept=jnp.log(jnp.maximum(jnp.exp(-H), tiny)),
         counted=tuple(counted), g=tuple(gs), log_w=tuple(log_ws),
         uniform_precision=uniform_precision(lines[0], channels, B, A_t_off, gamma, use_spin_down),
+        returned=tuple(r[0] for r in returned), g_returned=tuple(precision(r[1]) for r in returned),
+        log_w_returned=tuple(r[2] for r in returned),
+        log_returned_uniform=(jnp.stack(log_returned_uniform) if escape_drain else jnp.zeros(len(lines))),
         x_well=jnp.asarray(0.0), log_Z=jnp.asarray(0.0), floor=not lattice)
 
 
@@ -867,7 +1091,18 @@ def log_counts_under(law: RunLaw, model, channels: Channels, counts, start_box):
     log_cluster = jnp.stack(log_cluster)
     log_uniform = log_counts_gaussian_tangent(counts, jnp.full((N,), 1.0 / N), law.uniform_precision)
     from_uniform = logsumexp(jnp.concatenate([law.log_p_uniform[None] + log_uniform, law.log_p_box + log_cluster]))
-    per_start = jnp.logaddexp(law.log_p_escaped + log_uniform, law.log_p_kept + log_cluster)
+    # An escaped clustered start: on its way back (`_return_fresh_nodes`), or at the uniform state.
+    log_escaped = []
+    for j in range(N):
+        c = channels.orbit[j]
+        log_at_uniform = law.log_returned_uniform[c] + log_uniform
+        if law.returned:
+            seen = counts[np.asarray(channels.to_rep[j])]
+            log_on_way = logsumexp(law.log_w_returned[c] + jax.vmap(
+                lambda n, gk: log_counts_gaussian(seen, n, gk, floor=law.floor))(law.returned[c], law.g_returned[c]))
+            log_at_uniform = jnp.logaddexp(log_at_uniform, log_on_way)
+        log_escaped.append(log_at_uniform)
+    per_start = jnp.logaddexp(law.log_p_escaped + jnp.stack(log_escaped), law.log_p_kept + log_cluster)
     from_cluster = logsumexp(per_start + _start_box_log_weights(start_box, N))
     return jnp.where(law.clustered_start, from_cluster, from_uniform)
 
@@ -1011,7 +1246,8 @@ def _pair_run_law(line, law, P, B, clustered_start, S, log_H, node_log_scale, A_
     nothing = jnp.zeros(2)
     return RunLaw(B=jnp.asarray(B), clustered_start=jnp.asarray(clustered_start), log_p_uniform=log_p[0],
                   log_p_box=log_p, log_p_escaped=nothing, log_p_kept=nothing, counted=(x_nodes,), g=(widths,),
-                  log_w=(log_w,), uniform_precision=1.0 / jnp.sqrt(V0 * g_uniform), x_well=x_well, log_Z=log_Z)
+                  log_w=(log_w,), uniform_precision=1.0 / jnp.sqrt(V0 * g_uniform), returned=(), g_returned=(),
+                  log_w_returned=(), log_returned_uniform=jnp.zeros(1), x_well=x_well, log_Z=log_Z)
 
 
 def _pair_log_counts(law: RunLaw, line, counts, P, start_box):

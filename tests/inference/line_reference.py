@@ -66,6 +66,7 @@ import jax.numpy as jnp
 from jax.scipy.special import logsumexp
 
 from granjax import AbstractFlux, PowerFlux
+from granjax._inference import _likelihood as _L
 
 
 # The low-box fraction is kept above this in the counting model, so a run that found a
@@ -428,53 +429,29 @@ def diffusivity(line: LineModel, x, B):
 # barrier widths (~1/sqrt(P Phi''), about 0.014 in sqrt(x) at P = 600 in a low box) span
 # several node spacings. More beads need more nodes.
 PASSAGE_NODES = 96
-LOG_ZERO = -1e4  # log of an empty integral: finite, so that gradients stay finite
-
-
-def _log_trapezoid_cells(log_f, widths):
-    """log of the trapezoid cells 0.5 (f_i + f_{i+1}) w_i, from log f."""
-    return jnp.logaddexp(log_f[1:], log_f[:-1]) + jnp.log(0.5 * widths)
-
-
-def _log_cumulative(log_cells):
-    """log of the running sums 0, c_0, c_0 + c_1, ... (one more entry than cells).
-
-    Shifted by the largest cell only (cheap to compile, unlike a log-space scan): sums
-    more than e^-700 below the largest cell come out as LOG_ZERO, and they are
-    negligible in every integral here, which the largest cells dominate."""
-    shift = jax.lax.stop_gradient(jnp.max(log_cells))
-    sums = jnp.cumsum(jnp.exp(log_cells - shift))
-    log_sums = jnp.where(sums > 0, jnp.log(jnp.where(sums > 0, sums, 1.0)) + shift, LOG_ZERO)
-    return jnp.concatenate([jnp.full((1,), LOG_ZERO), jnp.maximum(log_sums, LOG_ZERO)])
+# The quadrature itself (exponential fitting in log space, the running sums) is the
+# library's: a numerical method, not part of the line model this file keeps.
+_log_exponential_cells = _L._log_exponential_cells
+_log_cumulative = _L._log_cumulative
 
 
 def passage_time_moments(line: LineModel, B, P, x_from, x_to, nodes: int = PASSAGE_NODES):
     r"""Mean and second moment of the first-passage time from `x_from` to `x_to` (model
     time units) of the line's diffusion $dx = h\,dt + \sqrt{2D/P}\,dW$, reflected at
-    `x_from`: with $w = (P/D)\,e^{-P\Phi}$ and all integrals taken from `x_from` outward,
-
-    $$T_1(x) = \int_x^{x_\mathrm{to}} dy\, e^{P\Phi(y)} \int^{y} w\,dz, \qquad
-      T_2 = 2\int^{x_\mathrm{to}} dy\, e^{P\Phi(y)} \int^{y} w\,T_1\,dz,$$
-
-    exact for a 1-D diffusion (the backward equations $(D/P) T_n'' + h T_n' = -n T_{n-1}$).
-    They hold through every regime: Kramers escape over a barrier (then $T_2 \approx 2T_1^2$,
-    an exponential law), a passage with no barrier left (near and beyond a fold, or away
-    from an unstable state: $T_2 \approx T_1^2$, nearly deterministic) and the marginal cases
-    between, where Kramers' prefactor would vanish. Trapezoid rule in log space on nodes
-    evenly spaced in sqrt(x). Returns (log T_1, log T_2).
-    """
+    `x_from`, as `granjax._inference._likelihood.passage_time_moments` (the mean with
+    source 1, the variance with source $2(D/P)T_1'^2$, exponential fitting on nodes
+    evenly spaced in sqrt(x)). Returns (log T_1, log T_2)."""
     root = jnp.linspace(jnp.sqrt(x_from), jnp.sqrt(x_to), nodes)
     x = root**2
     widths = jnp.abs(jnp.diff(x))
     phi = P * jax.vmap(lambda v: line.potential(v, B))(x)
     log_w = -phi + jnp.log(P / jax.vmap(lambda v: diffusivity(line, v, B))(x))
-    log_inner = _log_cumulative(_log_trapezoid_cells(log_w, widths))
+    log_inner = _log_cumulative(_log_exponential_cells(log_w, widths))
     log_outer = phi + log_inner
-    # T_1(x_i) = integral of the outer integrand from x_i to x_to: a reversed running sum.
-    log_T1 = _log_cumulative(_log_trapezoid_cells(log_outer, widths)[::-1])[::-1]
-    log_inner2 = _log_cumulative(_log_trapezoid_cells(log_w + log_T1, widths))
-    log_T2 = jnp.log(2.0) + logsumexp(_log_trapezoid_cells(phi + log_inner2, widths))
-    return log_T1[0], log_T2
+    log_T1 = _log_cumulative(_log_exponential_cells(log_outer, widths)[::-1])[::-1]
+    log_inner_V = _log_cumulative(_log_exponential_cells(jnp.log(2.0) - phi + 2 * log_outer, widths))
+    log_V = logsumexp(_log_exponential_cells(phi + log_inner_V, widths))
+    return log_T1[0], jnp.logaddexp(2 * log_T1[0], log_V)
 
 
 def passage_time_law(log_T1, log_T2):

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
+from scipy.linalg import solve_banded
 from scipy.special import gamma as gamma_function
 
 from granjax._inference import _likelihood as L
@@ -20,23 +21,20 @@ LINE3 = make_line(3)
 
 def backward_equation_moments(line, B, P, x_from, x_to, points=4001):
     """T1, T2 at x_from from (D/P) T'' + h T' = -n T_{n-1} by central differences on a
-    uniform grid, reflecting (T' = 0) at x_from and absorbing (T = 0) at x_to."""
+    uniform grid, reflecting (T' = 0) at x_from and absorbing (T = 0) at x_to (a
+    tridiagonal solve)."""
     x = np.linspace(x_from, x_to, points)
     dx = x[1] - x[0]
     h = np.asarray(jax.vmap(lambda v: line.h(v, B))(jnp.asarray(x)))
     a = np.asarray(jax.vmap(lambda v: L.diffusivity(line, v, B))(jnp.asarray(x))) / P
     n = points - 1  # unknowns T_0 .. T_{n-1}; T_n = 0
-    M = np.zeros((n, n))
-    for i in range(n):
-        M[i, i] = -2 * a[i] / dx**2
-        if i == 0:
-            M[0, 1] = 2 * a[0] / dx**2  # ghost point T_{-1} = T_1 (and the drift term vanishes)
-            continue
-        M[i, i - 1] = a[i] / dx**2 - h[i] / (2 * dx)
-        if i + 1 < n:
-            M[i, i + 1] = a[i] / dx**2 + h[i] / (2 * dx)
-    T1 = np.linalg.solve(M, -np.ones(n))
-    T2 = np.linalg.solve(M, -2 * T1)
+    bands = np.zeros((3, n))  # solve_banded's (upper, diagonal, lower)
+    bands[1] = -2 * a[:n] / dx**2
+    bands[0, 1] = 2 * a[0] / dx**2  # ghost point T_{-1} = T_1 (and the drift term vanishes)
+    bands[0, 2:] = a[1:n - 1] / dx**2 + h[1:n - 1] / (2 * dx)
+    bands[2, :n - 1] = a[1:n] / dx**2 - h[1:n] / (2 * dx)
+    T1 = solve_banded((1, 1), bands, -np.ones(n))
+    T2 = solve_banded((1, 1), bands, -2 * T1)
     return T1[0], T2[0]
 
 
@@ -64,6 +62,24 @@ def test_passage_moments_match_backward_equation(B, start, P):
     # The default node count is what the likelihood uses: within 2% of the converged value.
     log_T1_default, _ = jax.jit(L.passage_time_moments)(LINE3, B, P, x_from, x_to)
     assert float(np.exp(log_T1_default)) == pytest.approx(T1, rel=2e-2)
+
+
+@pytest.mark.parametrize("B", [0.66, 0.679, 0.70])
+def test_passage_moments_of_a_nearly_deterministic_drain_at_600_beads(B):
+    # A clustered start below the fold with P = 600 drains through the ghost: P Phi falls
+    # by several units per quadrature cell. The trapezoid rule (before 2026-12-23) put T1
+    # 14-47% late and the coefficient of variation 13-34% low here, with the default 96
+    # nodes; its second moment, as T1^2 plus a small variance, hid the error in the CV.
+    P = 600.0
+    delta = 0.5 / np.sqrt(P)
+    roots = jax.jit(L._line_roots)(LINE3, B)
+    x_to = float(L.escape_point(LINE3, roots, B, delta)) if bool(roots.bottleneck) else 1 / 3 - delta
+    T1, T2 = backward_equation_moments(LINE3, B, P, 0.5 / P, x_to, points=16001)
+    log_T1, log_T2 = jax.jit(L.passage_time_moments)(LINE3, B, P, 0.5 / P, x_to)
+    assert float(np.exp(log_T1)) == pytest.approx(T1, rel=1e-2)
+    cv = np.sqrt(T2 / T1**2 - 1)
+    assert 0.1 < cv < 0.25  # nearly deterministic: the regime this test is about
+    assert float(np.sqrt(np.expm1(log_T2 - 2 * log_T1))) == pytest.approx(cv, rel=1e-2)
 
 
 def test_passage_is_exponential_over_a_barrier_and_sharp_without_one():
@@ -330,3 +346,30 @@ def test_clustered_run_likelihood_gradient_through_the_fold():
     np.testing.assert_allclose(slope[:k], fd, rtol=1e-3, atol=1e-2)
     # Continuous through the fold: the slopes either side of it agree.
     assert abs(slope[1] - slope[2]) < 0.05 * max(abs(slope[1]), 1.0)
+
+
+@pytest.mark.parametrize("tau_det", [40.0, 75.0, 140.0])
+def test_kept_lag_weights_are_the_time_shift_law_sampled(tau_det):
+    # Kept runs (tau > S) at t_eff = S + tau_det - tau on a drain whose nodes are reached
+    # at `clock`: the weights against a histogram of sampled Weibull passage times.
+    S, shape, scale = 60.0, 6.0, 75.0
+    clock = np.concatenate([[0.0], np.sort(np.random.default_rng(1).uniform(0, S, 30)), [S]])
+    log_w = np.asarray(jax.jit(L.kept_lag_log_weights)(jnp.asarray(clock), tau_det, shape, np.log(scale), S))
+    tau = scale * np.random.default_rng(2).weibull(shape, 2_000_000)
+    t_eff = S + tau_det - tau[tau > S]
+    mids = 0.5 * (clock[1:] + clock[:-1])
+    cell = np.searchsorted(mids, t_eff)  # node i holds t_eff in [mids[i-1], mids[i])
+    sampled = np.bincount(cell, minlength=clock.size) / t_eff.size
+    assert np.exp(log_w).sum() == pytest.approx(1.0, abs=1e-12)
+    np.testing.assert_allclose(np.exp(log_w), sampled, atol=2e-3)
+
+
+def test_switch_weights_over_a_high_barrier_have_finite_derivatives():
+    # A passage law with an astronomically long scale (P dPhi ~ 1300): G underflows, and a
+    # quotient of underflowed probabilities had a 0/0 derivative (NaN gradients of the
+    # whole likelihood once escaped clustered starts were read on their way back).
+    f = jax.jit(lambda ls: L.drain_time_log_weights(jnp.linspace(0.0, 50.0, 16), 1.02, ls, 120.0))
+    for log_scale in (1330.0, 3.0):
+        w, dw = jax.jvp(f, (log_scale,), (1.0,))
+        assert np.all(np.isfinite(np.asarray(dw)))
+        assert np.exp(np.asarray(w)).sum() == pytest.approx(1.0, abs=1e-9)
