@@ -37,7 +37,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
-from granjax.inference import Channels, run_law, run_log_likelihood  # noqa: E402
+from granjax.inference import Channels, clustered_start_fullest_box, run_law, run_log_likelihood  # noqa: E402
 from granjax.stochastic import experiment  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
@@ -69,29 +69,12 @@ def main():
             for label, timing in (("default", False), ("timing", True)):
                 law = run_law(model, channels, float(P), B, True, T, 0.0, 2.0, use_spin_down=False,
                               escape_drain=timing, kept_lag=timing)
-                hist = law_histogram(law, channels, model.n_boxes)
+                hist = np.asarray(clustered_start_fullest_box(law, channels, EDGES))
                 score = np.mean(np.asarray(jax.jit(jax.vmap(lambda c: run_log_likelihood(
                     model, channels, c, B, True, 0, T, 0.0, 2.0, use_spin_down=False, escape_drain=timing,
                     kept_lag=timing)))(jnp.asarray(counts))))
                 print(f"{label:>17}  {np.round(hist, 3)}  (total variation {0.5 * np.abs(hist - jump).sum():.3f}, "
                       f"mean log-likelihood of the exact runs {score:.2f})")
-
-
-def law_histogram(law, channels, N):
-    """The law's distribution of the fullest box's fraction over EDGES (start in box 1):
-    kept runs over their nodes, escaped ones on their way back (`_return_fresh_nodes`,
-    with `escape_drain`) or at the uniform state."""
-    box = channels.orbit[0]
-    hist = np.zeros(len(EDGES) - 1)
-    bin_of = lambda x: np.searchsorted(EDGES, x, side="right") - 1  # noqa: E731
-    p_kept, p_escaped = float(np.exp(law.log_p_kept[0])), float(np.exp(law.log_p_escaped[0]))
-    np.add.at(hist, bin_of(np.asarray(law.counted[box]).max(axis=1)), p_kept * np.exp(np.asarray(law.log_w[box])))
-    near = float(np.exp(law.log_returned_uniform[box])) if law.returned else 1.0
-    hist[bin_of(1.0 / N)] += p_escaped * near
-    if law.returned:
-        np.add.at(hist, bin_of(np.asarray(law.returned[box]).max(axis=1)),
-                  p_escaped * np.exp(np.asarray(law.log_w_returned[box])))
-    return hist
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ NAMESPACES = {
                    "mean_first_passage_time", "noise_matrix", "product_form_stationary", "ramp_schedule", "simulate_jump",
                    "simulate_langevin", "simulate_runs", "spin_down_schedule", "start_counts", "state_space",
                    "switched_fraction", "switching_probability"},
-    "inference": {"CountsDataset", "DRIVE_PARAMETERS", "DataError", "FitResult", "ReactionLine", "Channels", "line_of", "run_log_likelihood", "RunLaw", "run_law", "fit_topology",
+    "inference": {"CountsDataset", "DRIVE_PARAMETERS", "DataError", "FitResult", "ReactionLine", "Channels", "line_of", "run_log_likelihood", "RunLaw", "run_law", "clustered_start_fullest_box", "fit_topology",
                   "run_log_likelihoods", "to_internal", "coordinate_name",
                   "K_WARN", "Elpd", "fit_generalized_pareto", "psis_log_weights", "psis_loo", "waic", "compare",
                   "TARGETS", "Design", "design_runs", "run_information", "problem_with_runs", "greedy_runs",

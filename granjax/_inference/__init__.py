@@ -11,7 +11,7 @@ EXPORTS = {  # module -> names; granjax.inference re-exports them all
     "._comparison": ("K_WARN", "Elpd", "fit_generalized_pareto", "psis_log_weights", "psis_loo", "waic", "compare",),
     "._design": ("TARGETS", "Design", "design_runs", "run_information", "problem_with_runs", "greedy_runs", "cross_fitted_sd",),
     "._posterior": ("MAX_R_HAT", "MIN_ESS_PER_CHAIN", "Prior", "default_prior", "Posterior", "PosteriorCheckError", "sample_posterior", "run_nuts", "split_r_hat", "effective_sample_size", "check_diagnostics", "derived_draws", "pointwise_log_likelihood", "summarize",),
-    "._likelihood": ("line_equilibria", "RunLaw", "run_law", "run_log_likelihood",),
+    "._likelihood": ("line_equilibria", "RunLaw", "run_law", "run_log_likelihood", "clustered_start_fullest_box",),
     "._reaction": ("ReactionLine", "Channels", "line_of",),
 }
 
@@ -81,6 +81,7 @@ if TYPE_CHECKING:
         RunLaw as RunLaw,
         run_law as run_law,
         run_log_likelihood as run_log_likelihood,
+        clustered_start_fullest_box as clustered_start_fullest_box,
     )
     from ._reaction import (
         ReactionLine as ReactionLine,

@@ -1107,6 +1107,27 @@ def log_counts_under(law: RunLaw, model, channels: Channels, counts, start_box):
     return jnp.where(law.clustered_start, from_cluster, from_uniform)
 
 
+def clustered_start_fullest_box(law: RunLaw, channels: Channels, edges):
+    r"""The law's distribution of the fullest box's fraction for a clustered start in box
+    1 (N >= 3), as probabilities of the bins between `edges` (increasing): kept runs over
+    their nodes, escaped ones on their way back (`escape_drain`) or at the uniform
+    state. Compares with a histogram of exact runs' counts
+    (experiments/check_clustered_transit.py). Bin probabilities by node weight, each
+    node's mean state placed in its bin (widths ignored)."""
+    box = channels.orbit[0]
+    edges = jnp.asarray(edges)
+    bins = edges.shape[0] - 1
+    bin_of = lambda x: jnp.clip(jnp.searchsorted(edges, x, side="right") - 1, 0, bins - 1)  # noqa: E731
+    add = lambda hist, x, w: hist + jax.ops.segment_sum(w, bin_of(x), num_segments=bins)  # noqa: E731
+    p_kept, p_escaped = jnp.exp(law.log_p_kept[0]), jnp.exp(law.log_p_escaped[0])
+    hist = add(jnp.zeros(bins), jnp.max(law.counted[box], axis=1), p_kept * jnp.exp(law.log_w[box]))
+    near = jnp.exp(law.log_returned_uniform[box]) if law.returned else 1.0
+    hist = add(hist, jnp.full((1,), 1.0 / channels.n_boxes), jnp.reshape(p_escaped * near, (1,)))
+    if law.returned:
+        hist = add(hist, jnp.max(law.returned[box], axis=1), p_escaped * jnp.exp(law.log_w_returned[box]))
+    return hist
+
+
 INSTABILITY_SAMPLES = 4096
 
 

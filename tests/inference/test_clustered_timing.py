@@ -10,27 +10,12 @@ import pytest
 
 import granjax as gj
 from granjax._inference import _likelihood as L
-from granjax.inference import Channels
+from granjax.inference import Channels, clustered_start_fullest_box
 from granjax.stochastic import experiment
 
 P = 600
 T = 60.0
 EDGES = np.array([0.0, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0001])
-
-
-def _law_histogram(law, channels, N):
-    """The law's distribution of the fullest box's fraction over EDGES (start in box 1)."""
-    box = channels.orbit[0]
-    hist = np.zeros(len(EDGES) - 1)
-    bin_of = lambda x: np.searchsorted(EDGES, x, side="right") - 1  # noqa: E731
-    p_kept, p_escaped = float(np.exp(law.log_p_kept[0])), float(np.exp(law.log_p_escaped[0]))
-    np.add.at(hist, bin_of(np.asarray(law.counted[box]).max(axis=1)), p_kept * np.exp(np.asarray(law.log_w[box])))
-    near = float(np.exp(law.log_returned_uniform[box])) if law.returned else 1.0
-    hist[bin_of(1.0 / N)] += p_escaped * near
-    if law.returned:
-        np.add.at(hist, bin_of(np.asarray(law.returned[box]).max(axis=1)),
-                  p_escaped * np.exp(np.asarray(law.log_w_returned[box])))
-    return hist
 
 
 # Measured 2026-12-23 (key 3, 800 runs): B = 0.679, total variation 0.479 -> 0.073 and mean
@@ -48,7 +33,7 @@ def test_clustered_starts_read_by_their_timing_match_the_jump_process(B, gain, c
     for timing in (True, False):  # False: the line model's reading (kept at the drain's end, escaped at uniform)
         flags = dict(use_spin_down=False, escape_drain=timing, kept_lag=timing)
         law = L.run_law(model, channels, float(P), B, True, T, 0.0, 2.0, **flags)
-        distance[timing] = 0.5 * np.abs(_law_histogram(law, channels, 3) - jump).sum()
+        distance[timing] = 0.5 * np.abs(np.asarray(clustered_start_fullest_box(law, channels, EDGES)) - jump).sum()
         per_run = jax.jit(jax.vmap(lambda c: L.run_log_likelihood(model, channels, c, B, True, 0, T, 0.0, 2.0,
                                                                   **flags)))(jnp.asarray(counts))
         score[timing] = float(np.mean(np.asarray(per_run)))
@@ -59,3 +44,16 @@ def test_clustered_starts_read_by_their_timing_match_the_jump_process(B, gain, c
     assert score[True] > score[False] + gain
     assert distance[True] < closer * distance[False]
     assert distance[True] < within
+
+
+@pytest.mark.slow  # a run law's compile (~10 s)
+def test_fullest_box_distribution_is_a_probability_under_jit_and_vmap():
+    model = gj.GranularModel(gj.Topology.cyclic(3), gj.EggersFlux(A=1.0))
+    channels = Channels.of(model.topology)
+    laws = jax.jit(jax.vmap(lambda b: L.run_law(model, channels, float(P), b, True, T, 0.0, 2.0, use_spin_down=False,
+                                                escape_drain=True, kept_lag=True)))(jnp.asarray([0.679, 0.70]))
+    hist = jax.jit(jax.vmap(lambda law: clustered_start_fullest_box(law, channels, EDGES)))(laws)
+    one = clustered_start_fullest_box(jax.tree.map(lambda x: x[1], laws), channels, EDGES)
+    np.testing.assert_allclose(np.asarray(hist).sum(axis=1), 1.0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(hist[1]), np.asarray(one), atol=1e-12)
+    assert np.all(np.asarray(hist) >= 0)
