@@ -50,7 +50,9 @@ class LineRoots(eqx.Module):
     only the end of the interval the rate is least at); `least` — where the rate is least
     on (0, 1/N), between cluster and saddle or at the ghost, polished as a root of the
     rate's slope: smooth in B through the fold, where cluster and saddle meet it (not
-    meaningful where there is no `bottleneck`).
+    meaningful where there is no `bottleneck`); `rate_scale` — the rate's size on the
+    line, the largest |rate| at 1/4, 1/2 and 3/4 of 1/N (no gradient): what "below
+    rounding" is measured against.
     """
 
     cluster: jax.Array
@@ -59,6 +61,7 @@ class LineRoots(eqx.Module):
     exists: jax.Array
     bottleneck: jax.Array
     least: jax.Array
+    rate_scale: jax.Array
 
 
 def line_roots(rate, n_boxes: int, uniform_stable, *, bisections: int = BISECTIONS) -> LineRoots:
@@ -86,8 +89,8 @@ def line_roots(rate, n_boxes: int, uniform_stable, *, bisections: int = BISECTIO
     # vanishes with the low boxes' mobility (~1e-19 at x ~ 1e-10 against ~1e-2 in
     # between): its computed sign there is noise, and trusting it gave a "cluster" and a
     # "saddle" at x ~ 1e-10 on a row with unequal walls at random B.
-    scale = jnp.max(jnp.abs(jnp.stack([rate(jnp.asarray(q * top)) for q in (0.25, 0.5, 0.75)])))
-    exists = rate(x_min) < -ROUNDING * jax.lax.stop_gradient(scale)
+    scale = jax.lax.stop_gradient(jnp.max(jnp.abs(jnp.stack([rate(jnp.asarray(q * top)) for q in (0.25, 0.5, 0.75)]))))
+    exists = rate(x_min) < -ROUNDING * scale
     # The cluster's bracket is oriented by the physics, not by the sign at its left end:
     # the nearly empty boxes fill (rate > 0 as x -> 0+). There the rate falls below the
     # rounding of the terms it is made of (a projected rate on unequal walls: +-1e-22
@@ -120,4 +123,4 @@ def line_roots(rate, n_boxes: int, uniform_stable, *, bisections: int = BISECTIO
             y = jnp.where(moving, y_safe - q(y_safe) / jax.grad(q)(y_safe), y)
         saddle = jnp.where(near, top + y, saddle)
     return LineRoots(cluster=x_c, saddle_below=x_s, saddle=saddle, exists=exists, bottleneck=bottleneck,
-                     least=ghost)
+                     least=ghost, rate_scale=scale)

@@ -101,8 +101,7 @@ def bottleneck_phase(line: ReactionLine, roots: LineRoots, B):
     m = jnp.where(roots.bottleneck, roots.least, 0.5 * top)
     r_m = line.root_function(m, B)
     r_0 = line.root_function(jnp.asarray(1e-14), B)
-    scale = jnp.max(jnp.abs(jnp.stack([line.root_function(jnp.asarray(q * top), B) for q in (0.25, 0.5, 0.75)])))
-    resolved = r_0 > 1e-6 * scale
+    resolved = r_0 > 1e-6 * roots.rate_scale
     t = jnp.clip(1.0 - r_m / jnp.where(resolved, r_0, 1.0), 0.0, 1.0)
     phase = jnp.where(resolved, t * t * (3 - 2 * t), 1.0)
     return jnp.where(roots.exists, 1.0, jnp.where(roots.bottleneck, phase, 0.0))
@@ -489,12 +488,14 @@ def switch_time_nodes(line: ReactionLine, B, x_start, x_end, x_attractor, shape,
 
     Returns (x_nodes, log_weights), the weights summing to 1.
     """
-    u = jnp.linspace(0.0, 1.0, nodes)
+    x = _sqrt_spaced(x_start, x_end, nodes)
+    return x, drain_time_log_weights(line_drain_clock(line, B, x, x_attractor), shape, log_scale, S)
+
+
+def _sqrt_spaced(x_start, x_end, nodes):
     # (The floor keeps d sqrt(x)/dx finite at a clustered start, x_start = 0.)
     r0, r1 = jnp.sqrt(jnp.maximum(x_start, 1e-30)), jnp.sqrt(jnp.maximum(x_end, 1e-30))
-    root = r0 + (r1 - r0) * u
-    x = root**2
-    return x, drain_time_log_weights(line_drain_clock(line, B, x, x_attractor), shape, log_scale, S)
+    return (r0 + (r1 - r0) * jnp.linspace(0.0, 1.0, nodes)) ** 2
 
 
 def line_drain_clock(line: ReactionLine, B, x, x_attractor):
@@ -679,9 +680,7 @@ def drain_nodes(line: ReactionLine, path, S, shape, log_scale, nodes: int = SWIT
     rising = x_path[-1] >= x_path[0]
     sign = jnp.where(rising, 1.0, -1.0)
     z = jax.lax.cummax(sign * x_path)
-    r0 = jnp.sqrt(jnp.maximum(x_path[0], 1e-30))
-    r1 = jnp.sqrt(jnp.maximum(x_path[-1], 1e-30))
-    x = (r0 + (r1 - r0) * jnp.linspace(0.0, 1.0, nodes)) ** 2
+    x = _sqrt_spaced(x_path[0], x_path[-1], nodes)
     clock = jnp.interp(sign * x, z, times)
     clock = clock.at[-1].set(S)
     states = jax.vmap(lambda c: jnp.interp(clock, times, c), out_axes=1)(path.T)
@@ -801,10 +800,13 @@ def _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale, kept_lag
     runs: at the last node, or with `kept_lag` spread by their timing
     (`kept_lag_log_weights`)."""
     x_end = _flow_on_line(line, law.x_start, lambda t: B, S)
-    x_nodes, log_w = switch_time_nodes(line, B, law.x_start, x_end, law.x_c, law.shape, node_log_scale, S)
     if not kept_lag:
+        x_nodes, log_w = switch_time_nodes(line, B, law.x_start, x_end, law.x_c, law.shape, node_log_scale, S)
         return x_nodes, _only_last_if(clustered_start, log_w)
+    # `switch_time_nodes`' nodes and weights, with their clock kept for the kept runs' lag.
+    x_nodes = _sqrt_spaced(law.x_start, x_end, SWITCH_NODES)
     clock = line_drain_clock(line, B, x_nodes, law.x_c)
+    log_w = drain_time_log_weights(clock, law.shape, node_log_scale, S)
     return x_nodes, _kept_or_switched(line, law, B, S, clustered_start, x_nodes, clock, log_w)
 
 
@@ -829,43 +831,40 @@ def _only_last_if(clustered_start, log_w):
     return jnp.where(clustered_start, jnp.where(last, 0.0, -jnp.inf), log_w)
 
 
-def _anchor_shift(fn, nodes, stride=SPIN_DOWN_STRIDE):
+def _anchor_shifts(fn, node_sets, stride=SPIN_DOWN_STRIDE):
     """Spin-down is a smooth, monotone map of the state: computed at every `stride`-th
     node (the last one, where a full drain or a clustered start sits, included) and
-    interpolated between."""
+    interpolated between. One shift per set of nodes, all the sets' anchors in one
+    vmapped call (one spin-down loop, not one per set)."""
     anchors = jnp.arange(0, SWITCH_NODES, stride)
-    shift = jax.vmap(fn)(nodes[anchors])
-    grid = jnp.arange(SWITCH_NODES)
-    if shift.ndim == 1:
-        return jnp.interp(grid, anchors, shift)
-    return jax.vmap(lambda s: jnp.interp(grid, anchors, s), in_axes=1, out_axes=1)(shift)
-
-
-def _spun_down(model, line, node_sets, B, A_t_off, gamma):
-    """Spin-down of each set of nodes (line fractions (SWITCH_NODES,) on an invariant
-    line, else states (SWITCH_NODES, N)) by `_anchor_shift`'s interpolation, all the
-    sets' anchors in one vmapped spin-down (one loop, not one per set)."""
-    if line.invariant:
-        fn = lambda x: x - spin_down(line, x, B, A_t_off, gamma)  # noqa: E731
-    else:
-        fn = lambda n: n - spin_down_state(model, n, B, A_t_off, gamma)  # noqa: E731
-    anchors = jnp.arange(0, SWITCH_NODES, SPIN_DOWN_STRIDE)
+    count = anchors.shape[0]
     shifts = jax.vmap(fn)(jnp.concatenate([nodes[anchors] for nodes in node_sets]))
     grid = jnp.arange(SWITCH_NODES)
     out = []
-    for k, nodes in enumerate(node_sets):
-        shift = shifts[k * anchors.shape[0]:(k + 1) * anchors.shape[0]]
+    for k in range(len(node_sets)):
+        shift = shifts[k * count:(k + 1) * count]
         if shift.ndim == 1:
-            shift = jnp.interp(grid, anchors, shift)
+            out.append(jnp.interp(grid, anchors, shift))
         else:
-            shift = jax.vmap(lambda v: jnp.interp(grid, anchors, v), in_axes=1, out_axes=1)(shift)
-        out.append(nodes - shift)
+            out.append(jax.vmap(lambda v: jnp.interp(grid, anchors, v), in_axes=1, out_axes=1)(shift))
     return out
+
+
+def _spun_down(model, line, node_sets, B, A_t_off, gamma):
+    """Each set of nodes (line fractions (SWITCH_NODES,) on an invariant line, else states
+    (SWITCH_NODES, N)) after the spin-down (`_anchor_shifts`): the 1-D flow on an
+    invariant line, the full N-box one otherwise."""
+    if line.invariant:
+        fn, stride = (lambda x: x - spin_down(line, x, B, A_t_off, gamma)), SPIN_DOWN_STRIDE  # noqa: E731
+    else:
+        # Each anchor is a full N-box spin-down, the costliest part of the general path.
+        fn, stride = (lambda n: n - spin_down_state(model, n, B, A_t_off, gamma)), GENERAL_SPIN_DOWN_STRIDE
+    return [nodes - shift for nodes, shift in zip(node_sets, _anchor_shifts(fn, node_sets, stride))]
 
 
 def _counted_and_widths(model, line, fresh_nodes, counted_nodes, B, use_spin_down):
     """(counted states, product-form precisions g, thinned by the spin-down in the low
-    boxes, and the fresh states) from fresh and spun-down nodes."""
+    boxes, the fresh states, the thinning fresh/counted) from fresh and spun-down nodes."""
     low = np.arange(line.N) != line.box
     if line.invariant:
         fresh = jax.vmap(line.state)(fresh_nodes)
@@ -879,7 +878,7 @@ def _counted_and_widths(model, line, fresh_nodes, counted_nodes, B, use_spin_dow
     if use_spin_down:
         # Beads leave the low boxes during spin-down: their spread thins with their mean.
         g = jnp.where(low, g * thinning, g)
-    return counted, g, fresh
+    return counted, g, fresh, thinning
 
 
 def _channel_nodes(model, line, law, B, S, P, clustered_start, node_log_scale, A_t_off, gamma, use_spin_down,
@@ -904,9 +903,8 @@ def _channel_nodes(model, line, law, B, S, P, clustered_start, node_log_scale, A
     if escape_drain:
         back, log_w_back = _return_fresh_nodes(model, line, law, B, S, P)
         sets.append(back)
-    # Spin-down: each anchor of the general path is a full N-box spin-down, its costliest part.
     spun = _spun_down(model, line, sets, B, A_t_off, gamma) if use_spin_down else sets
-    counted, g, fresh = _counted_and_widths(model, line, kept, spun[0], B, use_spin_down)
+    counted, g, _, thinning = _counted_and_widths(model, line, kept, spun[0], B, use_spin_down)
     if linear_noise:
         # A clustered start that stayed is at the last node; its low boxes have the spread
         # of the filling (linear noise along the drain from the exact start), not yet the
@@ -915,13 +913,12 @@ def _channel_nodes(model, line, law, B, S, P, clustered_start, node_log_scale, A
         C = linear_noise_covariance(model, filling[::LINEAR_NOISE_STRIDE], B, S)
         g_kept = jnp.where(low, 1.0 / jnp.maximum(jnp.diagonal(C), MIN_LINEAR_NOISE_VARIANCE), g[-1])
         if use_spin_down:
-            thinned = fresh[-1] / jnp.maximum(counted[-1], MIN_FRACTION)
-            g_kept = jnp.where(low, g_kept * thinned, g_kept)
+            g_kept = jnp.where(low, g_kept * thinning[-1], g_kept)
         last = (jnp.arange(g.shape[0]) == g.shape[0] - 1)[:, None]
         g = jnp.where(clustered_start & last, g_kept[None, :], g)
     returned = None
     if escape_drain:
-        c_back, g_back, fresh_back = _counted_and_widths(model, line, back, spun[1], B, use_spin_down)
+        c_back, g_back, fresh_back, _ = _counted_and_widths(model, line, back, spun[1], B, use_spin_down)
         delta = 0.5 / jnp.sqrt(P)
         x_mean = (1.0 - fresh_back[:, line.box]) / (line.N - 1)
         offset = (x_mean - (1.0 / line.N - 2 * delta)) / (0.5 * delta)
@@ -1243,7 +1240,7 @@ def _pair_run_law(line, law, P, B, clustered_start, S, log_H, node_log_scale, A_
     x_fresh = x_nodes
     width_change = jnp.ones_like(x_nodes)
     if use_spin_down:
-        x_counted = x_nodes - _anchor_shift(lambda x: x - spin_down(line, x, B, A_t_off, gamma), x_nodes)
+        x_counted = x_nodes - _anchor_shifts(lambda x: x - spin_down(line, x, B, A_t_off, gamma), [x_nodes])[0]
         width_change = jnp.sqrt(jnp.maximum(x_counted, MIN_FRACTION) / jnp.maximum(x_nodes, MIN_FRACTION))
         x_nodes = x_counted
     V0 = pair_uniform_spread(line, B, P)
