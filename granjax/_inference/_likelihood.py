@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import logsumexp
 
+from .._core import bisect, newton_polish
 from .._dynamics import LineRoots, line_roots
 from .._model import tangent_basis
 from .._stochastic import linear_noise_covariance, linear_noise_step, noise_matrix
@@ -38,20 +39,64 @@ def _line_roots(line: ReactionLine, B, uniform_stable=None) -> LineRoots:
     return line_roots(lambda x: line.root_function(x, B), line.N, uniform_stable)
 
 
-def uniform_exit(line: ReactionLine, saddle, delta):
-    r"""Where a run from the uniform state counts as having left it: `delta` past the
-    saddle, $x_\mathrm{exit} = 1/N - \delta - w\,\mathrm{softplus}(y/w)$ with
-    $y = 1/N - x_s$, $x_s$ the `saddle` on either side of the uniform state
-    (`LineRoots.saddle`) and $w = \delta/2$.
+# A switched uniform start is followed deterministically from where the product form's
+# P Phi has dropped this far below the saddle it crossed (see `uniform_exit`).
+EXIT_DROP = 2.0
+# Gauss-Legendre nodes of the drop's integral with unequal walls (where Phi is a line
+# integral of the force): the interval spans a few widths of a smooth integrand.
+EXIT_DROP_NODES = 8
+EXIT_BISECTIONS = 48
+
+
+def uniform_exit(line: ReactionLine, saddle, delta, B=None, P=None, well=0.0, drop=EXIT_DROP):
+    r"""Where a run from the uniform state counts as having left it, past the saddle
+    $x_s$ on either side of the uniform state (`LineRoots.saddle`): at
+    $x_\mathrm{exit} = r - \sqrt{\delta^2 + \ell^2}$, where $r = 1/N - w\,\mathrm{softplus}(y/w)$,
+    $y = 1/N - x_s$, $w = \delta/2$, is the top of the barrier it crossed (a smooth
+    $\min(x_s, 1/N)$) and ℓ is where the product form has dropped by `drop` below it,
+    $P\,[\Phi(r) - \Phi(r - \ell)] = $ `drop`.
+
+    Why a drop in $P\Phi$ and not a fixed distance: from the exit on, the run is
+    followed by the deterministic drain (and its count law), which is right only where
+    the drift has taken over from the noise, about one unit of $P\Phi$ below the saddle
+    and more. A fixed distance δ = 1/(2√P) lies 0.2-0.7 units below it on the ring of 3
+    at P = 600 (0.2 at $B_\mathrm{bif}$, where the barrier's top is flat and the noise's
+    layer is wider, ~ $P^{-1/3}$): the drain from there was too fast and the runs still
+    leaving the uniform state at the end were missing (0.1% of runs at 0.36-0.7 of the
+    beads in the fullest box at B = 1 after A T = 60, against 5% in the exact process;
+    5% against 19% at B = 0.95; now 2% and 13%). `drop=None` exits δ past the saddle (the
+    line model's).
 
     For N >= 3 the saddle passes through the uniform state at $B_\mathrm{bif}$
-    (transcritically, onto the two-high side $x_s > 1/N$), so y changes sign smoothly
-    and so does the exit: $x_s - \delta$ below $B_\mathrm{bif}$, $1/N - \delta$ above.
-    A plain min(x_s, 1/N) would put a kink in the likelihood at $B_\mathrm{bif}$.
+    (transcritically, onto the two-high side $x_s > 1/N$), so y changes sign smoothly and
+    so does r: a plain min(x_s, 1/N) would put a kink in the likelihood at $B_\mathrm{bif}$.
+    ℓ is bisected on (0, r - `well`) (the drop grows monotonically towards the cluster's
+    well, the one-high cluster's x; beyond it Φ rises again towards x = 0) and
+    polished (`newton_polish`), so it is differentiable. Where it never reaches `drop`
+    (below the fold, no cluster; just above it, a well shallower than `drop` below its
+    saddle, where a uniform start does not switch at P >~ 100) the exit is δ past r.
     """
     top = 1.0 / line.N
     w = delta / 2
-    return top - delta - w * jax.nn.softplus((top - saddle) / w)
+    ridge = top - w * jax.nn.softplus((top - saddle) / w)
+    if drop is None:
+        return ridge - delta
+    nodes, weights = np.polynomial.legendre.leggauss(EXIT_DROP_NODES)
+
+    def drop_below_ridge(length):
+        # P [Phi(ridge) - Phi(ridge - length)], Phi' = -force.
+        if line.equal:
+            return P * (line.potential(ridge, B) - line.potential(ridge - length, B))
+        x = ridge - 0.5 * length * (1.0 + jnp.asarray(nodes))
+        force = jax.vmap(lambda v: line.force(v, B))(x)
+        return -P * 0.5 * length * jnp.sum(jnp.asarray(weights) * force)
+
+    excess = lambda length: drop_below_ridge(length) - drop  # noqa: E731
+    span = jax.lax.stop_gradient(jnp.maximum(ridge - well, 0.0)) * (1 - 1e-9)
+    length = bisect(lambda m: excess(m) < 0, jnp.zeros_like(span), span, EXIT_BISECTIONS)
+    reached = excess(span) >= 0
+    length = newton_polish(excess, jnp.where(reached, length, 0.5 * span))
+    return ridge - jnp.where(reached, jnp.sqrt(delta**2 + length**2), delta)
 
 
 def escape_point(line: ReactionLine, roots: LineRoots, B, delta):
@@ -498,6 +543,64 @@ def _sqrt_spaced(x_start, x_end, nodes):
     return (r0 + (r1 - r0) * jnp.linspace(0.0, 1.0, nodes)) ** 2
 
 
+# Where the uniform state's Gaussian gives way to the barrier's nodes (see
+# `barrier_occupation`): this many of its standard deviations along the line, over a
+# logistic window of half a standard deviation.
+GAUSSIAN_REACH = 2.5
+# Cap on the share of the stayed runs on the barriers together (where the window reaches
+# past a flat barrier near B_bif), so that the uniform state's Gaussian keeps a weight.
+MAX_BARRIER_SHARE = 0.9
+
+
+def barrier_occupation(line: ReactionLine, B, P, x_exit, nodes: int = SWITCH_NODES):
+    r"""Where a uniform start that has not left by the end is along its channel's line,
+    beyond the reach of the uniform state's Gaussian: nodes from $1/N$ to the exit, their
+    log weights (summing to 1) and the log of the share of the stayed runs they carry.
+
+    A run that has not reached the exit $x_e$ is distributed, once the well has relaxed,
+    as the occupation density of the line's diffusion before its exit (the Green's
+    function of the backward equation that gives `passage_time_moments`' mean, which is
+    its integral): $\rho(x) \propto D(x)^{-1} e^{-P\Phi(x)} \int_x^{x_e} e^{P\Phi(y)}\,dy$,
+    times the transverse volume $(G''(1/N)/G''(x))^{(N-2)/2}$ of the product form across the
+    line (its other N-2 directions, the low boxes' stiffness).
+    Near the uniform state that is the product form's Gaussian; towards the saddle it is
+    not: there Φ flattens and then falls, and the Gaussian (curvature at $1/N$) gives the
+    runs still sitting on the barrier when the shaker stops almost no probability (ring of
+    3, P = 600, A T = 60, B = 0.85: 6.6% of exact runs have 0.45-0.55 of the beads in one
+    box; the Gaussian gave 0.4%, these nodes 6.9%; a single such run had moved a fit's
+    beta by 1.8 standard errors). The nodes carry ρ's mass beyond `GAUSSIAN_REACH` standard deviations of the
+    Gaussian along the line (a logistic window), the Gaussian the rest.
+    """
+    N = line.N
+    top = 1.0 / N
+    x = _sqrt_spaced(jnp.asarray(top), x_exit, nodes)
+    widths = jnp.abs(jnp.diff(x))
+    phi = P * potential_at_nodes(line, x, B)
+    log_D = jnp.log(jax.vmap(lambda v: diffusivity(line, v, B))(x))
+    # log of the integral of e^{P Phi} from each node to the exit: a reversed running sum.
+    log_tail = _log_cumulative(_log_exponential_cells(phi, widths)[::-1])[::-1]
+    # The line is one direction of N-1: the product form's transverse widths (the low
+    # boxes' G'') change along it, and with them the volume the runs at x spread over,
+    # as in Langer's prefactor (`_channel_law`).
+    g_low = soft_floor_curvature(jax.vmap(lambda v: curvature(line, v, B))(x))
+    log_rho = -phi - log_D + log_tail + 0.5 * (N - 2) * (jnp.log(g_low[0]) - jnp.log(g_low))
+    cells = _log_exponential_cells(jnp.maximum(log_rho, LOG_ZERO), widths) - jnp.log(2.0)
+    pad = jnp.full((1,), LOG_ZERO)
+    log_mass = jnp.logaddexp(jnp.concatenate([pad, cells]), jnp.concatenate([cells, pad]))
+    # The Gaussian's standard deviation along the line: its curvature in x is
+    # -d(force)/dx at 1/N (N(N-1) G''(1/N) with equal walls), floored like G''.
+    scale = N * (N - 1)
+    stiffness = scale * soft_floor_curvature(-jax.grad(lambda v: line.force(v, B))(jnp.asarray(top)) / scale)
+    sigma = 1.0 / jnp.sqrt(P * stiffness)
+    reach = (top - GAUSSIAN_REACH * sigma - x) / (0.5 * sigma)
+    log_beyond = log_mass + jax.nn.log_sigmoid(reach)
+    # The share among all stayed runs on the line: its nodes run from 1/N to the exit
+    # only, and the Gaussian's core has as much again on the line's other side (x > 1/N).
+    log_core = logsumexp(log_mass + jax.nn.log_sigmoid(-reach))
+    log_share = logsumexp(log_beyond) - jnp.logaddexp(logsumexp(log_mass), log_core)
+    return x, log_beyond - logsumexp(log_beyond), log_share
+
+
 def line_drain_clock(line: ReactionLine, B, x, x_attractor):
     r"""Time the drain $dx/dt = h(x)$ takes from `x[0]` to each node of `x` (monotone
     nodes): $\int dx'/|h|$ by the trapezoid rule in $\ln|x - x^*|$, x* the attractor the
@@ -744,9 +847,10 @@ class ChannelLaw(eqx.Module):
     x_start: jax.Array
     barrier_weight: jax.Array  # 1 - exp(-P ΔΦ): 1 deep in Kramers' regime, 0 without a barrier
     x_return: jax.Array  # where a clustered start counts as escaped (its passage's end)
+    x_exit: jax.Array  # where a uniform start counts as having left (`uniform_exit`)
 
 
-def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True):
+def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, exit_drop=EXIT_DROP):
     N = line.N
     P = counts_P
     uniform = 1.0 / N
@@ -759,7 +863,7 @@ def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True):
     # uniform start has left it delta past its saddle. (x_c then stands delta before that
     # point, so that the well-side quantities below stay finite and x_return follows.)
     x_c = jnp.where(roots.bottleneck, x_c, uniform - 2 * delta)
-    x_exit = uniform_exit(line, roots.saddle, delta)
+    x_exit = uniform_exit(line, roots.saddle, delta, B, P, jnp.where(exists, x_c, 0.0), exit_drop)
     # The escape point moves continuously from delta short of the uniform state to the
     # ghost's as the bottleneck deepens (`bottleneck_phase`).
     phase = bottleneck_phase(line, roots, B) if ghost_phase else jnp.where(roots.bottleneck, 1.0, 0.0)
@@ -791,7 +895,7 @@ def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True):
         # N boxes (its hazard is split evenly between them).
         log_scale = log_scale + jnp.where(clustered_start, 0.0, jnp.log(N)) / shape
     return ChannelLaw(shape, log_scale, x_c, x_s, exists, jnp.where(clustered_start, 0.0, x_exit), weight,
-                      x_return)
+                      x_return, x_exit)
 
 
 def _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale, kept_lag=False):
@@ -882,11 +986,12 @@ def _counted_and_widths(model, line, fresh_nodes, counted_nodes, B, use_spin_dow
 
 
 def _channel_nodes(model, line, law, B, S, P, clustered_start, node_log_scale, A_t_off, gamma, use_spin_down,
-                   linear_noise=True, kept_lag=False, escape_drain=False):
+                   linear_noise=True, kept_lag=False, escape_drain=False, barrier=True):
     """One channel's nodes, in the frame of its box: (counted states (nodes, N),
-    precisions g (nodes, N), log weights) of its clustered runs, and with `escape_drain`
+    precisions g (nodes, N), log weights) of its clustered runs; with `escape_drain`
     `_return_fresh_nodes`' (counted, g, log weights, log weight read as uniform) of an escaped
-    clustered start (else None)."""
+    clustered start (else None); with `barrier` `barrier_occupation`'s (counted, g, log
+    weights, log share) of a uniform start that stayed (else None)."""
     low = np.arange(line.N) != line.box
     path = None
     if line.invariant:
@@ -903,6 +1008,10 @@ def _channel_nodes(model, line, law, B, S, P, clustered_start, node_log_scale, A
     if escape_drain:
         back, log_w_back = _return_fresh_nodes(model, line, law, B, S, P)
         sets.append(back)
+    if barrier:
+        x_barrier, log_w_barrier, log_barrier_share = barrier_occupation(line, B, P, law.x_exit)
+        on_barrier = x_barrier if line.invariant else jax.vmap(line.state)(x_barrier)
+        sets.append(on_barrier)
     spun = _spun_down(model, line, sets, B, A_t_off, gamma) if use_spin_down else sets
     counted, g, _, thinning = _counted_and_widths(model, line, kept, spun[0], B, use_spin_down)
     if linear_noise:
@@ -924,7 +1033,11 @@ def _channel_nodes(model, line, law, B, S, P, clustered_start, node_log_scale, A
         offset = (x_mean - (1.0 / line.N - 2 * delta)) / (0.5 * delta)
         returned = (c_back, g_back, log_w_back + jax.nn.log_sigmoid(-offset),
                     logsumexp(log_w_back + jax.nn.log_sigmoid(offset)))
-    return counted, g, log_w, returned
+    stayed = None
+    if barrier:
+        c_bar, g_bar, _, _ = _counted_and_widths(model, line, on_barrier, spun[-1], B, use_spin_down)
+        stayed = (c_bar, g_bar, log_w_barrier, log_barrier_share)
+    return counted, g, log_w, returned, stayed
 
 
 def _return_fresh_nodes(model, line, law, B, S, P):
@@ -957,7 +1070,8 @@ def _return_fresh_nodes(model, line, law, B, S, P):
 def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, start_box, A_T, A_t_off, gamma,
                        *, use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
                        linear_noise: bool = True, escape_drain: bool = False, kept_lag: bool = False,
-                       ghost_phase: bool = True):
+                       ghost_phase: bool = True, exit_drop: float | None = EXIT_DROP,
+                       barrier_nodes: bool = True):
     r"""log p(counts | model) for one run (see the module docstring).
 
     `model`: a `GranularModel` at unit rate (A T is the shaking time in model units);
@@ -976,7 +1090,11 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     along its drain by its timing (`kept_lag_log_weights`) instead of putting it at the
     drain's end. `ghost_phase=False` moves a clustered start's escape point to the
     ghost's bottleneck at once where the ghost is detected (the line model's, a jump in
-    B) instead of continuously (`bottleneck_phase`).
+    B) instead of continuously (`bottleneck_phase`). `exit_drop`: how far below the
+    saddle's product form, in units of $P\Phi$, a uniform start that left counts as
+    switched and is followed by its drain (`uniform_exit`); None: δ past the saddle.
+    `barrier_nodes=False` reads every uniform start that stayed by the uniform state's
+    Gaussian, also those still on a barrier (N >= 3; `barrier_occupation`).
 
     The composition of `run_law` (everything that depends on the run's conditions) and
     `log_counts_under` (the density of its counts); runs measured under the same
@@ -984,7 +1102,8 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     P = jnp.sum(counts).astype(jnp.float64)
     law = run_law(model, channels, P, B, clustered_start, A_T, A_t_off, gamma,
                   use_spin_down=use_spin_down, langer=langer, lattice=lattice, linear_noise=linear_noise,
-                  escape_drain=escape_drain, kept_lag=kept_lag, ghost_phase=ghost_phase)
+                  escape_drain=escape_drain, kept_lag=kept_lag, ghost_phase=ghost_phase, exit_drop=exit_drop,
+                  barrier_nodes=barrier_nodes)
     return log_counts_under(law, model, channels, counts, start_box)
 
 
@@ -1010,13 +1129,21 @@ class RunLaw(eqx.Module):
     log_returned_uniform: jax.Array  # (channels,) log weight of those read as the uniform state
     x_well: jax.Array  # pair only: the well the cluster's law is translated from
     log_Z: jax.Array  # pair only: `pair_well_log_normaliser`
+    # N >= 3, per channel: a uniform start that stayed, on its barrier (`barrier_occupation`):
+    # counted states (nodes, N), precisions, log weights; and (channels,) the log share of
+    # the stayed runs each box's barrier carries (none: all at the uniform state's Gaussian).
+    barrier: tuple = ()
+    g_barrier: tuple = ()
+    log_w_barrier: tuple = ()
+    log_barrier_share: jax.Array | None = None
     floor: bool = eqx.field(static=True, default=False)
 
 
 def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamma, *,
             use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
             linear_noise: bool = True, escape_drain: bool = False, kept_lag: bool = False,
-            ghost_phase: bool = True) -> RunLaw:
+            ghost_phase: bool = True, exit_drop: float | None = EXIT_DROP,
+            barrier_nodes: bool = True) -> RunLaw:
     """The part of `run_log_likelihood` that does not depend on the counts (only on their
     total P): equilibria, escape laws, drains, spin-down, widths and outcome
     probabilities, as a `RunLaw`."""
@@ -1025,7 +1152,7 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
     S = A_T
     sizes = channels.orbit_sizes()
     lines = [channels.line(model, i) for i in range(len(channels.reps))]
-    laws = [_channel_law(line, P, B, clustered_start, langer, ghost_phase) for line in lines]
+    laws = [_channel_law(line, P, B, clustered_start, langer, ghost_phase, exit_drop) for line in lines]
     # Cumulative hazards at S, per box of each channel; a uniform start's channels compete.
     log_H = [law.shape * (jnp.log(S) - law.log_scale) for law in laws]
     log_H_total = logsumexp(jnp.stack([jnp.log(float(m)) + h for m, h in zip(sizes, log_H)]))
@@ -1037,13 +1164,14 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
                              gamma, use_spin_down)
     tiny = 1e-300
     parts = [_channel_nodes(model, line, law, B, S, P, clustered_start, scale, A_t_off, gamma, use_spin_down,
-                            linear_noise, kept_lag, escape_drain)
+                            linear_noise, kept_lag, escape_drain, barrier_nodes)
              for line, law, scale in zip(lines, laws, node_scales)]
     precision = (lambda g: lattice_precision(soft_floor_curvature(g), P)) if lattice else (lambda g: g)  # noqa: E731
-    counted = [c for c, _, _, _ in parts]
-    gs = [precision(g) for _, g, _, _ in parts]
-    log_ws = [log_w for _, _, log_w, _ in parts]
-    returned = [r for _, _, _, r in parts if r is not None]
+    counted = [part[0] for part in parts]
+    gs = [precision(part[1]) for part in parts]
+    log_ws = [part[2] for part in parts]
+    returned = [part[3] for part in parts if part[3] is not None]
+    stayed = [part[4] for part in parts if part[4] is not None]
     log_returned_uniform = [r[3] for r in returned]
     box_H = jnp.stack([log_H[channels.orbit[j]] for j in range(N)])
     exists = jnp.stack([laws[channels.orbit[j]].exists for j in range(N)])
@@ -1068,7 +1196,10 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
         returned=tuple(r[0] for r in returned), g_returned=tuple(precision(r[1]) for r in returned),
         log_w_returned=tuple(r[2] for r in returned),
         log_returned_uniform=(jnp.stack(log_returned_uniform) if escape_drain else jnp.zeros(len(lines))),
-        x_well=jnp.asarray(0.0), log_Z=jnp.asarray(0.0), floor=not lattice)
+        x_well=jnp.asarray(0.0), log_Z=jnp.asarray(0.0),
+        barrier=tuple(b[0] for b in stayed), g_barrier=tuple(precision(b[1]) for b in stayed),
+        log_w_barrier=tuple(b[2] for b in stayed),
+        log_barrier_share=jnp.stack([b[3] for b in stayed]) if stayed else None, floor=not lattice)
 
 
 def log_counts_under(law: RunLaw, model, channels: Channels, counts, start_box):
@@ -1087,7 +1218,23 @@ def log_counts_under(law: RunLaw, model, channels: Channels, counts, start_box):
             lambda n, gk: log_counts_gaussian(seen, n, gk, floor=law.floor))(law.counted[c], law.g[c])))
     log_cluster = jnp.stack(log_cluster)
     log_uniform = log_counts_gaussian_tangent(counts, jnp.full((N,), 1.0 / N), law.uniform_precision)
-    from_uniform = logsumexp(jnp.concatenate([law.log_p_uniform[None] + log_uniform, law.log_p_box + log_cluster]))
+    log_stayed = log_uniform
+    if law.log_barrier_share is not None:
+        # A uniform start that stayed: at the uniform state's Gaussian, or on one of the N
+        # boxes' barriers (`barrier_occupation`).
+        log_share = jnp.stack([law.log_barrier_share[channels.orbit[j]] for j in range(N)])
+        # (softly capped: their sum at most ~MAX_BARRIER_SHARE)
+        over = logsumexp(log_share) - jnp.log(MAX_BARRIER_SHARE)
+        log_share = log_share - 0.1 * jax.nn.softplus(over / 0.1)
+        total = jnp.exp(logsumexp(log_share))
+        on_barrier = []
+        for j in range(N):
+            c = channels.orbit[j]
+            seen = counts[np.asarray(channels.to_rep[j])]
+            on_barrier.append(log_share[j] + logsumexp(law.log_w_barrier[c] + jax.vmap(
+                lambda n, gk: log_counts_gaussian(seen, n, gk, floor=law.floor))(law.barrier[c], law.g_barrier[c])))
+        log_stayed = logsumexp(jnp.concatenate([(jnp.log1p(-total) + log_uniform)[None], jnp.stack(on_barrier)]))
+    from_uniform = logsumexp(jnp.concatenate([law.log_p_uniform[None] + log_stayed, law.log_p_box + log_cluster]))
     # An escaped clustered start: on its way back (`_return_fresh_nodes`), or at the uniform state.
     log_escaped = []
     for j in range(N):

@@ -38,7 +38,9 @@ def test_general_path_equals_the_line_model_where_they_coincide(name, spin):
     # The pair and the ring of 3 keep the one-high line invariant: there the general
     # likelihood with Langer's prefactor switched off (the line model's rates), and with
     # what the line model leaves out (the lattice cell, the filling's widths, escaped
-    # clustered starts read on their way back) also off, must be the line model's, run by run, on the shipped data at its fitted parameters.
+    # clustered starts read on their way back, the continuous escape point, a uniform
+    # start's exit past the noise's layer and its runs on the barrier) also off, must be
+    # the line model's, run by run, on the shipped data at its fitted parameters.
     ds, beta, A_t_off, args = _shipped(name)
     N = ds.n_boxes
     law = gj.PowerFlux(A=1.0, alpha=2.0, beta=beta)
@@ -51,7 +53,8 @@ def test_general_path_equals_the_line_model_where_they_coincide(name, spin):
     new = jax.jit(jax.vmap(lambda c, b, cl, t: L.run_log_likelihood(model, channels, c, b, cl, -1, t, A_t_off, 2.0,
                                                                     use_spin_down=spin, langer=False, lattice=False,
                                                                     linear_noise=False, escape_drain=False,
-                                                                    kept_lag=False, ghost_phase=False)))(*args)
+                                                                    kept_lag=False, ghost_phase=False,
+                                                                    exit_drop=None, barrier_nodes=False)))(*args)
     np.testing.assert_allclose(np.asarray(new), np.asarray(old), rtol=1e-6)
 
 

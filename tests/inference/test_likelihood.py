@@ -11,7 +11,9 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import solve_banded
 from scipy.special import gamma as gamma_function
 
+import granjax as gj
 from granjax._inference import _likelihood as L
+from granjax.inference import Channels
 
 from lines import make_line, run_ll  # noqa: E402  (tests/inference is on sys.path)
 
@@ -197,7 +199,6 @@ def test_uniform_spin_down_variance_matches_the_jump_process():
     # Exact P = 600 jump process, N = 2 from uniform at B0 = 0.8 (stationary after 30 flux
     # times), then a 4-flux-time stop: the count variance grows by the predicted factor
     # (the Gaussian's own variance is off by ~4% at this B, so compare ratios).
-    import granjax as gj
 
     model = gj.GranularModel(gj.Topology.row(2), gj.EggersFlux())
     B0, t_off, runs = 0.8, 4.0, 2000
@@ -239,27 +240,90 @@ def test_switch_time_mixture_matches_sampling():
 
 
 @pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
-def test_uniform_exit_is_smooth_through_B_bif_and_vmaps():
+def _exit_point(line, B, drop, P=600.0):
+    roots = L._line_roots(line, B)
+    return L.uniform_exit(line, roots.saddle, 0.5 / jnp.sqrt(P), B, P, jnp.where(roots.exists, roots.cluster, 0.0),
+                          drop)
+
+
+@pytest.mark.slow  # 12-18 s each: keeps the default suite near 5 minutes
+@pytest.mark.parametrize("drop", [None, 2.0])
+def test_uniform_exit_is_smooth_through_B_bif_and_vmaps(drop):
     delta = 0.5 / np.sqrt(600.0)
 
-    def exit_point(B):
-        return L.uniform_exit(LINE3, L._line_roots(LINE3, B).saddle, delta)
+    def exit_and_saddle(B):
+        return _exit_point(LINE3, B, drop), L._line_roots(LINE3, B).saddle
 
-    B = jnp.linspace(0.995, 1.005, 2001)
-    batched = np.asarray(jax.jit(jax.vmap(exit_point))(B))
-    single = np.array([float(jax.jit(exit_point)(b)) for b in B[::200]])
-    np.testing.assert_allclose(batched[::200], single, atol=1e-13)
+    # One program for every point: a fine grid through B_bif, two points far from it, and
+    # three with their central-difference neighbours; value and slope in B at each.
+    grid = np.linspace(0.995, 1.005, 2001)
+    far = np.asarray([0.9, 1.2])
+    step = 1e-6
+    probes = np.asarray([0.9, 1.0, 1.1])
+    B = jnp.asarray(np.concatenate([grid, far, probes, probes + step, probes - step]))
+    (x, saddle), (slope, _) = jax.jit(jax.vmap(lambda b: jax.jvp(exit_and_saddle, (b,), (1.0,))))(B)
+    x, saddle, slope = np.asarray(x), np.asarray(saddle), np.asarray(slope)
+    k = grid.size
+    single = float(jax.jit(lambda b: exit_and_saddle(b)[0])(grid[1000]))
+    assert single == pytest.approx(x[1000], abs=1e-13)
     # Smooth: no jumps between neighbouring B values (5e-6 apart) beyond the slope's.
-    steps = np.abs(np.diff(batched))
+    steps = np.abs(np.diff(x[:k]))
     assert steps.max() < 3 * np.median(steps) + 1e-12
-    # Far from B_bif: delta past the saddle (a root of h, found here by bisection), and
-    # delta past the uniform state, up to the softplus tail.
-    below = 0.9
-    x_s = float(jax.jit(L.line_equilibria)(LINE3, below)[1])
-    assert abs(float(LINE3.h(x_s, below))) < 1e-14
-    # (the smoothing shifts it by w log(1 + e^{-y/w}), 1% of delta here)
-    assert float(jax.jit(exit_point)(below)) == pytest.approx(x_s - delta, abs=0.02 * delta)
-    assert float(jax.jit(exit_point)(1.2)) == pytest.approx(1 / 3 - delta, abs=0.02 * delta)
+    # Differentiable: the slope against central differences.
+    p = probes.size
+    fd = (x[k + 2 + p:k + 2 + 2 * p] - x[k + 2 + 2 * p:]) / (2 * step)
+    np.testing.assert_allclose(slope[k + 2:k + 2 + p], fd, rtol=1e-4, atol=1e-6)
+    below, above = x[k], x[k + 1]
+    x_s = float(jax.jit(L.line_equilibria)(LINE3, 0.9)[1])
+    assert abs(float(LINE3.h(x_s, 0.9))) < 1e-14
+    if drop is None:
+        # Far from B_bif: delta past the saddle (a root of h, found here by bisection), and
+        # delta past the uniform state, up to the softplus tail (w log(1 + e^{-y/w}), 1%
+        # of delta here).
+        assert below == pytest.approx(x_s - delta, abs=0.02 * delta)
+        assert above == pytest.approx(1 / 3 - delta, abs=0.02 * delta)
+        return
+    # Where P Phi has dropped by `drop` below the barrier's top r (the smooth min of the
+    # saddle and 1/N): the integral of the force (h/D = -Phi') by adaptive quadrature,
+    # from the exit's distance sqrt(d^2 - delta^2).
+    from scipy.integrate import quad
+
+    w = delta / 2
+    force = jax.jit(lambda v, b: LINE3.force(v, b))
+    for b, x_e, top in ((0.9, below, x_s), (1.2, above, saddle[k + 1])):
+        ridge = 1 / 3 - w * np.logaddexp(0.0, (1 / 3 - top) / w)
+        length = np.sqrt((ridge - x_e) ** 2 - delta**2)
+        drop_seen = -600.0 * quad(lambda v: float(force(v, b)), ridge - length, ridge, epsabs=1e-13)[0]
+        assert drop_seen == pytest.approx(drop, rel=1e-6)
+        assert ridge - x_e > 1.5 * delta  # farther than the fixed distance here
+
+
+@pytest.mark.slow  # 66 s: compiles the line roots of a row's two projected lines
+def test_uniform_exit_with_unequal_walls_drops_by_the_force_integral():
+    # With unequal walls Phi on the line is the force's line integral (Gauss-Legendre in
+    # `uniform_exit`): checked by adaptive quadrature on the row of 3 with its right wall
+    # 20% higher, on both channels.
+    from scipy.integrate import quad
+
+    topology = gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.2], name="row")
+    model = gj.GranularModel(topology, gj.PowerFlux(A=1.0, alpha=jnp.asarray(2.0), beta=jnp.asarray(2.0)))
+    channels = Channels.of(topology)
+    delta = 0.5 / np.sqrt(600.0)
+    B = jnp.asarray([0.8, 0.9])
+    for i in range(len(channels.reps)):
+        line = channels.line(model, i)
+        both = jax.jit(jax.vmap(lambda v: (_exit_point(line, v, 2.0), L._line_roots(line, v))))(B)
+        force = jax.jit(lambda v, b, line=line: line.force(v, b))
+        for k, b in enumerate(np.asarray(B)):
+            if not bool(both[1].exists[k]):
+                continue
+            x_e = float(both[0][k])
+            top = float(both[1].saddle[k])
+            w = delta / 2
+            ridge = 1 / 3 - w * np.logaddexp(0.0, (1 / 3 - top) / w)
+            length = np.sqrt((ridge - x_e) ** 2 - delta**2)
+            drop_seen = -600.0 * quad(lambda x: float(force(x, b)), ridge - length, ridge, epsabs=1e-13)[0]
+            assert drop_seen == pytest.approx(2.0, rel=1e-5)
 
 
 @pytest.mark.slow
@@ -331,6 +395,7 @@ def test_escape_point_is_smooth_through_the_fold():
     assert abs(saddle_slope) > 30 * np.max(np.abs(slope[:k]))
 
 
+@pytest.mark.slow  # 34 s (the run law's compile with the barrier's nodes)
 def test_clustered_run_likelihood_gradient_through_the_fold():
     # What the sampler feels: a clustered run's log-likelihood as B crosses B_sn, its
     # forward-mode derivative against central differences on both sides and at the fold.
