@@ -137,6 +137,7 @@ def _row3(walls):
     return gj.GranularModel(gj.Topology.from_walls(3, [(0, 1), (1, 2)], walls, name="row"))
 
 
+@pytest.mark.slow  # 16-20 s: keeps the default suite under 5 minutes
 def test_unequal_walls_uniform_covariance_is_the_master_equations_and_the_product_form_is_not():
     # Row of 3, the middle-to-right wall 20% higher, B = 0.45 (no cluster at any P here):
     # the exact stationary law of P = 90 beads (dense master equation) against the
