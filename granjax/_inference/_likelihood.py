@@ -48,7 +48,7 @@ EXIT_DROP_NODES = 8
 EXIT_BISECTIONS = 48
 
 
-def uniform_exit(line: ReactionLine, saddle, delta, B=None, P=None, well=0.0, drop=EXIT_DROP):
+def uniform_exit(line: ReactionLine, saddle, delta, B, P, well, drop=EXIT_DROP):
     r"""Where a run from the uniform state counts as having left it, past the saddle
     $x_s$ on either side of the uniform state (`LineRoots.saddle`): at
     $x_\mathrm{exit} = r - \sqrt{\delta^2 + \ell^2}$, where $r = 1/N - w\,\mathrm{softplus}(y/w)$,
@@ -438,6 +438,12 @@ def _log_cumulative(log_cells):
     return jnp.concatenate([jnp.full((1,), LOG_ZERO), jnp.maximum(log_sums, LOG_ZERO)])
 
 
+def _log_integrals_to_end(log_f, widths):
+    """log of the integrals of f from each node to the last (the last: LOG_ZERO), with
+    `_log_exponential_cells`: a reversed running sum."""
+    return _log_cumulative(_log_exponential_cells(log_f, widths)[::-1])[::-1]
+
+
 def passage_time_moments(line: ReactionLine, B, P, x_from, x_to, nodes: int = PASSAGE_NODES):
     r"""Mean and second moment of the first-passage time from `x_from` to `x_to` (model
     time units) of the line's diffusion $dx = h\,dt + \sqrt{2D/P}\,dW$, reflected at
@@ -467,7 +473,7 @@ def passage_time_moments(line: ReactionLine, B, P, x_from, x_to, nodes: int = PA
     log_inner = _log_cumulative(_log_exponential_cells(log_w, widths))
     log_outer = phi + log_inner  # log |T_1'|
     # T_1(x_i) = integral of the outer integrand from x_i to x_to: a reversed running sum.
-    log_T1 = _log_cumulative(_log_exponential_cells(log_outer, widths)[::-1])[::-1]
+    log_T1 = _log_integrals_to_end(log_outer, widths)
     log_inner_V = _log_cumulative(_log_exponential_cells(jnp.log(2.0) - phi + 2 * log_outer, widths))
     log_V = logsumexp(_log_exponential_cells(phi + log_inner_V, widths))
     return log_T1[0], jnp.logaddexp(2 * log_T1[0], log_V)
@@ -577,8 +583,7 @@ def barrier_occupation(line: ReactionLine, B, P, x_exit, nodes: int = SWITCH_NOD
     widths = jnp.abs(jnp.diff(x))
     phi = P * potential_at_nodes(line, x, B)
     log_D = jnp.log(jax.vmap(lambda v: diffusivity(line, v, B))(x))
-    # log of the integral of e^{P Phi} from each node to the exit: a reversed running sum.
-    log_tail = _log_cumulative(_log_exponential_cells(phi, widths)[::-1])[::-1]
+    log_tail = _log_integrals_to_end(phi, widths)  # log of the integral of e^{P Phi} to the exit
     # The line is one direction of N-1: the product form's transverse widths (the low
     # boxes' G'') change along it, and with them the volume the runs at x spread over,
     # as in Langer's prefactor (`_channel_law`).
@@ -1130,12 +1135,14 @@ class RunLaw(eqx.Module):
     x_well: jax.Array  # pair only: the well the cluster's law is translated from
     log_Z: jax.Array  # pair only: `pair_well_log_normaliser`
     # N >= 3, per channel: a uniform start that stayed, on its barrier (`barrier_occupation`):
-    # counted states (nodes, N), precisions, log weights; and (channels,) the log share of
-    # the stayed runs each box's barrier carries (none: all at the uniform state's Gaussian).
+    # counted states (nodes, N), precisions, log weights; (N,) the log share of the stayed
+    # runs on each box's barrier, and the log share left at the uniform state's Gaussian
+    # (None: all there).
     barrier: tuple = ()
     g_barrier: tuple = ()
     log_w_barrier: tuple = ()
     log_barrier_share: jax.Array | None = None
+    log_gaussian_share: jax.Array | None = None
     floor: bool = eqx.field(static=True, default=False)
 
 
@@ -1187,6 +1194,14 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
     p_stayed = jnp.exp(-jnp.exp(log_H_total)) + p_passed * jnp.sum(jnp.where(exists, 0.0, share))
     # Clustered start in box j: it stayed (and drained) or escaped back to the uniform state.
     H = jnp.exp(box_H)
+    log_barrier_share = log_gaussian_share = None
+    if stayed:
+        # A uniform start that stayed, on box j's barrier; the boxes' shares softly capped
+        # (their sum at most ~MAX_BARRIER_SHARE), the rest at the uniform state's Gaussian.
+        log_barrier_share = jnp.stack([stayed[channels.orbit[j]][3] for j in range(N)])
+        over = logsumexp(log_barrier_share) - jnp.log(MAX_BARRIER_SHARE)
+        log_barrier_share = log_barrier_share - 0.1 * jax.nn.softplus(over / 0.1)
+        log_gaussian_share = jnp.log1p(-jnp.exp(logsumexp(log_barrier_share)))
     return RunLaw(
         B=jnp.asarray(B), clustered_start=jnp.asarray(clustered_start),
         log_p_uniform=jnp.log(jnp.maximum(p_stayed, tiny)), log_p_box=jnp.log(jnp.maximum(p_box, tiny)),
@@ -1198,8 +1213,13 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
         log_returned_uniform=(jnp.stack(log_returned_uniform) if escape_drain else jnp.zeros(len(lines))),
         x_well=jnp.asarray(0.0), log_Z=jnp.asarray(0.0),
         barrier=tuple(b[0] for b in stayed), g_barrier=tuple(precision(b[1]) for b in stayed),
-        log_w_barrier=tuple(b[2] for b in stayed),
-        log_barrier_share=jnp.stack([b[3] for b in stayed]) if stayed else None, floor=not lattice)
+        log_w_barrier=tuple(b[2] for b in stayed), log_barrier_share=log_barrier_share,
+        log_gaussian_share=log_gaussian_share, floor=not lattice)
+
+
+def _log_node_mixture(seen, nodes, g, log_w, floor):
+    """log of the mixture over nodes of `log_counts_gaussian(seen, node, g)` with log weights."""
+    return logsumexp(log_w + jax.vmap(lambda n, gk: log_counts_gaussian(seen, n, gk, floor=floor))(nodes, g))
 
 
 def log_counts_under(law: RunLaw, model, channels: Channels, counts, start_box):
@@ -1214,26 +1234,21 @@ def log_counts_under(law: RunLaw, model, channels: Channels, counts, start_box):
     for j in range(N):
         c = channels.orbit[j]
         seen = counts[np.asarray(channels.to_rep[j])]
-        log_cluster.append(logsumexp(law.log_w[c] + jax.vmap(
-            lambda n, gk: log_counts_gaussian(seen, n, gk, floor=law.floor))(law.counted[c], law.g[c])))
+        log_cluster.append(_log_node_mixture(seen, law.counted[c], law.g[c], law.log_w[c], law.floor))
     log_cluster = jnp.stack(log_cluster)
     log_uniform = log_counts_gaussian_tangent(counts, jnp.full((N,), 1.0 / N), law.uniform_precision)
     log_stayed = log_uniform
     if law.log_barrier_share is not None:
         # A uniform start that stayed: at the uniform state's Gaussian, or on one of the N
         # boxes' barriers (`barrier_occupation`).
-        log_share = jnp.stack([law.log_barrier_share[channels.orbit[j]] for j in range(N)])
-        # (softly capped: their sum at most ~MAX_BARRIER_SHARE)
-        over = logsumexp(log_share) - jnp.log(MAX_BARRIER_SHARE)
-        log_share = log_share - 0.1 * jax.nn.softplus(over / 0.1)
-        total = jnp.exp(logsumexp(log_share))
         on_barrier = []
         for j in range(N):
             c = channels.orbit[j]
             seen = counts[np.asarray(channels.to_rep[j])]
-            on_barrier.append(log_share[j] + logsumexp(law.log_w_barrier[c] + jax.vmap(
-                lambda n, gk: log_counts_gaussian(seen, n, gk, floor=law.floor))(law.barrier[c], law.g_barrier[c])))
-        log_stayed = logsumexp(jnp.concatenate([(jnp.log1p(-total) + log_uniform)[None], jnp.stack(on_barrier)]))
+            on_barrier.append(law.log_barrier_share[j] + _log_node_mixture(
+                seen, law.barrier[c], law.g_barrier[c], law.log_w_barrier[c], law.floor))
+        log_stayed = logsumexp(jnp.concatenate([(law.log_gaussian_share + log_uniform)[None],
+                                                jnp.stack(on_barrier)]))
     from_uniform = logsumexp(jnp.concatenate([law.log_p_uniform[None] + log_stayed, law.log_p_box + log_cluster]))
     # An escaped clustered start: on its way back (`_return_fresh_nodes`), or at the uniform state.
     log_escaped = []
@@ -1242,8 +1257,8 @@ def log_counts_under(law: RunLaw, model, channels: Channels, counts, start_box):
         log_at_uniform = law.log_returned_uniform[c] + log_uniform
         if law.returned:
             seen = counts[np.asarray(channels.to_rep[j])]
-            log_on_way = logsumexp(law.log_w_returned[c] + jax.vmap(
-                lambda n, gk: log_counts_gaussian(seen, n, gk, floor=law.floor))(law.returned[c], law.g_returned[c]))
+            log_on_way = _log_node_mixture(seen, law.returned[c], law.g_returned[c], law.log_w_returned[c],
+                                           law.floor)
             log_at_uniform = jnp.logaddexp(log_at_uniform, log_on_way)
         log_escaped.append(log_at_uniform)
     per_start = jnp.logaddexp(law.log_p_escaped + jnp.stack(log_escaped), law.log_p_kept + log_cluster)

@@ -239,11 +239,17 @@ def test_switch_time_mixture_matches_sampling():
         assert abs(model - sampled.mean()) < 4 * sampled.std() / np.sqrt(len(sampled)) + 0.01 * sampled.std()
 
 
-@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def _exit_point(line, B, drop, P=600.0):
     roots = L._line_roots(line, B)
     return L.uniform_exit(line, roots.saddle, 0.5 / jnp.sqrt(P), B, P, jnp.where(roots.exists, roots.cluster, 0.0),
                           drop)
+
+
+def _ridge(top, delta, N=3):
+    # The barrier's top the exit is measured from: the softplus-smooth min of the saddle
+    # and 1/N (`uniform_exit`), restated here.
+    w = delta / 2
+    return 1 / N - w * np.logaddexp(0.0, (1 / N - top) / w)
 
 
 @pytest.mark.slow  # 12-18 s each: keeps the default suite near 5 minutes
@@ -288,10 +294,9 @@ def test_uniform_exit_is_smooth_through_B_bif_and_vmaps(drop):
     # from the exit's distance sqrt(d^2 - delta^2).
     from scipy.integrate import quad
 
-    w = delta / 2
     force = jax.jit(lambda v, b: LINE3.force(v, b))
     for b, x_e, top in ((0.9, below, x_s), (1.2, above, saddle[k + 1])):
-        ridge = 1 / 3 - w * np.logaddexp(0.0, (1 / 3 - top) / w)
+        ridge = _ridge(top, delta)
         length = np.sqrt((ridge - x_e) ** 2 - delta**2)
         drop_seen = -600.0 * quad(lambda v: float(force(v, b)), ridge - length, ridge, epsabs=1e-13)[0]
         assert drop_seen == pytest.approx(drop, rel=1e-6)
@@ -318,9 +323,7 @@ def test_uniform_exit_with_unequal_walls_drops_by_the_force_integral():
             if not bool(both[1].exists[k]):
                 continue
             x_e = float(both[0][k])
-            top = float(both[1].saddle[k])
-            w = delta / 2
-            ridge = 1 / 3 - w * np.logaddexp(0.0, (1 / 3 - top) / w)
+            ridge = _ridge(float(both[1].saddle[k]), delta)
             length = np.sqrt((ridge - x_e) ** 2 - delta**2)
             drop_seen = -600.0 * quad(lambda x: float(force(x, b)), ridge - length, ridge, epsabs=1e-13)[0]
             assert drop_seen == pytest.approx(2.0, rel=1e-5)
