@@ -58,3 +58,29 @@ def count_compiles():
         return len(events)
 
     return count
+
+
+# The slow suite's scheduling: `.ci/run` hands whole files to its two workers
+# (`--dist loadfile`, so that a file's tests share their compiled programs and
+# module fixtures) in the order collected (`--no-loadscope-reorder`); xdist's own order,
+# most tests first, left the one 5-minute test of tests/cli/test_cli_fit_geometry.py to
+# start last, alone on one worker. Longest files first instead: each file weighs the sum
+# of its tests' `slow(seconds=...)` (measured on 2 cores with both workers busy; a slow
+# test without it counts 20 s, any other test 1 s).
+UNHINTED_SLOW_SECONDS = 20.0
+
+
+def _expected_seconds(item) -> float:
+    marker = item.get_closest_marker("slow")
+    if marker is None:
+        return 1.0
+    return float(marker.kwargs.get("seconds", UNHINTED_SLOW_SECONDS))
+
+
+def pytest_collection_modifyitems(config, items):
+    weight: dict[str, float] = {}
+    for item in items:
+        weight[item.fspath.strpath] = weight.get(item.fspath.strpath, 0.0) + _expected_seconds(item)
+    order = {item: k for k, item in enumerate(items)}
+    # (Stable: a file's tests keep their order and stay together.)
+    items.sort(key=lambda item: (-weight[item.fspath.strpath], item.fspath.strpath, order[item]))

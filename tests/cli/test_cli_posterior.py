@@ -34,7 +34,7 @@ def test_design_needs_runs():
     assert status == 2 and "--runs" in err
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=220)
 def test_a_step_size_far_too_large_is_refused_with_status_3():
     # kappa and beta free, 2 chains, like the JSON check below: run in the same process
     # after this one, it finds the fit's compiled likelihood ready.
@@ -47,16 +47,16 @@ def test_a_step_size_far_too_large_is_refused_with_status_3():
     assert "divergent transition" in lines[0]
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=350)
 def test_posterior_json_and_plot(tmp_path):
     # The command line's wiring (JSON, plot, exit status) on a short run of kappa and beta
-    # only (rate and spin-down at their start values): 2 chains x 600 draws after 150
-    # warm-up steps, measured to pass the checks in 5 min (R-hat 0.9992, ESS 530, no
-    # divergences; 2 x 200 failed them: ESS 167). The four-parameter posterior itself is
-    # tested in tests/inference/test_posterior.py.
+    # only (rate and spin-down at their start values): 2 chains x 400 draws after 120
+    # warm-up steps (2 x 600 after 150 had R-hat 0.9992, ESS 530, no divergences, in
+    # 500 s on 2 cores with the other worker busy; 2 x 200 failed the checks: ESS 167).
+    # The four-parameter posterior itself is tested in tests/inference/test_posterior.py.
     plot = tmp_path / "ppc.png"
     status, out, err = hostile_cli.run_case(["posterior", SHIPPED, "--json", "--quiet", "--free", "kappa,beta",
-                                             "--draws", "600", "--warmup", "150", "--chains", "2", "--seed", "0",
+                                             "--draws", "400", "--warmup", "120", "--chains", "2", "--seed", "0",
                                              "--plot", str(plot)])
     if status == 3:  # the checks refused this short run: say so rather than pass silently
         pytest.fail(f"the short posterior failed its checks: {err}")
@@ -70,7 +70,7 @@ def test_posterior_json_and_plot(tmp_path):
         assert lo <= entry["mean"] <= hi and entry["sd"] > 0
     d = payload["diagnostics"]
     assert d["r_hat_max"] < 1.01 and d["divergences"] == 0 and d["ess_min"] >= 200
-    assert d["chains"] == 2 and d["draws"] == 600
+    assert d["chains"] == 2 and d["draws"] == 400
     # The truth of the shipped simulation (kappa 625, Eggers beta = 2) is inside the intervals.
     assert payload["parameters"]["kappa"]["interval_95"][0] < 625 < payload["parameters"]["kappa"]["interval_95"][1]
     assert payload["parameters"]["beta"]["interval_95"][0] < 2 < payload["parameters"]["beta"]["interval_95"][1]

@@ -71,7 +71,7 @@ def _small_dataset():
                                         shake_time_s=np.full(8, 120.0))
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=90)
 def test_likelihood_gradient_matches_finite_differences():
     problem = build_problem(_small_dataset())
     # (kappa, beta, log A, sqrt(t_off)); at 30 Hz the clustered start is below B_sn, so the
@@ -121,7 +121,7 @@ def test_cli_fit_unknown_parameter_is_named(tmp_path):
     assert done.returncode == 2 and "--free has unknown parameter(s) ['width']" in done.stderr
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=120)
 def test_cli_fit_recovers_shipped_truth(tmp_path, capsys):
     # In this process, not a new one (`python -m granjax` is run by the default suite's
     # test_cli_fit_unknown_parameter_is_named): the six starts' compiled likelihood is
@@ -209,7 +209,7 @@ def _subset(tmp_path, name, keep):
     return str(path)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=95)
 @pytest.mark.parametrize("name, keep", [
     ("one_frequency.csv", lambda r: r["frequency_hz"] == "25.0"),
     ("clustered_only.csv", lambda r: r["start"] == "clustered"),
@@ -236,7 +236,7 @@ def test_fit_refuses_fewer_runs_than_parameters():
         gj.fit(one, progress=False)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=125)
 def test_alpha_kappa_beta_fit_converges_and_covers_the_truth(capsys):
     # Issue 14: `--free kappa,alpha,beta` once ended in "not finite a small step from the
     # optimum" with all three non-identifiable: clustered starts far below the fold took
@@ -268,7 +268,7 @@ def test_open_profile_interval_ends_are_explained():
     assert notes["rate"] == "no interval: the data do not pin this parameter down"
 
 
-@pytest.mark.slow  # two likelihood compilations (~40 s on 2 cores)
+@pytest.mark.slow(seconds=165)  # two likelihood compilations
 def test_threaded_evaluator_rows_are_the_unbatched_likelihood():
     # Evaluator's rows run as two programs on two host threads: each row must be the
     # likelihood of that row alone (jit of the plain function, no vmap, no threads), in

@@ -170,7 +170,7 @@ def test_unknown_start_box_is_the_average_over_boxes():
     assert float(f(c, 0)) == pytest.approx(float(f(c[::-1], 2)), rel=1e-12)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=130)
 def test_run_likelihood_gradients_match_finite_differences_on_a_row():
     # jit + grad through the general path (full-ODE drains, the channels' passages,
     # Langer's prefactor) against central differences, in B, beta and the time scales.
@@ -253,7 +253,7 @@ def test_clustered_start_far_below_the_fold_has_a_finite_smooth_likelihood():
         assert float(slope(2.0, B)) == pytest.approx(fd, rel=1e-4, abs=1e-6)
 
 
-@pytest.mark.slow  # 35 s; the default suite keeps line_roots' two rounding-noise tests
+@pytest.mark.slow(seconds=110)  # the default suite keeps line_roots' two rounding-noise tests
 def test_unequal_walls_every_channel_has_its_cluster_and_a_finite_run_law():
     # A row of 3 whose right wall is 20% higher has three different channels; the one of
     # the box behind the high wall has a projected rate that is rounding noise near x = 0.
@@ -318,7 +318,7 @@ def test_force_along_a_line_is_minus_the_potentials_slope_and_has_the_rates_sign
             assert np.all(np.sign(h[clear]) == np.sign(f[clear])), (box, B)
 
 
-@pytest.mark.slow  # 30 s
+@pytest.mark.slow(seconds=85)
 def test_unequal_walls_likelihood_is_smooth_in_the_flux_shape():
     # Below the fold of the box behind the low wall, the projected rate was least both at
     # the ghost and (at the rounding level) at x -> 0: the bottleneck jumped between them

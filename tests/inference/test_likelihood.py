@@ -303,7 +303,7 @@ def test_uniform_exit_is_smooth_through_B_bif_and_vmaps(drop):
         assert ridge - x_e > 1.5 * delta  # farther than the fixed distance here
 
 
-@pytest.mark.slow  # 66 s: compiles the line roots of a row's two projected lines
+@pytest.mark.slow(seconds=85)  # compiles the line roots of a row's two projected lines
 def test_uniform_exit_with_unequal_walls_drops_by_the_force_integral():
     # With unequal walls Phi on the line is the force's line integral (Gauss-Legendre in
     # `uniform_exit`): checked by adaptive quadrature on the row of 3 with its right wall

@@ -10,7 +10,8 @@ import granjax as gj
 from granjax.inference import (design_runs, fit, pointwise_log_likelihood, psis_loo,
                                sample_posterior, waic)
 
-pytestmark = pytest.mark.slow
+# ~700 s on 2 cores together, most of it the fixture's fit and NUTS run.
+pytestmark = pytest.mark.slow(seconds=175)
 
 
 @pytest.fixture(scope="module")

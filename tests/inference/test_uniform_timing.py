@@ -18,7 +18,7 @@ from granjax._inference._likelihood import log_counts_under, run_law
 from granjax.inference import Channels
 from granjax.stochastic import experiment
 
-pytestmark = pytest.mark.slow  # ~2 min: 3 x 1500 exact runs and densities over every count vector
+pytestmark = pytest.mark.slow(seconds=45)  # each; 3 x 1500 exact runs and densities over every count vector
 
 P = 600
 KAPPA = 625.0

@@ -140,7 +140,7 @@ def test_parameters_of_a_user_law():
     assert isinstance(model.flux, SoftWall) and float(model.flux.c) == 0.6
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=60)
 def test_user_law_gradient_matches_finite_differences():
     # d(-log L)/dc through the generic path against central differences.
     ds = gj.CountsDataset.from_arrays(
@@ -251,13 +251,14 @@ def test_steep_law_gives_finite_gradients_at_an_empty_box():
         assert float(g) == pytest.approx(float(g_ref), rel=1e-8), ref
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=270)
 def test_user_law_recovered_and_redundant_parameter_detected():
     # Known truth: exact jump-process data with SoftWall(c = 0.6) (experiments/fit_user_flux.py).
     import fit_user_flux as exp
 
     data = exp.simulate(7)
-    r = gj.fit(data, flux=SoftWall(c=0.0), seed=7, progress=False)
+    # (Only c's profile interval is checked: kappa's is not computed.)
+    r = gj.fit(data, flux=SoftWall(c=0.0), seed=7, profile=("c",), progress=False)
     assert r.converged and not r.non_identifiable
     assert abs(r.parameters["kappa"] / exp.TRUTH["kappa"] - 1) < 0.05
     lo, hi = r.profile_intervals["c"]
@@ -269,7 +270,7 @@ def test_user_law_recovered_and_redundant_parameter_detected():
     assert np.isnan(r.stderr["kappa"]) and np.isnan(r.stderr["s"])
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=120)
 def test_cli_fit_with_a_user_law(tmp_path):
     done = subprocess.run([sys.executable, "-m", "granjax", "fit", "data/seed_N3_simulated.csv", "--json", "--quiet",
                            "--flux", "experiments/user_flux_law.py:SoftWall", "--flux-param", "c=0.1",
