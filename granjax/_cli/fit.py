@@ -22,6 +22,9 @@ def register(subparsers) -> None:
                    help="refuse fits that would need more memory than this (default 8 GiB, ~150 kB per run and start)")
     p.add_argument("--starts", type=integer(low=1, high=64), default=6, help="optimiser starts (run side by side)")
     p.add_argument("--seed", type=seed, default=0, help="seed of the random starts")
+    p.add_argument("--profile", default=None, metavar="NAMES",
+                   help="free parameters that get 95%% profile intervals, comma-separated (default kappa and "
+                   "the flux law's free shape parameters); none: standard errors only (faster on large geometries)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", metavar="FILE", help="data over the fitted diagram, to FILE (PNG)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -145,6 +148,23 @@ def load_flux_law(spec: str, params: list[str]):
     return law_with(target, values)
 
 
+def profile_option(text, free):
+    """`--profile`: None (the fit's default), () for "none", else the names, each free."""
+    if text is None:
+        return None
+    if text.strip().lower() == "none":
+        return ()
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    unknown = [n for n in names if n not in free]
+    if not names:
+        raise CLIError(f"--profile {text!r} names no parameter; name free parameters {list(free)}, "
+                       "comma-separated, or none")
+    if unknown:
+        raise CLIError(f"--profile {text!r}: {unknown} not among the free parameters {list(free)}; "
+                       "name free parameters, comma-separated, or none")
+    return names
+
+
 def run(args) -> int:
     import granjax as gj
     from granjax.inference import fit, flux_parameter_names, line_equilibria, line_of, parameter_names
@@ -154,9 +174,11 @@ def run(args) -> int:
     dataset, law, free, topology = calibration_setup(args)
     names = parameter_names(law)
     limits = {} if args.max_memory_gb is None else {"max_bytes": int(args.max_memory_gb * 2**30)}
+    profile = profile_option(args.profile, free)
     try:
         result = fit(dataset, flux=law, topology=topology, free=free, use_spin_down=not args.no_spin_down, starts=args.starts,
-                     seed=args.seed, progress=not args.quiet, default_shake_time_s=args.shake_time, **limits)
+                     seed=args.seed, progress=not args.quiet, default_shake_time_s=args.shake_time, profile=profile,
+                     **limits)
     except ValueError as err:
         raise limit_error(err, {"max_bytes": "--max-memory-gb"}) from None
     p = result.parameters

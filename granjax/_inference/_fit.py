@@ -658,7 +658,8 @@ def fit(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_do
     scalar float fields (other than `A`) are its shape parameters, their values the start
     point. `free`: the parameters to fit (default `default_free(flux)`); the others are
     held at `fixed` or their defaults. `profile`: the free parameters that get profile
-    intervals (default κ and the law's shape parameters).
+    intervals (default κ and the law's free shape parameters; () for standard errors only,
+    much faster on a large geometry; a name that is not free is refused).
 
     Starts: the defaults (κ guessed from where uniform starts begin to cluster) and
     `starts - 1` random points around them, or the rows of `initial` (internal
@@ -679,8 +680,14 @@ def fit(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_do
     if len(dataset) < len(free):
         raise ValueError(f"`fit` has {len(dataset)} run(s) for {len(free)} free parameters {list(free)}: "
                          "measure more runs, or fix some parameters (free=...)")
-    if profile is None:
+    if profile is None:  # (those of them that are free)
         profile = ("kappa",) + problem.flux_names
+    else:
+        profile = (profile,) if isinstance(profile, str) else tuple(profile)
+        unknown = [n for n in profile if n not in free]
+        if unknown:
+            raise ValueError(f"`fit(profile=...)`: {unknown} are not among the free parameters {list(free)}; "
+                             "profile free parameters only (profile=() for standard errors only)")
     rng = np.random.default_rng(seed)
     center = np.asarray(problem.fixed)[[problem.names.index(f) for f in free]]
     # Random starts: kappa is scanned on a grid anyway; the flux rate within a factor ~2;

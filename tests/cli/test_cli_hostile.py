@@ -67,6 +67,11 @@ def test_twenty_per_action():
     (["sweep", "--B", "0.5", "--plot", "/tmp"], "--plot '/tmp' is a folder"),
     (["sweep", "--B", "2_1"], "--B expects a number, got '2_1'"),
     (["bifurcation", "--B-range", "-1:2"], "--B-range needs B > 0, got B=-1.0."),
+    (["fit", "data/seed_N3_simulated.csv", "--profile", "kappa,rate2"],
+     "--profile 'kappa,rate2': ['rate2'] not among the free parameters ['kappa', 'beta', 'rate', 'spin_down']"),
+    (["fit", "data/seed_N3_simulated.csv", "--flux", "eggers", "--profile", "beta"],
+     "--profile 'beta': ['beta'] not among the free parameters ['kappa', 'rate', 'spin_down']"),
+    (["fit", "data/seed_N3_simulated.csv", "--profile", ","], "--profile ',' names no parameter"),
 ])
 def test_issue_cases(capsys, argv, message):
     assert main(argv) == 2
@@ -184,3 +189,14 @@ def test_fast_ramp_null_switches_are_flagged(capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["up_switch_B"] is None and out["up_switch_found"] is False
     assert "slow the ramp" in out["note"]
+
+
+def test_profile_option_names_free_parameters_or_none():
+    # `fit --profile`: the names go to `fit(profile=...)` as given; none is no intervals;
+    # absent, the fit's default (kappa and the law's free shape parameters).
+    from granjax._cli.fit import profile_option
+
+    free = ("kappa", "beta", "rate", "spin_down")
+    assert profile_option(None, free) is None
+    assert profile_option("none", free) == () and profile_option(" None ", free) == ()
+    assert profile_option("beta, kappa", free) == ("beta", "kappa")

@@ -229,6 +229,13 @@ def test_fit_on_small_valid_files_reports_instead_of_crashing(tmp_path, name, ke
     assert set(fit.interval_notes) >= set(fit.non_identifiable)
 
 
+def test_fit_refuses_profiles_of_parameters_that_are_not_free():
+    # A name that is not free was silently skipped before: now refused, before any work.
+    with pytest.raises(ValueError, match=r"\['alpha'\] are not among the free parameters \['kappa', 'beta', 'rate', "
+                                         r"'spin_down'\]"):
+        gj.fit(gj.load_counts("data/seed_N3_simulated.csv"), profile=("kappa", "alpha"), progress=False)
+
+
 def test_fit_refuses_fewer_runs_than_parameters():
     one = gj.CountsDataset.from_arrays(frequency_hz=np.array([25.0]), start=["uniform"],
                                        counts=np.array([[200, 200, 200]]))
