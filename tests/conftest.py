@@ -78,9 +78,9 @@ def _expected_seconds(item) -> float:
 
 
 def pytest_collection_modifyitems(config, items):
-    weight: dict[str, float] = {}
+    weight: dict = {}
     for item in items:
-        weight[item.fspath.strpath] = weight.get(item.fspath.strpath, 0.0) + _expected_seconds(item)
-    order = {item: k for k, item in enumerate(items)}
-    # (Stable: a file's tests keep their order and stay together.)
-    items.sort(key=lambda item: (-weight[item.fspath.strpath], item.fspath.strpath, order[item]))
+        weight[item.path] = weight.get(item.path, 0.0) + _expected_seconds(item)
+    # (list.sort is stable: a file's tests keep their order; the path keeps equal-weight
+    # files apart.)
+    items.sort(key=lambda item: (-weight[item.path], str(item.path)))

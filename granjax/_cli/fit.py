@@ -155,10 +155,10 @@ def profile_option(text, free):
     if text.strip().lower() == "none":
         return ()
     names = tuple(n.strip() for n in text.split(",") if n.strip())
-    unknown = [n for n in names if n not in free]
     if not names:
         raise CLIError(f"--profile {text!r} names no parameter; name free parameters {list(free)}, "
                        "comma-separated, or none")
+    unknown = [n for n in names if n not in free]
     if unknown:
         raise CLIError(f"--profile {text!r}: {unknown} not among the free parameters {list(free)}; "
                        "name free parameters, comma-separated, or none")
