@@ -117,10 +117,15 @@ def line_roots(rate, n_boxes: int, uniform_stable, *, bisections: int = BISECTIO
         y = -2 * jax.grad(ry)(0.0) / jax.grad(jax.grad(ry))(0.0)
         near = jnp.abs(y) < NORMAL_FORM_RANGE
         q = lambda y: ry(y) / y  # noqa: E731
-        for _ in range(3):
+
+        def newton(_, y):
             moving = jnp.abs(y) > 1e-9
             y_safe = jnp.where(moving, y, 1e-9)
-            y = jnp.where(moving, y_safe - q(y_safe) / jax.grad(q)(y_safe), y)
+            return jnp.where(moving, y_safe - q(y_safe) / jax.grad(q)(y_safe), y)
+
+        # Three steps as a loop, not unrolled: each copy is a second derivative of the
+        # rate, a large share of a likelihood program that calls this.
+        y = jax.lax.fori_loop(0, 3, newton, y)
         saddle = jnp.where(near, top + y, saddle)
     return LineRoots(cluster=x_c, saddle_below=x_s, saddle=saddle, exists=exists, bottleneck=bottleneck,
                      least=ghost, rate_scale=scale)

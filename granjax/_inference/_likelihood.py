@@ -194,12 +194,15 @@ def _flow_on_line(line: ReactionLine, x0, B_of_t, t1, *, long_tail: bool = True)
     def long_step(carry):
         k, t, x = carry
         h_k = first * ratio**k
-        y = x
-        for _ in range(8):  # Newton on y - x - h_k f(t + h_k, y) = 0
+
+        def newton(_, y):  # on y - x - h_k f(t + h_k, y) = 0
             r = y - x - h_k * f(t + h_k, y)
             dr = 1 - h_k * jax.grad(lambda z: f(t + h_k, z))(y)
-            y = jnp.clip(y - r / jnp.where(jnp.abs(dr) > 1e-300, dr, 1.0), 0.0, top)
-        return k + 1.0, t + h_k, y
+            return jnp.clip(y - r / jnp.where(jnp.abs(dr) > 1e-300, dr, 1.0), 0.0, top)
+
+        # A loop, not 8 unrolled copies: those were a fifth of the fit's whole program
+        # (~6,000 of ~32,000 operations for the ring of 3) and of its compile time.
+        return k + 1.0, t + h_k, jax.lax.fori_loop(0, 8, newton, x)
 
     # A while loop with no trips when no time is left (the usual case: A T < 1000), so
     # the tail costs nothing then, also under vmap.
