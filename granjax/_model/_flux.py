@@ -90,12 +90,11 @@ def _same_law(law, cls) -> bool:
     return type(law).__call__ is cls.__call__
 
 
-def _positive_part_power(n, p):
-    # n**p for n > 0 and 0 for n <= 0, with finite values *and* gradients at n = 0 for any
-    # p > 0 (the double-where trick: the discarded branch never sees log(0)).
+def _log_of_positive(n):
+    # (n > 0, log n there and 0 elsewhere), with finite values *and* gradients at n <= 0
+    # (the double-where trick: the discarded branch never sees log(0)).
     positive = n > 0
-    safe = jnp.where(positive, n, 1.0)
-    return jnp.where(positive, jnp.exp(p * jnp.log(safe)), 0.0)
+    return positive, jnp.log(jnp.where(positive, n, 1.0))
 
 
 class EggersFlux(AbstractFlux):
@@ -154,9 +153,13 @@ class PowerFlux(AbstractFlux):
                 raise ValueError(f"`PowerFlux({name}=...)` must be > 0, got {name}={value}.")
 
     def __call__(self, n, B, N: int):
-        return self.A * _positive_part_power(n, self.alpha) * jnp.exp(
-            -(N**2) * B * _positive_part_power(n, self.beta)
-        )
+        # One logarithm for both powers, one exponential for the product: F is inside
+        # every derivative the likelihood takes, and this form halves its operations
+        # (and their share of the compile time); equal to rounding to
+        # A n^alpha exp(-N^2 B n^beta).
+        positive, log_n = _log_of_positive(n)
+        return jnp.where(positive,
+                         self.A * jnp.exp(self.alpha * log_n - (N**2) * B * jnp.exp(self.beta * log_n)), 0.0)
 
     def log_derivative(self, n, B, N: int):
         r"""$\alpha/n - N^2 B \beta n^{\beta-1}$."""

@@ -18,10 +18,15 @@ import pytest
 import granjax as gj
 from lines import make_line, run_ll  # noqa: F401  (tests/inference is on sys.path)
 from granjax.inference import build_problem, default_free, flux_parameter_names, parameter_names
-from granjax._model._flux import _positive_part_power
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "experiments"))
 from user_flux_law import ScaledEggers, SoftWall  # noqa: E402
+
+
+def _positive_part_power(n, p):
+    # n**p for n > 0, 0 for n <= 0, finite gradients at 0 (double where), as a user writes it.
+    positive = n > 0
+    return jnp.where(positive, jnp.exp(p * jnp.log(jnp.where(positive, n, 1.0))), 0.0)
 
 
 class GenericPower(gj.AbstractFlux):
