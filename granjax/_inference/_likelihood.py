@@ -613,12 +613,17 @@ def line_drain_clock(line: ReactionLine, B, x, x_attractor):
     r"""Time the drain $dx/dt = h(x)$ takes from `x[0]` to each node of `x` (monotone
     nodes): $\int dx'/|h|$ by the trapezoid rule in $\ln|x - x^*|$, x* the attractor the
     drain heads for."""
-    rate = jnp.maximum(jnp.abs(jax.vmap(lambda xi: line.h(xi, B))(x)), 1e-300)
+    rate = jnp.abs(jax.vmap(lambda xi: line.h(xi, B))(x))
     # dt = |dx|/|h| = |x - x*| dw/|h| with w = log|x - x*|: near the attractor x* the
     # integrand |x - x*|/|h| tends to 1/|h'(x*)|, smooth, where 1/|h| itself diverges.
     gap = jnp.maximum(jnp.abs(x - x_attractor), 1e-300)
     w = jnp.log(gap)
-    g = gap / rate
+    # A node where h is 0 (a drain that ends at a fixed point other than x*, e.g. the
+    # uniform state below the fold) is never reached: a huge time with no derivative.
+    # (Dividing by h floored at 1e-300 gave that time, but its derivative's 1/h^2
+    # underflowed to 0/0: NaN gradients at such nodes, as the flux's rounding decided.)
+    moving = rate > 1e-300
+    g = jnp.where(moving, gap / jnp.where(moving, rate, 1.0), 1e300)
     return jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (g[1:] + g[:-1]) * jnp.abs(jnp.diff(w)))])
 
 

@@ -441,3 +441,36 @@ def test_switch_weights_over_a_high_barrier_have_finite_derivatives():
         w, dw = jax.jvp(f, (log_scale,), (1.0,))
         assert np.all(np.isfinite(np.asarray(dw)))
         assert np.exp(np.asarray(w)).sum() == pytest.approx(1.0, abs=1e-9)
+
+
+class _LinearDrain:
+    """A stand-in line with dx/dt = B (a - x): exactly 0 at the fixed point x = a."""
+
+    def __init__(self, a):
+        self.a = a
+
+    def h(self, x, B):
+        return B * (self.a - x)
+
+
+def test_drain_clock_is_exact_and_differentiable_where_the_drain_stops():
+    # Drain time to each node of dx/dt = B (a - x) from x0: ln((a - x0)/(a - x)) / B,
+    # which the trapezoid in ln|x - a| integrates exactly. A last node at the fixed point
+    # itself (h = 0 exactly; in the fit, a drain that ends at the uniform state below the
+    # fold) is never reached: a huge clock with a finite derivative. Before, its
+    # derivative was 0/0 (NaN gradients of the whole likelihood at such runs).
+    a = 0.25
+    x = jnp.concatenate([jnp.linspace(0.05, 0.2, 7), jnp.asarray([a])])
+    line = _LinearDrain(a)
+    B = 0.8
+    clock = L.line_drain_clock(line, B, x, a)
+    exact = np.log((a - 0.05) / (a - np.asarray(x[:-1]))) / B
+    np.testing.assert_allclose(np.asarray(clock[:-1]), exact, rtol=1e-12, atol=1e-14)
+    assert clock[-1] > 1e250
+    # Against another attractor (the fit's case: the drain heads elsewhere than x*).
+    S = 3.0
+    cut = lambda b, star: jnp.sum(jnp.minimum(L.line_drain_clock(line, b, x, star), S))  # noqa: E731
+    for star in (a, 0.01):
+        d = jax.grad(cut)(B, star)
+        fd = (cut(B + 1e-6, star) - cut(B - 1e-6, star)) / 2e-6
+        assert np.isfinite(float(d)) and abs(float(d) - float(fd)) < 1e-6 * max(1.0, abs(float(fd))), (star, d, fd)
