@@ -842,7 +842,7 @@ def growth_rate_ratio(line: ReactionLine, n, B):
     M, _ = line.mobility(n, B)
     C = cholesky_small(M)
     theta = _lowest_eigenvalue(C.T @ H @ C)
-    v = Q.T @ jnp.asarray(line.direction())
+    v = Q.T @ line.direction()
     rq = (v @ H @ v) / (v @ solve_spd_small(M, v))
     ok = (rq < -1e-12) & (theta < 0)
     return jnp.clip(jnp.where(ok, theta / jnp.where(ok, rq, -1.0), 1.0), 1.0, 100.0)
@@ -982,7 +982,7 @@ def _spun_down(model, line, node_sets, B, A_t_off, gamma):
 def _counted_and_widths(model, line, fresh_nodes, counted_nodes, B, use_spin_down):
     """(counted states, product-form precisions g, thinned by the spin-down in the low
     boxes, the fresh states, the thinning fresh/counted) from fresh and spun-down nodes."""
-    low = np.arange(line.N) != line.box
+    low = line.low_boxes()
     if line.invariant:
         fresh = jax.vmap(line.state)(fresh_nodes)
         counted = jax.vmap(line.state)(jnp.maximum(counted_nodes, MIN_FRACTION))
@@ -1005,7 +1005,7 @@ def _channel_nodes(model, line, law, B, S, P, clustered_start, node_log_scale, A
     `_return_fresh_nodes`' (counted, g, log weights, log weight read as uniform) of an escaped
     clustered start (else None); with `barrier` `barrier_occupation`'s (counted, g, log
     weights, log share) of a uniform start that stayed (else None)."""
-    low = np.arange(line.N) != line.box
+    low = line.low_boxes()
     path = None
     if line.invariant:
         kept, log_w = _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale, kept_lag)
@@ -1154,6 +1154,29 @@ class RunLaw(eqx.Module):
     floor: bool = eqx.field(static=True, default=False)
 
 
+def _per_channel(model, channels: Channels, fn, *per_channel_args):
+    """[fn(line_i, *(a[i] for a in per_channel_args)) for each channel i]. Channels whose
+    lines take the same code path (the same `invariant` flag) run as one computation
+    vmapped over their boxes: with unequal walls or in a row the channels are traced once
+    per path instead of once each (a row of 3 with one wall higher has three channels;
+    each one's escape, drain and spin-down was a full copy in the program)."""
+    out = [None] * len(channels.reps)
+    for invariant in sorted(set(channels.invariant)):
+        members = [i for i, flag in enumerate(channels.invariant) if flag == invariant]
+        if len(members) == 1:
+            i = members[0]
+            out[i] = fn(channels.line(model, i), *(a[i] for a in per_channel_args))
+            continue
+        boxes = jnp.asarray([channels.reps[i] for i in members])
+        stacked = [jax.tree.map(lambda *leaves: jnp.stack(leaves), *(a[i] for i in members))
+                   for a in per_channel_args]
+        batched = jax.vmap(lambda box, *args: fn(ReactionLine(model, box, invariant, channels.equal), *args))(
+            boxes, *stacked)
+        for k, i in enumerate(members):
+            out[i] = jax.tree.map(lambda leaf: leaf[k], batched)
+    return out
+
+
 def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamma, *,
             use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
             linear_noise: bool = True, escape_drain: bool = False, kept_lag: bool = False,
@@ -1167,7 +1190,8 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
     S = A_T
     sizes = channels.orbit_sizes()
     lines = [channels.line(model, i) for i in range(len(channels.reps))]
-    laws = [_channel_law(line, P, B, clustered_start, langer, ghost_phase, exit_drop) for line in lines]
+    laws = _per_channel(model, channels, lambda line: _channel_law(line, P, B, clustered_start, langer,
+                                                                   ghost_phase, exit_drop))
     # Cumulative hazards at S, per box of each channel; a uniform start's channels compete.
     log_H = [law.shape * (jnp.log(S) - law.log_scale) for law in laws]
     log_H_total = logsumexp(jnp.stack([jnp.log(float(m)) + h for m, h in zip(sizes, log_H)]))
@@ -1178,9 +1202,11 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
         return _pair_run_law(lines[0], laws[0], P, B, clustered_start, S, log_H[0], node_scales[0], A_t_off,
                              gamma, use_spin_down)
     tiny = 1e-300
-    parts = [_channel_nodes(model, line, law, B, S, P, clustered_start, scale, A_t_off, gamma, use_spin_down,
-                            linear_noise, kept_lag, escape_drain, barrier_nodes)
-             for line, law, scale in zip(lines, laws, node_scales)]
+    parts = _per_channel(model, channels,
+                         lambda line, law, scale: _channel_nodes(model, line, law, B, S, P, clustered_start, scale,
+                                                                 A_t_off, gamma, use_spin_down, linear_noise,
+                                                                 kept_lag, escape_drain, barrier_nodes),
+                         laws, node_scales)
     precision = (lambda g: lattice_precision(soft_floor_curvature(g), P)) if lattice else (lambda g: g)  # noqa: E731
     counted = [part[0] for part in parts]
     gs = [precision(part[1]) for part in parts]

@@ -81,13 +81,14 @@ def solve_spd_small(A, b):
 class ReactionLine(eqx.Module):
     """The line of box `box` of a `GranularModel` (see the module docstring).
 
-    `invariant` (static): the flow keeps the line (each box's stabiliser in the wall
-    graph's symmetry group moves every other box onto every other, as in the pair and the
-    ring of 3). `equal` (static): all walls have the same factor on B, so the product-form
-    potential is exact."""
+    `box`: a Python int, or a traced integer when the likelihood runs the lines of
+    several boxes as one vmapped computation. `invariant` (static): the flow keeps the
+    line (each box's stabiliser in the wall graph's symmetry group moves every other box
+    onto every other, as in the pair and the ring of 3). `equal` (static): all walls have
+    the same factor on B, so the product-form potential is exact."""
 
     model: GranularModel
-    box: int = eqx.field(static=True)
+    box: int | jax.Array
     invariant: bool = eqx.field(static=True)
     equal: bool = eqx.field(static=True)
 
@@ -105,10 +106,12 @@ class ReactionLine(eqx.Module):
         return jnp.full((self.N,), x).at[self.box].set(1 - (self.N - 1) * x)
 
     def direction(self):
-        """v = dn/dx (host constant)."""
-        v = np.ones(self.N)
-        v[self.box] = -(self.N - 1)
-        return v
+        """v = dn/dx: -(N-1) at the box, 1 elsewhere."""
+        return jnp.ones(self.N).at[self.box].set(-(self.N - 1.0))
+
+    def low_boxes(self):
+        """(N,) bool: the boxes other than the line's own."""
+        return jnp.arange(self.N) != self.box
 
     def F(self, n, B):
         """The flux law at the nominal B (the walls' factors are the model's business)."""
@@ -140,7 +143,7 @@ class ReactionLine(eqx.Module):
         tangent basis (fractions floored, so that the logarithmic means stay finite)."""
         n = self.state(jnp.maximum(x, MIN_FRACTION))
         M_t, flow_t = self.mobility(n, B)
-        v_t = jnp.asarray(tangent_basis(self.N).T @ self.direction())
+        v_t = jnp.asarray(tangent_basis(self.N)).T @ self.direction()
         return solve_spd_small(M_t, v_t), v_t, flow_t
 
     def diffusivity(self, x, B):
