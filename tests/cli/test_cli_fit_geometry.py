@@ -48,7 +48,7 @@ def test_geometry_errors_are_one_line(files, key, extra, message):
     assert message in lines[0], lines[0]
 
 
-@pytest.mark.slow(seconds=320)
+@pytest.mark.slow(seconds=160)
 def test_fit_with_unequal_walls_end_to_end(tmp_path):
     # A row of 3 whose second wall is 20% higher, simulated by the exact jump process: the
     # fit runs on those walls, reports them, and flags the transitions it cannot compute

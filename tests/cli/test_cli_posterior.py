@@ -34,7 +34,7 @@ def test_design_needs_runs():
     assert status == 2 and "--runs" in err
 
 
-@pytest.mark.slow(seconds=220)
+@pytest.mark.slow(seconds=120)
 def test_a_step_size_far_too_large_is_refused_with_status_3():
     # kappa and beta free, 2 chains, like the JSON check below: run in the same process
     # after this one, it finds the fit's compiled likelihood ready.
@@ -47,7 +47,7 @@ def test_a_step_size_far_too_large_is_refused_with_status_3():
     assert "divergent transition" in lines[0]
 
 
-@pytest.mark.slow(seconds=350)
+@pytest.mark.slow(seconds=260)
 def test_posterior_json_and_plot(tmp_path):
     # The command line's wiring (JSON, plot, exit status) on a short run of kappa and beta
     # only (rate and spin-down at their start values): 2 chains x 400 draws after 120

@@ -256,7 +256,7 @@ def test_steep_law_gives_finite_gradients_at_an_empty_box():
         assert float(g) == pytest.approx(float(g_ref), rel=1e-8), ref
 
 
-@pytest.mark.slow(seconds=270)
+@pytest.mark.slow(seconds=230)
 def test_user_law_recovered_and_redundant_parameter_detected():
     # Known truth: exact jump-process data with SoftWall(c = 0.6) (experiments/fit_user_flux.py).
     import fit_user_flux as exp
