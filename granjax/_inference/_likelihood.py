@@ -1189,7 +1189,9 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
     P = jnp.asarray(P, dtype=jnp.float64)
     S = A_T
     sizes = channels.orbit_sizes()
-    lines = [channels.line(model, i) for i in range(len(channels.reps))]
+    # (Each channel's own line is built inside `_per_channel`; the first one also
+    # serves the pair's closed forms and the uniform state's precision.)
+    first_line = channels.line(model, 0)
     laws = _per_channel(model, channels, lambda line: _channel_law(line, P, B, clustered_start, langer,
                                                                    ghost_phase, exit_drop))
     # Cumulative hazards at S, per box of each channel; a uniform start's channels compete.
@@ -1199,7 +1201,7 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
     # hazard (taken with the channel's shape); a clustered start's is its own channel's.
     node_scales = [jnp.where(clustered_start, law.log_scale, jnp.log(S) - log_H_total / law.shape) for law in laws]
     if N == 2:
-        return _pair_run_law(lines[0], laws[0], P, B, clustered_start, S, log_H[0], node_scales[0], A_t_off,
+        return _pair_run_law(first_line, laws[0], P, B, clustered_start, S, log_H[0], node_scales[0], A_t_off,
                              gamma, use_spin_down)
     tiny = 1e-300
     parts = _per_channel(model, channels,
@@ -1241,10 +1243,10 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
         log_p_uniform=jnp.log(jnp.maximum(p_stayed, tiny)), log_p_box=jnp.log(jnp.maximum(p_box, tiny)),
         log_p_escaped=jnp.log(jnp.maximum(-jnp.expm1(-H), tiny)), log_p_kept=jnp.log(jnp.maximum(jnp.exp(-H), tiny)),
         counted=tuple(counted), g=tuple(gs), log_w=tuple(log_ws),
-        uniform_precision=uniform_precision(lines[0], channels, B, A_t_off, gamma, use_spin_down),
+        uniform_precision=uniform_precision(first_line, channels, B, A_t_off, gamma, use_spin_down),
         returned=tuple(r[0] for r in returned), g_returned=tuple(precision(r[1]) for r in returned),
         log_w_returned=tuple(r[2] for r in returned),
-        log_returned_uniform=(jnp.stack(log_returned_uniform) if escape_drain else jnp.zeros(len(lines))),
+        log_returned_uniform=(jnp.stack(log_returned_uniform) if escape_drain else jnp.zeros(len(channels.reps))),
         x_well=jnp.asarray(0.0), log_Z=jnp.asarray(0.0),
         barrier=tuple(b[0] for b in stayed), g_barrier=tuple(precision(b[1]) for b in stayed),
         log_w_barrier=tuple(b[2] for b in stayed), log_barrier_share=log_barrier_share,
