@@ -756,22 +756,57 @@ GENERAL_SPIN_DOWN_STRIDE = SPIN_DOWN_STRIDE  # spin-down anchors of the full-ODE
 # moves the ring of 3's run log-likelihoods by up to 0.22 against the 1-D path, stride 7 by 0.02)
 
 
+RK4_STABLE_STEP = 2.5  # |lambda| dt: classical RK4 is stable on the negative real axis up to 2.785
+MAX_DRAIN_SUBSTEPS = 512  # RK4 substeps per stored step: S up to ~128 * 512 * 2.5 / |lambda|max
+STIFFNESS_GRID = 129  # fractions in [0, 1] on which |F'| is maximised for the stiffness bound
+MASS_TOLERANCE = 1e-6  # an RK4 drain conserves beads to rounding (clipping a box at 0 adds ~1e-12)
+
+
+def flow_stiffness_bound(model, B):
+    r"""A bound on the modulus of every eigenvalue of the flow's Jacobian on the simplex,
+    from Gershgorin's discs: row k of J has $|J_{kk}| + \sum_j |J_{kj}| =
+    \sum_{w=(k,j)} (|F_w'(n_k)| + |F_w'(n_j)|) \le 2 d_{max} \max_{w,n} |F'(n; c_w B)|$,
+    with $d_{max}$ the most walls of any box and the maximum over STIFFNESS_GRID fractions
+    in [0, 1] and every wall factor (at unit rate, the likelihood's time unit)."""
+    N = model.n_boxes
+    degree = int(np.max(np.sum(np.abs(model.topology.incidence), axis=1)))
+    B_wall = B * jnp.asarray(model.topology.wall_factors)
+    n = jnp.broadcast_to(jnp.linspace(0.0, 1.0, STIFFNESS_GRID)[:, None], (STIFFNESS_GRID, B_wall.shape[0]))
+    _, slope = jax.jvp(lambda x: model.flux(x, B_wall, N), (n,), (jnp.ones_like(n),))
+    return 2.0 * degree * jnp.max(jnp.abs(slope))
+
+
 def drain_path(model, n0, B, S, steps: int = DRAIN_STEPS):
     """The full mean-field flow from n0 for model time S: (steps + 1, N) states at the
-    times k S / steps (classical RK4, fixed steps, so every parameter enters smoothly)."""
+    times k S / steps (classical RK4, fixed steps, so every parameter enters smoothly).
+
+    Each stored step takes as many equal RK4 substeps as stability needs (|lambda| h <=
+    RK4_STABLE_STEP with `flow_stiffness_bound`; one at the usual S ~ 100, and then
+    exactly the single step of S / steps): a long run (S = 2400: 19-unit steps) would
+    otherwise blow up into states off the simplex that clipping alone cannot mend. A
+    path whose bead total still drifts (a law too stiff for MAX_DRAIN_SUBSTEPS) is
+    returned as NaN: a failed drain is flagged, not passed on as counts."""
     dt = S / steps
     f = lambda n: model.vector_field(n, B)  # noqa: E731
+    bound = jax.lax.stop_gradient(flow_stiffness_bound(model, B))
+    substeps = jnp.clip(jnp.ceil(jax.lax.stop_gradient(dt) * bound / RK4_STABLE_STEP), 1.0, MAX_DRAIN_SUBSTEPS)
+    h = dt / substeps
+
+    def rk4(_, n):
+        k1 = f(n)
+        k2 = f(n + h / 2 * k1)
+        k3 = f(n + h / 2 * k2)
+        k4 = f(n + h * k3)
+        return jnp.clip(n + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4), 0.0, 1.0)
 
     def step(n, _):
-        k1 = f(n)
-        k2 = f(n + dt / 2 * k1)
-        k3 = f(n + dt / 2 * k2)
-        k4 = f(n + dt * k3)
-        out = jnp.clip(n + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4), 0.0, 1.0)
+        out = jax.lax.fori_loop(0, substeps.astype(jnp.int32), rk4, n)
         return out, out
 
     _, path = jax.lax.scan(step, n0, None, length=steps)
-    return jnp.concatenate([n0[None], path])
+    path = jnp.concatenate([n0[None], path])
+    conserved = jnp.abs(jnp.sum(path[-1]) - jnp.sum(n0)) <= MASS_TOLERANCE
+    return jnp.where(conserved, path, jnp.nan)
 
 
 LINEAR_NOISE_STRIDE = 4  # the covariance steps over every 4th state of the 128-step drain:

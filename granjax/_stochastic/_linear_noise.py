@@ -41,6 +41,8 @@ def noise_matrix(model, n, B):
 
 
 SQUARINGS = 5  # exp(M) = T4(M / 32)^32: |M|/32 <~ 0.3 on the likelihood's steps (dt <~ 9), 1e-5 relative
+VAN_LOAN_NORM = 9.6  # |M|_1 above which `linear_noise_step` halves its step (32 x 0.3, as above)
+MAX_HALVINGS = 60.0  # |M|_1 up to ~1e19: far past any drain
 
 
 def _expm_taylor(M):
@@ -79,9 +81,25 @@ def linear_noise_covariance(model, path, B, duration, C0=None):
 def linear_noise_step(C, J, D, dt):
     r"""C after model time dt of $\dot C = J C + C J^\top + D$ with J and D frozen: the exact
     solution by Van Loan's block exponential (`linear_noise_covariance`), symmetrised.
-    Any square size (box space, or a tangent basis). Pure; jit/vmap/grad safe."""
+    Any square size (box space, or a tangent basis). Pure; jit/vmap/grad safe.
+
+    The block exponential holds $e^{-J\Delta t}$, which grows where the flow decays: past
+    $\|M\|_1 \approx$ VAN_LOAN_NORM its rounding swamps the decaying half (a long drain's
+    covariance came out negative). The step is then halved k times until it is not, and the
+    halves composed, $(\Phi, Q) \to (\Phi^2, \Phi Q \Phi^\top + Q)$, which multiplies
+    decaying factors only (k = 0, the usual case, is the single exponential)."""
     N = C.shape[-1]
-    F = _expm_taylor(jnp.block([[-J, D], [jnp.zeros_like(J), J.T]]) * dt)
+    M = jnp.block([[-J, D], [jnp.zeros_like(J), J.T]]) * dt
+    norm = jax.lax.stop_gradient(jnp.max(jnp.sum(jnp.abs(M), axis=0)))
+    halvings = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / VAN_LOAN_NORM)), 0.0, MAX_HALVINGS)
+    F = _expm_taylor(M * 2.0**-halvings)
     Phi = F[N:, N:].T
-    C = Phi @ C @ Phi.T + Phi @ F[:N, N:]
+    Q = Phi @ F[:N, N:]
+
+    def double(_, step):
+        Phi, Q = step
+        return Phi @ Phi, Phi @ Q @ Phi.T + Q
+
+    Phi, Q = jax.lax.fori_loop(0, halvings.astype(jnp.int32), double, (Phi, Q))
+    C = Phi @ C @ Phi.T + Q
     return 0.5 * (C + C.T)

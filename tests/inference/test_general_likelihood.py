@@ -294,6 +294,28 @@ def test_unequal_walls_every_channel_has_its_cluster_and_a_finite_run_law():
         assert not np.any(np.isnan(np.asarray(log_w)))
 
 
+@pytest.mark.slow(seconds=60)  # a row of 4's run law (~40 s to compile)
+def test_a_long_run_counts_states_on_the_simplex_and_has_a_finite_likelihood():
+    # A fast flux (40 events a second) over a 120 s run is S = 4800 model time units: the
+    # drain's 128 stored steps are 37.5 units each. Before the drain took substeps, a row
+    # of 4's clustered start at B = 0.356 (below the fold: it dissolves) was counted at
+    # states such as [0.15, 1, 0, 1] (three boxes' worth of beads) and its likelihood was
+    # NaN. Every counted state of every node must be on the simplex, the end of the kept
+    # node at the uniform state (the only stable state there), the log-likelihood finite.
+    model = gj.GranularModel(gj.Topology.row(4), gj.EggersFlux(A=1.0))
+    ch = Channels.of(model.topology)
+    counts = jnp.asarray([516.0, 31.0, 30.0, 23.0])
+    law = jax.jit(lambda B, S: L.run_law(model, ch, 600.0, B, True, S, 0.0061, 2.0))(0.356, 4800.0)
+    for counted, log_w in zip(law.counted, law.log_w):
+        counted = np.asarray(counted)
+        np.testing.assert_allclose(counted.sum(axis=-1), 1.0, atol=1e-9)
+        assert counted.min() >= 0.0 and counted.max() <= 1.0
+        np.testing.assert_allclose(counted[-1], 0.25, atol=1e-6)
+        assert not np.any(np.isnan(np.asarray(log_w)))
+    value = L.log_counts_under(law, model, ch, counts, jnp.asarray(0))
+    assert np.isfinite(float(value))
+
+
 def test_force_along_a_line_is_minus_the_potentials_slope_and_has_the_rates_sign():
     # With equal walls the force h/D along the line is -dPhi/dx of the product form,
     # (N-1)(ln F(high) - ln F(x)) (Eggers: ln F = 2 ln n - N^2 B n^2). With unequal walls

@@ -208,3 +208,86 @@ def test_linear_noise_step_is_the_exact_frozen_solution_under_jit_vmap_and_grad(
     trace = lambda h: jnp.trace(linear_noise_step(jnp.asarray(C0), jnp.asarray(J), jnp.asarray(D), h))  # noqa: E731
     fd = (trace(dt + 1e-6) - trace(dt - 1e-6)) / 2e-6
     np.testing.assert_allclose(float(jax.grad(trace)(dt)), float(fd), rtol=1e-6)
+
+
+@pytest.mark.parametrize("dt", [12.0, 60.0, 400.0])
+def test_linear_noise_step_stays_exact_on_steps_far_past_the_van_loan_range(dt):
+    # A long run's covariance steps are S / 32 (75 model time units at S = 2400). Van
+    # Loan's block exponential there is dominated by e^{-J dt} (e^{+200}); its rounding
+    # gave negative variances. Reference: the same frozen solution, e^{J dt} C0 e^{J^T dt}
+    # plus the noise integral, by scipy's expm and Gauss-Legendre on [0, dt] split into
+    # unit cells (the integrand decays like e^{-2 s}); at dt = 400 it is the stationary
+    # Lyapunov solution of J C + C J^T + D = 0.
+    from granjax.stochastic import linear_noise_step
+
+    rng = np.random.default_rng(5)
+    J = -np.diag([1.0, 1.8, 2.6]) + 0.2 * rng.standard_normal((3, 3))
+    R = rng.standard_normal((3, 3))
+    D, C0 = R @ R.T, np.eye(3) * 0.2
+    s, w = np.polynomial.legendre.leggauss(40)
+    integral = np.zeros((3, 3))
+    for a in np.arange(0.0, min(dt, 40.0)):
+        for sk, wk in zip(a + 0.5 * (s + 1), 0.5 * w):
+            E = scipy.linalg.expm(J * sk)
+            integral += wk * E @ D @ E.T
+    E = scipy.linalg.expm(J * dt)
+    reference = E @ C0 @ E.T + integral
+    if dt == 400.0:
+        np.testing.assert_allclose(reference, scipy.linalg.solve_continuous_lyapunov(J, -D), rtol=1e-10)
+    step = jax.jit(linear_noise_step)
+    C = np.asarray(step(jnp.asarray(C0), jnp.asarray(J), jnp.asarray(D), dt))
+    np.testing.assert_allclose(C, reference, rtol=1e-5)
+    assert np.all(np.linalg.eigvalsh(C) > 0)
+    # Differentiable through the halvings (their count is piecewise constant in dt): the
+    # derivative in dt is the equation itself, d tr C / dt = tr(J C + C J^T + D), to the
+    # scheme's accuracy (Taylor's T4 on each piece: ~1e-5 of C, ~1e-8 of tr C per unit time
+    # at rest).
+    trace = lambda h: jnp.trace(linear_noise_step(jnp.asarray(C0), jnp.asarray(J), jnp.asarray(D), h))  # noqa: E731
+    rate = np.trace(J @ reference + reference @ J.T + D)
+    np.testing.assert_allclose(float(jax.grad(trace)(dt)), rate, rtol=1e-4, atol=1e-7 * np.trace(reference))
+
+
+def test_a_long_drain_stays_on_the_simplex_and_reaches_the_stationary_covariance():
+    # A row of 4 at B = 0.3 (only the uniform state is stable) shaken for S = 2400 model
+    # time units (e.g. 40 flux events a second for 60 s): stored steps of 18.75 units,
+    # far past RK4's stability (|lambda| dt < 2.8). The drain from a full end box must
+    # follow an independent adaptive integrator (scipy's DOP853 at rtol 1e-11) at every
+    # stored time (to the accuracy of the usual S = 120 drain's 0.94-unit steps during the
+    # cluster's fast dissolution, 1e-9 at the end), stay on the simplex, and its linear
+    # noise covariance must be the
+    # stationary Lyapunov solution at the uniform state (scipy, on the tangent space).
+    # Before the drain took substeps it ended at [1, 0, 1, 0]: two boxes full.
+    import scipy.integrate
+
+    model = gj.GranularModel(gj.Topology.row(4), gj.EggersFlux(A=1.0))
+    B, S = 0.3, 2400.0
+    n0 = model.clustered_state(0)
+    path = np.asarray(L.drain_path(model, n0, B, S))
+    ts = np.linspace(0.0, S, path.shape[0])
+    field = jax.jit(lambda n: model.vector_field(n, B))
+    sol = scipy.integrate.solve_ivp(lambda t, n: np.asarray(field(jnp.asarray(n))), (0.0, S), np.asarray(n0),
+                                    method="DOP853", t_eval=ts, rtol=1e-11, atol=1e-13)
+    reference = sol.y.T
+    np.testing.assert_allclose(path, reference, atol=5e-4)
+    np.testing.assert_allclose(path[-1], reference[-1], atol=1e-9)
+    np.testing.assert_allclose(path.sum(axis=1), 1.0, atol=1e-12)
+    assert path.min() >= 0.0 and path.max() <= 1.0
+    C = np.asarray(linear_noise_covariance(model, jnp.asarray(path[::L.LINEAR_NOISE_STRIDE]), B, S))
+    n = np.full(4, 0.25)
+    Q = tangent_basis(4)
+    J = np.asarray(jax.jacfwd(model.vector_field)(jnp.asarray(n), B))
+    D = np.asarray(noise_matrix(model, jnp.asarray(n), B))
+    lyapunov = Q @ scipy.linalg.solve_continuous_lyapunov(Q.T @ J @ Q, -Q.T @ D @ Q) @ Q.T
+    np.testing.assert_allclose(C, lyapunov, rtol=1e-5, atol=1e-12)
+
+
+def test_a_drain_too_stiff_for_its_steps_is_flagged_not_clipped_into_counts():
+    # A flux a million times faster at unit rate needs ~4e5 RK4 substeps per stored
+    # step; past MAX_DRAIN_SUBSTEPS the steps blow up, and clipping alone would hand on
+    # states that are not on the simplex. The path must come back NaN (the run's
+    # likelihood is then non-finite and the fit says so), and a law within reach must not.
+    stiff = gj.GranularModel(gj.Topology.row(3), gj.EggersFlux(A=1e6))
+    assert np.all(np.isnan(np.asarray(L.drain_path(stiff, stiff.clustered_state(0), 0.5, 120.0))))
+    mild = gj.GranularModel(gj.Topology.row(3), gj.EggersFlux(A=1e2))
+    path = np.asarray(L.drain_path(mild, mild.clustered_state(0), 0.5, 120.0))
+    np.testing.assert_allclose(path[-1], 1 / 3, atol=1e-9)
