@@ -129,20 +129,40 @@ class ReactionLine(eqx.Module):
         r"""Where the uniform state loses stability with equal walls, F'(1/N) = 0."""
         return self.flux.uniform_instability_B(self.N)
 
-    def mobility(self, n, B):
-        """(M_t, flow_t): the mobility and the flow in the tangent basis, at state n."""
+    def wall_fluxes(self, x, B):
+        """`GranularModel.wall_fluxes` at n(x), with the law evaluated at the line's two
+        fractions only (the box's 1 - (N-1) x and the others' x; with equal walls at one
+        B), not at both ends of every wall: the flux is inside every step of the drains'
+        loops and every derivative, and a ring of 4 has 8 wall ends."""
+        N = self.N
+        x = jnp.asarray(x, jnp.float64)
+        walls = np.asarray(self.model.topology.walls)
+        factors = self.model.topology.wall_factors
+        fractions = jnp.stack([1 - (N - 1) * x, x])
+        if self.equal:
+            F_high, F_low = self.flux(fractions, B * factors[0], N)
+        else:
+            both = self.flux(fractions[:, None], (B * factors)[None, :], N)
+            F_high, F_low = both[0], both[1]
+        return (jnp.where(walls[:, 0] == self.box, F_high, F_low),
+                jnp.where(walls[:, 1] == self.box, F_high, F_low))
+
+    def _tangent_mobility(self, out_i, out_j):
+        # The mobility and the flow (as `GranularModel.vector_field`) from the wall fluxes.
         Q = jnp.asarray(tangent_basis(self.N))
-        out_i, out_j = self.model.wall_fluxes(n, B)
         weights = logarithmic_mean(jnp.maximum(out_i, 1e-300), jnp.maximum(out_j, 1e-300))
         D = jnp.asarray(self.model.topology.incidence)
         M = (D * weights) @ D.T
-        return Q.T @ M @ Q, Q.T @ self.model.vector_field(n, B)
+        return Q.T @ M @ Q, Q.T @ (-D @ (out_i - out_j))
+
+    def mobility(self, n, B):
+        """(M_t, flow_t): the mobility and the flow in the tangent basis, at state n."""
+        return self._tangent_mobility(*self.model.wall_fluxes(n, B))
 
     def _projection(self, x, B):
         """(w, v_t, flow_t) at n(x): w = M⁺v, the line's direction v and the flow, in the
         tangent basis (fractions floored, so that the logarithmic means stay finite)."""
-        n = self.state(jnp.maximum(x, MIN_FRACTION))
-        M_t, flow_t = self.mobility(n, B)
+        M_t, flow_t = self._tangent_mobility(*self.wall_fluxes(jnp.maximum(x, MIN_FRACTION), B))
         v_t = jnp.asarray(tangent_basis(self.N)).T @ self.direction()
         return solve_spd_small(M_t, v_t), v_t, flow_t
 
@@ -156,7 +176,8 @@ class ReactionLine(eqx.Module):
         the constrained projection D vᵀM⁺ṅ otherwise."""
         if self.invariant:
             low = (self.box + 1) % self.N
-            return self.model.vector_field(self.state(x), B)[low]
+            out_i, out_j = self.wall_fluxes(x, B)
+            return (-jnp.asarray(self.model.topology.incidence) @ (out_i - out_j))[low]
         w, v_t, flow_t = self._projection(x, B)
         return (w @ flow_t) / (w @ v_t)
 
