@@ -27,6 +27,8 @@ on lines a mirror symmetry keeps, and an approximation elsewhere.
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -76,6 +78,48 @@ def solve_spd_small(A, b):
     for i in reversed(range(n)):
         x[i] = (y[i] - sum(L[k, i] * x[k] for k in range(i + 1, n))) / L[i, i]
     return jnp.stack(x)
+
+
+@functools.lru_cache(maxsize=None)
+def box_wall_pencil(walls: tuple[tuple[int, int], ...], N: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    r"""The mobility's shape on every box's line with equal walls, as a pencil.
+
+    At n(x) with equal walls a wall between two low boxes has the weight $\Lambda(F_x, F_x)
+    = F_x$ and a wall of the box $a = \Lambda(F_{high}, F_x)$, so on the tangent space
+    $M = a\,L_b + F_x\,L_r = F_x L + (a - F_x) L_b$ (L the wall graph's Laplacian, $L_b$
+    that of the box's own walls). With $L_b V = L V \mathrm{diag}(\mu)$, $V^\top L V = I$:
+    $M^{-1} = V \mathrm{diag}(1/(F_x + (a - F_x)\mu))\,V^\top$. The flow at n(x) is
+    $(F_{high} - F_x)\,\varphi$ (only the box's walls carry a net flux), so both
+    projections are sums over the pencil's modes:
+    $v^\top M^{-1} v = \sum_i u_i^2/d_i$, $v^\top M^{-1}\dot n = (F_{high} - F_x) \sum_i u_i z_i/d_i$,
+    $d_i = F_x + (a - F_x)\mu_i$, $u = V^\top v$, $z = V^\top \varphi$ (tangent basis). Returns
+    (mu, u, z), each (N, N-1), one row per box, in numpy (the wall graph is static)."""
+    Q = tangent_basis(N)
+    D = np.zeros((N, len(walls)))
+    for w, (i, j) in enumerate(walls):
+        D[i, w], D[j, w] = 1.0, -1.0
+    L_t = Q.T @ D @ D.T @ Q
+    # L_t = C C^T; the symmetric problem C^-1 L_b C^-T y = mu y, V = C^-T Y.
+    C = np.linalg.cholesky(L_t)
+    C_inv = np.linalg.inv(C)
+    mus, us, zs = [], [], []
+    for box in range(N):
+        own = [w for w, wall in enumerate(walls) if box in wall]
+        Lb_t = Q.T @ D[:, own] @ D[:, own].T @ Q
+        mu, Y = np.linalg.eigh(C_inv @ Lb_t @ C_inv.T)
+        # The directions the box's walls do not touch have mu = 0 exactly; rounding's 1e-17
+        # would give them a weight a * 1e-17, far above F_x of a nearly empty box.
+        null = np.abs(mu) < 1e-10
+        V = C_inv.T @ Y
+        v = np.ones(N)
+        v[box] = -(N - 1.0)
+        sign = np.array([1.0 if i == box else -1.0 if j == box else 0.0 for i, j in walls])
+        phi = -D @ sign
+        # ... and the flow has no component on them (phi is in the range of L_b): exact
+        # zeros, where rounding's would be divided by F_x.
+        mus.append(np.where(null, 0.0, mu)), us.append(V.T @ (Q.T @ v))
+        zs.append(np.where(null, 0.0, V.T @ (Q.T @ phi)))
+    return np.stack(mus), np.stack(us), np.stack(zs)
 
 
 class ReactionLine(eqx.Module):
@@ -129,47 +173,68 @@ class ReactionLine(eqx.Module):
         r"""Where the uniform state loses stability with equal walls, F'(1/N) = 0."""
         return self.flux.uniform_instability_B(self.N)
 
+    def _line_fluxes(self, x, B):
+        # (F at the box's fraction 1 - (N-1) x, F at the others' x): scalars with equal
+        # walls (one B), else one per wall (its own factor on B).
+        N = self.N
+        x = jnp.asarray(x, jnp.float64)
+        fractions = jnp.stack([1 - (N - 1) * x, x])
+        factors = self.model.topology.wall_factors
+        if self.equal:
+            F_high, F_low = self.flux(fractions, B * factors[0], N)
+            return F_high, F_low
+        both = self.flux(fractions[:, None], (B * factors)[None, :], N)
+        return both[0], both[1]
+
+    def _walls_from(self, F_high, F_low):
+        walls = np.asarray(self.model.topology.walls)
+        return (jnp.where(walls[:, 0] == self.box, F_high, F_low),
+                jnp.where(walls[:, 1] == self.box, F_high, F_low))
+
     def wall_fluxes(self, x, B):
         """`GranularModel.wall_fluxes` at n(x), with the law evaluated at the line's two
         fractions only (the box's 1 - (N-1) x and the others' x; with equal walls at one
         B), not at both ends of every wall: the flux is inside every step of the drains'
         loops and every derivative, and a ring of 4 has 8 wall ends."""
-        N = self.N
-        x = jnp.asarray(x, jnp.float64)
-        walls = np.asarray(self.model.topology.walls)
-        factors = self.model.topology.wall_factors
-        fractions = jnp.stack([1 - (N - 1) * x, x])
-        if self.equal:
-            F_high, F_low = self.flux(fractions, B * factors[0], N)
-        else:
-            both = self.flux(fractions[:, None], (B * factors)[None, :], N)
-            F_high, F_low = both[0], both[1]
-        return (jnp.where(walls[:, 0] == self.box, F_high, F_low),
-                jnp.where(walls[:, 1] == self.box, F_high, F_low))
+        return self._walls_from(*self._line_fluxes(x, B))
+
+    def _tangent_flow(self, out_i, out_j):
+        # `GranularModel.vector_field` from the wall fluxes, in the tangent basis.
+        D = jnp.asarray(self.model.topology.incidence)
+        return jnp.asarray(tangent_basis(self.N)).T @ (-D @ (out_i - out_j))
 
     def _tangent_mobility(self, out_i, out_j):
-        # The mobility and the flow (as `GranularModel.vector_field`) from the wall fluxes.
+        # The mobility and the flow in the tangent basis, from the wall fluxes.
         Q = jnp.asarray(tangent_basis(self.N))
         weights = logarithmic_mean(jnp.maximum(out_i, 1e-300), jnp.maximum(out_j, 1e-300))
         D = jnp.asarray(self.model.topology.incidence)
-        M = (D * weights) @ D.T
-        return Q.T @ M @ Q, Q.T @ (-D @ (out_i - out_j))
+        return Q.T @ ((D * weights) @ D.T) @ Q, self._tangent_flow(out_i, out_j)
 
     def mobility(self, n, B):
         """(M_t, flow_t): the mobility and the flow in the tangent basis, at state n."""
         return self._tangent_mobility(*self.model.wall_fluxes(n, B))
 
-    def _projection(self, x, B):
-        """(w, v_t, flow_t) at n(x): w = M⁺v, the line's direction v and the flow, in the
-        tangent basis (fractions floored, so that the logarithmic means stay finite)."""
-        M_t, flow_t = self._tangent_mobility(*self.wall_fluxes(jnp.maximum(x, MIN_FRACTION), B))
-        v_t = jnp.asarray(tangent_basis(self.N)).T @ self.direction()
-        return solve_spd_small(M_t, v_t), v_t, flow_t
+    def _projections(self, x, B):
+        r"""$(v^\top M^{+} v,\ v^\top M^{+}\dot n)$ at n(x), in the tangent basis (fractions
+        floored, so that the logarithmic means stay finite)."""
+        F_high, F_low = self._line_fluxes(jnp.maximum(x, MIN_FRACTION), B)
+        if not self.equal:
+            M_t, flow_t = self._tangent_mobility(*self._walls_from(F_high, F_low))
+            v_t = jnp.asarray(tangent_basis(self.N)).T @ self.direction()
+            w = solve_spd_small(M_t, v_t)
+            return w @ v_t, w @ flow_t
+        # Equal walls: sums over the modes of `box_wall_pencil`, where a Cholesky factor sat
+        # in every step of the drains' loops (and, for a nearly empty box, lost the modes
+        # the box's walls do not touch to rounding).
+        mu, u, z = (jnp.asarray(a)[self.box] for a in box_wall_pencil(self.model.topology.walls, self.N))
+        F_low = jnp.maximum(F_low, 1e-300)
+        a = logarithmic_mean(jnp.maximum(F_high, 1e-300), F_low)
+        d = F_low + (a - F_low) * mu
+        return jnp.sum(u * u / d), (F_high - F_low) * jnp.sum(u * z / d)
 
     def diffusivity(self, x, B):
         r"""$D(x) = 1/(v^\top M^{+} v)$, the mobility of motion along the line."""
-        w, v_t, _ = self._projection(x, B)
-        return 1.0 / (v_t @ w)
+        return 1.0 / self._projections(x, B)[0]
 
     def h(self, x, B):
         """dx/dt along the line: the flow's low-box component where the line is invariant,
@@ -178,14 +243,13 @@ class ReactionLine(eqx.Module):
             low = (self.box + 1) % self.N
             out_i, out_j = self.wall_fluxes(x, B)
             return (-jnp.asarray(self.model.topology.incidence) @ (out_i - out_j))[low]
-        w, v_t, flow_t = self._projection(x, B)
-        return (w @ flow_t) / (w @ v_t)
+        along, driven = self._projections(x, B)
+        return driven / along
 
     def force(self, x, B):
         r"""$h/D = v^\top M^{+}\dot n$, the force along the line ($-\Phi'(x)$ with equal
         walls): the drift without the mobility, which vanishes with the low boxes."""
-        w, _, flow_t = self._projection(x, B)
-        return w @ flow_t
+        return self._projections(x, B)[1]
 
     def root_function(self, x, B):
         """A function with the sign and the roots of h (the line's equilibria), cheap to

@@ -316,6 +316,71 @@ def test_a_long_run_counts_states_on_the_simplex_and_has_a_finite_likelihood():
     assert np.isfinite(float(value))
 
 
+@pytest.mark.parametrize("topology", [gj.Topology.cyclic(3), gj.Topology.cyclic(4), gj.Topology.row(4),
+                                      gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.2], name="row")],
+                         ids=["ring3", "ring4", "row4", "row3_high"])
+def test_line_wall_fluxes_are_the_models_at_the_line_state(topology):
+    # The line evaluates the law at its two fractions only; the wall fluxes (and the
+    # flow built from them) must be the model's at n(x), to the last bit.
+    model = gj.GranularModel(topology, gj.PowerFlux(alpha=2.0, beta=2.1))
+    ch = Channels.of(topology)
+    for i in range(len(ch.reps)):
+        line = ch.line(model, i)
+        for x in (1e-9, 0.05, 1 / topology.n_boxes, 0.4):
+            for u, v in zip(line.wall_fluxes(x, 0.8), model.wall_fluxes(line.state(x), 0.8)):
+                np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
+
+
+@pytest.mark.parametrize("topology", [gj.Topology.cyclic(4), gj.Topology.row(3), gj.Topology.row(4),
+                                      gj.Topology.cyclic(6)], ids=["ring4", "row3", "row4", "ring6"])
+def test_line_drift_and_mobility_are_exact_for_a_nearly_empty_box(topology):
+    # h = v^T M^-1 n_dot / v^T M^-1 v and D = 1/(v^T M^-1 v) against the same algebra in
+    # 80-digit arithmetic (mpmath) from the model's wall fluxes at n(x). Where the low
+    # boxes are nearly empty, M mixes the box's walls' weights (~1e-2) with the low-low
+    # walls' F(x) (~1e-24 at x = 1e-12): a Cholesky solve of it in double was off by up to
+    # 1e4 relative; the pencil sums (`box_wall_pencil`) must be exact to rounding.
+    import mpmath
+
+    from granjax._inference._reaction import logarithmic_mean
+
+    mpmath.mp.dps = 80
+    N = topology.n_boxes
+    model = gj.GranularModel(topology, gj.PowerFlux(alpha=2.0, beta=2.1))
+    ch = Channels.of(topology)
+    D = np.asarray(topology.incidence)
+    xs = jnp.asarray([1e-12, 1e-9, 1e-6, 0.01, 0.1, 1 / N - 1e-3, 1 / N + 0.01])
+    for i in range(len(ch.reps)):
+        line, box = ch.line(model, i), ch.reps[i]
+        for B in (0.5, 0.9):
+            h = np.asarray(jax.vmap(lambda x: line.h(x, B))(xs))
+            diff = np.asarray(jax.vmap(lambda x: line.diffusivity(x, B))(xs))
+            for k, x in enumerate(np.asarray(xs)):
+                out_i, out_j = model.wall_fluxes(line.state(x), B)
+                weights = np.asarray(logarithmic_mean(out_i, out_j))
+                net = [mpmath.mpf(float(a)) - mpmath.mpf(float(b)) for a, b in zip(np.asarray(out_i), np.asarray(out_j))]
+                M = mpmath.matrix(N, N)
+                for w in range(D.shape[1]):
+                    for r in range(N):
+                        for c in range(N):
+                            M[r, c] += int(D[r, w]) * mpmath.mpf(float(weights[w])) * int(D[c, w])
+                flow = mpmath.matrix([-sum(int(D[r, w]) * net[w] for w in range(D.shape[1])) for r in range(N)])
+                v = mpmath.matrix([1] * N)
+                v[box] = -(N - 1)
+                # M is singular along (1, ..., 1); v and the flow sum to 0: solve on sum = 0
+                # by bordering M with the constraint.
+                A = mpmath.matrix(N + 1, N + 1)
+                for r in range(N):
+                    for c in range(N):
+                        A[r, c] = M[r, c]
+                    A[r, N] = A[N, r] = 1
+                rhs = mpmath.matrix(list(v) + [0])
+                w_ = mpmath.lu_solve(A, rhs)
+                along = sum(w_[r] * v[r] for r in range(N))
+                driven = sum(w_[r] * flow[r] for r in range(N))
+                assert h[k] == pytest.approx(float(driven / along), rel=1e-13, abs=0.0), (i, B, x)
+                assert diff[k] == pytest.approx(float(1 / along), rel=1e-13, abs=0.0), (i, B, x)
+
+
 def test_force_along_a_line_is_minus_the_potentials_slope_and_has_the_rates_sign():
     # With equal walls the force h/D along the line is -dPhi/dx of the product form,
     # (N-1)(ln F(high) - ln F(x)) (Eggers: ln F = 2 ln n - N^2 B n^2). With unequal walls
