@@ -280,7 +280,7 @@ def test_threaded_evaluator_rows_are_the_unbatched_likelihood():
     # Evaluator's rows run as two programs on two host threads: each row must be the
     # likelihood of that row alone (jit of the plain function, no vmap, no threads), in
     # order, with the padding dropped; 5 rows on 2 workers of 2 rows = 3 programs.
-    from granjax._inference._fit import Evaluator
+    from granjax.inference import Evaluator
 
     problem = build_problem(_small_dataset())
     base = np.array([np.log(640.0), 2.05, np.log(0.8), np.sqrt(0.6)])
