@@ -49,7 +49,7 @@ NAMESPACES = {
                   "MAX_R_HAT", "MIN_ESS_PER_CHAIN", "Prior", "default_prior", "Posterior", "PosteriorCheckError",
                   "sample_posterior", "run_nuts", "split_r_hat", "effective_sample_size", "check_diagnostics",
                   "derived_draws", "pointwise_log_likelihood", "summarize",
-                  "OPTIONAL_COLUMNS", "REQUIRED_COLUMNS", "STARTS", "TIME_PARAMETERS", "build_problem",
+                  "OPTIONAL_COLUMNS", "REQUIRED_COLUMNS", "STARTS", "TIME_PARAMETERS", "build_problem", "Evaluator",
                   "default_free", "fit", "flux_parameter_names", "law_with", "line_equilibria", "load_counts",
                   "negative_log_likelihood", "parameter_names", "unfittable_note", "write_counts"},
     "plots": {"START_MARKERS", "figure", "plot_flow_triangle", "plot_line_rate", "plot_ramp_loop",
