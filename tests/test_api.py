@@ -220,6 +220,7 @@ def test_layering_check_can_fail(tmp_path, monkeypatch):
     assert any("reaches past the front door of _core" in h for h in hits), hits
 
 
+@pytest.mark.slow(seconds=10)  # a static check in a subprocess; the names it resolves are pinned above
 @pytest.mark.skipif(shutil.which("node") is None, reason="pyright needs node")
 def test_pyright_resolves_every_public_name(tmp_path):
     pytest.importorskip("pyright")

@@ -14,7 +14,7 @@ def depleted_fraction_on_symmetry_line(B, lo, hi):
 
 
 @pytest.mark.parametrize("name", ["cyclic", "row"])
-@pytest.mark.parametrize("N", [2, 3, 4, 5] + [pytest.param(N, marks=pytest.mark.slow) for N in (6, 7, 8)])
+@pytest.mark.parametrize("N", [2, 3, 4] + [pytest.param(N, marks=pytest.mark.slow) for N in (5, 6, 7, 8)])
 def test_uniform_state_loses_stability_at_B_equal_1(name, N):
     model = gj.GranularModel(gj.Topology.from_name(name, N))
     uniform = model.uniform_state()
@@ -162,7 +162,7 @@ def _mp_eigenvalues_of_cluster(L, n64, B, digits=50):
     return np.sort(lam[1:])  # drop the structural zero of mass conservation
 
 
-@pytest.mark.parametrize("N, B", [(4, 4.0), (5, 2.0), (6, 1.5)])
+@pytest.mark.parametrize("N, B", [(4, 4.0), (5, 2.0), pytest.param(6, 1.5, marks=pytest.mark.slow)])
 def test_deep_cluster_is_stable_and_counts_agree_with_high_precision(N, B):
     # Deep in the clustered regime the nearly empty boxes' eigenvalues are tiny (-1e-11 to
     # -1e-14 here) but resolved: 50-digit arithmetic agrees with float64, and the state

@@ -25,6 +25,9 @@ def test_sweep_refuses_tracing():
         jax.grad(lambda b: gj.sweep(MODEL, jnp.atleast_1d(b), MODEL.uniform_state()).final[0, 0])(0.9)
 
 
+# (12 s, mostly compiling settle; the implicit B-gradient itself is also checked in
+# tests/dynamics/test_equilibria.py, in the default suite.)
+@pytest.mark.slow(seconds=15)
 def test_the_documented_route_differentiates_a_settled_state():
     # settle (not differentiable) then equilibrium at its end state (implicit gradient),
     # against central differences of the whole route.

@@ -80,8 +80,8 @@ def test_full_ode_path_matches_the_line_fast_path_on_the_ring_of_3():
     (gj.Topology.pair(), (0,), (True,)),
     (gj.Topology.cyclic(3), (0,), (True,)),
     (gj.Topology.row(3), (0, 1), (False, True)),
-    (gj.Topology.cyclic(4), (0,), (False,)),
-    (gj.Topology.row(4), (0, 1), (False, False)),
+    pytest.param(gj.Topology.cyclic(4), (0,), (False,), marks=pytest.mark.slow),
+    pytest.param(gj.Topology.row(4), (0, 1), (False, False), marks=pytest.mark.slow),
     (gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.2], name="row"), (0, 1, 2), (False, False, False)),
 ])
 def test_channels_group_boxes_by_symmetry(topology, reps, invariant):
@@ -101,9 +101,9 @@ def test_channels_group_boxes_by_symmetry(topology, reps, invariant):
 
 
 @pytest.mark.parametrize("topology, B", [
-    (gj.Topology.row(3), 0.8), (gj.Topology.cyclic(4), 0.95), (gj.Topology.row(6), 0.8),
+    (gj.Topology.row(3), 0.8), (gj.Topology.cyclic(4), 0.95),
     *(pytest.param(t, B, marks=pytest.mark.slow) for t, B in [
-        (gj.Topology.row(3), 0.95), (gj.Topology.cyclic(4), 0.8), (gj.Topology.row(4), 0.8),
+        (gj.Topology.row(6), 0.8), (gj.Topology.row(3), 0.95), (gj.Topology.cyclic(4), 0.8), (gj.Topology.row(4), 0.8),
         (gj.Topology.row(4), 0.95), (gj.Topology.cyclic(5), 0.8), (gj.Topology.cyclic(5), 0.95),
         (gj.Topology.row(6), 0.95)])])
 def test_line_states_are_the_models_equilibria_with_their_stability(topology, B):

@@ -66,7 +66,7 @@ def test_passage_moments_match_backward_equation(B, start, P):
     assert float(np.exp(log_T1_default)) == pytest.approx(T1, rel=2e-2)
 
 
-@pytest.mark.parametrize("B", [0.66, 0.679, 0.70])
+@pytest.mark.parametrize("B", [0.66, 0.679, pytest.param(0.70, marks=pytest.mark.slow)])
 def test_passage_moments_of_a_nearly_deterministic_drain_at_600_beads(B):
     # A clustered start below the fold with P = 600 drains through the ghost: P Phi falls
     # by several units per quadrature cell. The trapezoid rule (before 2026-12-23) put T1

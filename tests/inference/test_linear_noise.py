@@ -169,7 +169,7 @@ def test_unequal_walls_uniform_covariance_is_the_master_equations_and_the_produc
     assert np.linalg.norm(lyapunov_eq - ref_eq) / np.linalg.norm(ref_eq) < 0.08
 
 
-@pytest.mark.parametrize("topology", [gj.Topology.row(3), gj.Topology.cyclic(4)])
+@pytest.mark.parametrize("topology", [gj.Topology.row(3), pytest.param(gj.Topology.cyclic(4), marks=pytest.mark.slow)])
 def test_uniform_precision_of_equal_walls_is_the_same_by_the_linear_noise_path(topology):
     # The general (unequal-walls) path run on equal walls against the product-form path:
     # at rest G''(1/N) I exactly; through the spin-down, the matrix Lyapunov recursion

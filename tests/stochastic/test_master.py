@@ -34,7 +34,7 @@ def test_state_space_size(N, P):
 @pytest.mark.parametrize("topology, P, B", [
     (gj.Topology.cyclic(3), 30, 0.8),
     pytest.param(gj.Topology.row(3), 30, 0.8, marks=pytest.mark.slow),
-    (gj.Topology.pair(), 300, 0.9),
+    pytest.param(gj.Topology.pair(), 300, 0.9, marks=pytest.mark.slow),
 ])
 def test_product_form_is_the_generator_null_vector(topology, P, B):
     model = model_of(topology)
