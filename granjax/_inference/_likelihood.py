@@ -785,7 +785,9 @@ def drain_path(model, n0, B, S, steps: int = DRAIN_STEPS):
     exactly the single step of S / steps): a long run (S = 2400: 19-unit steps) would
     otherwise blow up into states off the simplex that clipping alone cannot mend. A
     path whose bead total still drifts (a law too stiff for MAX_DRAIN_SUBSTEPS) is
-    returned as NaN: a failed drain is flagged, not passed on as counts."""
+    returned as NaN: a failed drain is flagged, not passed on as counts. Differentiable
+    in forward mode, as the likelihood is (the substep count is a dynamic trip count,
+    which reverse mode cannot run through)."""
     dt = S / steps
     f = lambda n: model.vector_field(n, B)  # noqa: E731
     bound = jax.lax.stop_gradient(flow_stiffness_bound(model, B))

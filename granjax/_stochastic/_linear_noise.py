@@ -42,7 +42,8 @@ def noise_matrix(model, n, B):
 
 SQUARINGS = 5  # exp(M) = T4(M / 32)^32: |M|/32 <~ 0.3 on the likelihood's steps (dt <~ 9), 1e-5 relative
 VAN_LOAN_NORM = 9.6  # |M|_1 above which `linear_noise_step` halves its step (32 x 0.3, as above)
-MAX_HALVINGS = 60.0  # |M|_1 up to ~1e19: far past any drain
+MAX_HALVINGS = 20  # |M|_1 up to 9.6 * 2^20 ~ 1e7: far past any drain (a step past it is NaN);
+# a static count of masked doublings, so that reverse mode runs through the step
 
 
 def _expm_taylor(M):
@@ -87,19 +88,23 @@ def linear_noise_step(C, J, D, dt):
     $\|M\|_1 \approx$ VAN_LOAN_NORM its rounding swamps the decaying half (a long drain's
     covariance came out negative). The step is then halved k times until it is not, and the
     halves composed, $(\Phi, Q) \to (\Phi^2, \Phi Q \Phi^\top + Q)$, which multiplies
-    decaying factors only (k = 0, the usual case, is the single exponential)."""
+    decaying factors only (k = 0, the usual case, is the single exponential). The
+    doublings are MAX_HALVINGS masked ones (a fixed trip count: reverse mode cannot run
+    a loop whose count depends on the data); a step that would need more is NaN."""
     N = C.shape[-1]
     M = jnp.block([[-J, D], [jnp.zeros_like(J), J.T]]) * dt
     norm = jax.lax.stop_gradient(jnp.max(jnp.sum(jnp.abs(M), axis=0)))
-    halvings = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / VAN_LOAN_NORM)), 0.0, MAX_HALVINGS)
+    needed = jnp.maximum(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / VAN_LOAN_NORM)), 0.0)
+    halvings = jnp.minimum(needed, float(MAX_HALVINGS))
     F = _expm_taylor(M * 2.0**-halvings)
     Phi = F[N:, N:].T
     Q = Phi @ F[:N, N:]
 
-    def double(_, step):
+    def double(i, step):
         Phi, Q = step
-        return Phi @ Phi, Phi @ Q @ Phi.T + Q
+        again = i < halvings
+        return jnp.where(again, Phi @ Phi, Phi), jnp.where(again, Phi @ Q @ Phi.T + Q, Q)
 
-    Phi, Q = jax.lax.fori_loop(0, halvings.astype(jnp.int32), double, (Phi, Q))
+    Phi, Q = jax.lax.fori_loop(0, MAX_HALVINGS, double, (Phi, Q))
     C = Phi @ C @ Phi.T + Q
-    return 0.5 * (C + C.T)
+    return jnp.where(needed <= MAX_HALVINGS, 0.5 * (C + C.T), jnp.nan)

@@ -101,7 +101,13 @@ def test_linear_noise_covariance_is_differentiable_in_B_and_vmaps():
                                                                  B, 40.0)))
     B, h = 0.85, 1e-5
     central = (spread(B + h) - spread(B - h)) / (2 * h)
-    np.testing.assert_allclose(jax.grad(spread)(B), central, rtol=1e-6)
+    # Through the drain in forward mode, as the likelihood differentiates it (the drain's
+    # substep count is a dynamic trip count, which reverse mode cannot run).
+    np.testing.assert_allclose(jax.jacfwd(spread)(B), central, rtol=1e-6)
+    # The public function itself in reverse mode, along a fixed drain.
+    path = L.drain_path(model, start, B, 40.0, steps=32)
+    at_path = jax.jit(lambda B: jnp.trace(linear_noise_covariance(model, path, B, 40.0)))
+    np.testing.assert_allclose(jax.grad(at_path)(B), (at_path(B + h) - at_path(B - h)) / (2 * h), rtol=1e-6)
     batch = jax.vmap(spread)(jnp.array([0.8, B]))
     np.testing.assert_allclose(batch[1], spread(B), rtol=1e-13)
 
@@ -244,7 +250,25 @@ def test_linear_noise_step_stays_exact_on_steps_far_past_the_van_loan_range(dt):
     # at rest).
     trace = lambda h: jnp.trace(linear_noise_step(jnp.asarray(C0), jnp.asarray(J), jnp.asarray(D), h))  # noqa: E731
     rate = np.trace(J @ reference + reference @ J.T + D)
-    np.testing.assert_allclose(float(jax.grad(trace)(dt)), rate, rtol=1e-4, atol=1e-7 * np.trace(reference))
+    # Under jit the halvings' count is traced: reverse mode must still run (a loop with a
+    # data-dependent count cannot be transposed; eager grad had hidden that).
+    for gradient in (jax.grad(trace), jax.jit(jax.grad(trace))):
+        np.testing.assert_allclose(float(gradient(dt)), rate, rtol=1e-4, atol=1e-7 * np.trace(reference))
+
+
+def test_a_step_past_the_halvings_cap_is_nan_not_garbage():
+    from granjax.stochastic import linear_noise_step
+    from granjax._stochastic._linear_noise import MAX_HALVINGS, VAN_LOAN_NORM
+
+    J = -np.diag([1.0, 2.0])
+    D, C0 = np.eye(2), np.zeros((2, 2))
+    norm_1 = 2.0 + 1.0  # |M|_1 per unit time: the block column of J^T and D
+    within = 0.5 * VAN_LOAN_NORM * 2.0**MAX_HALVINGS / norm_1
+    step = jax.jit(linear_noise_step)
+    # Inside the cap a step of ~1e6 units is at rest: the stationary spread D / 2|J|, to
+    # the scheme's accuracy (T4 on each piece, as above).
+    np.testing.assert_allclose(np.asarray(step(C0, J, D, within)), np.diag([0.5, 0.25]), rtol=1e-4)
+    assert np.all(np.isnan(np.asarray(step(C0, J, D, 4 * within))))
 
 
 def test_a_long_drain_stays_on_the_simplex_and_reaches_the_stationary_covariance():
