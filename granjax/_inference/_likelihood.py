@@ -46,6 +46,17 @@ EXIT_DROP = 2.0
 # integral of the force): the interval spans a few widths of a smooth integrand.
 EXIT_DROP_NODES = 8
 EXIT_BISECTIONS = 48
+# Over a well shallower than that, the exit drops by this share of the well's depth
+# instead (`uniform_exit`), joined to EXIT_DROP by a parabola over ±EXIT_SMOOTHING of it.
+EXIT_DEPTH_SHARE = 0.75
+EXIT_SMOOTHING = 0.2
+
+
+def smooth_min_one(u, eps):
+    """min(u, 1), continuously differentiable: the parabola u - (u - 1 + eps)^2 / (4 eps)
+    joins u (below 1 - eps) to 1 (above 1 + eps) with matching value and slope."""
+    parabola = u - (u - 1 + eps) ** 2 / (4 * eps)
+    return jnp.where(u <= 1 - eps, u, jnp.where(u >= 1 + eps, 1.0, parabola))
 
 
 def uniform_exit(line: ReactionLine, saddle, delta, B, P, well, drop=EXIT_DROP):
@@ -72,9 +83,19 @@ def uniform_exit(line: ReactionLine, saddle, delta, B, P, well, drop=EXIT_DROP):
     so does r: a plain min(x_s, 1/N) would put a kink in the likelihood at $B_\mathrm{bif}$.
     ℓ is bisected on (0, r - `well`) (the drop grows monotonically towards the cluster's
     well, the one-high cluster's x; beyond it Φ rises again towards x = 0) and
-    polished (`newton_polish`), so it is differentiable. Where it never reaches `drop`
-    (below the fold, no cluster; just above it, a well shallower than `drop` below its
-    saddle, where a uniform start does not switch at P >~ 100) the exit is δ past r.
+    polished (`newton_polish`), so it is differentiable.
+
+    Just above the fold the well is shallower than `drop` below the ridge (its depth
+    $d = P[\Phi(r) - \Phi(\mathrm{well})] \to 0$ at the fold, where the exit is δ past r,
+    as below the fold, with no cluster). The drop asked for is therefore
+    $\mathrm{drop}\cdot\mathrm{smooth\_min\_one}(\theta d/\mathrm{drop})$, θ =
+    EXIT_DEPTH_SHARE: `drop` over wells deeper than (1 + EXIT_SMOOTHING) drop / θ, a share
+    θ of the depth over shallow ones, so that ℓ goes to 0 with d, never reaches the well
+    (where the drop is flat in ℓ) and the exit is continuously differentiable through
+    the fold's neighbourhood. (Until 2026-12-24 the exit jumped from δ past r to about
+    the well where d crossed `drop`: the log-likelihood of a uniform run there jumped by
+    ~0.015, with a square-root cusp beside it, and the three-parameter fit of the
+    shipped data could stop on it.)
     """
     top = 1.0 / line.N
     w = delta / 2
@@ -91,11 +112,14 @@ def uniform_exit(line: ReactionLine, saddle, delta, B, P, well, drop=EXIT_DROP):
         force = jax.vmap(lambda v: line.force(v, B))(x)
         return -P * 0.5 * length * jnp.sum(jnp.asarray(weights) * force)
 
-    excess = lambda length: drop_below_ridge(length) - drop  # noqa: E731
     span = jax.lax.stop_gradient(jnp.maximum(ridge - well, 0.0)) * (1 - 1e-9)
+    # (The depth's derivative is exact with span held: Phi' = 0 at the well.)
+    depth = drop_below_ridge(span)
+    target = drop * smooth_min_one(EXIT_DEPTH_SHARE * depth / drop, EXIT_SMOOTHING)
+    excess = lambda length: drop_below_ridge(length) - target  # noqa: E731
     length = bisect(lambda m: excess(m) < 0, jnp.zeros_like(span), span, EXIT_BISECTIONS)
-    reached = excess(span) >= 0
-    length = newton_polish(excess, jnp.where(reached, length, 0.5 * span))
+    reached = depth > 0
+    length = newton_polish(excess, jnp.where(reached, length, 0.0))
     return ridge - jnp.where(reached, jnp.sqrt(delta**2 + length**2), delta)
 
 

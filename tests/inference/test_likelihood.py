@@ -303,6 +303,54 @@ def test_uniform_exit_is_smooth_through_B_bif_and_vmaps(drop):
         assert ridge - x_e > 1.5 * delta  # farther than the fixed distance here
 
 
+def test_uniform_exit_is_continuously_differentiable_where_the_well_is_shallow():
+    # Just above the fold the cluster's well is shallower than EXIT_DROP below the ridge.
+    # The exit there drops by a share of the well's depth d (`uniform_exit`); it used to
+    # jump from delta past the ridge to about the well where P d crossed the drop (0.046
+    # in x on the ring of 3 at P = 600, a 0.015 jump in a run's log-likelihood).
+    from scipy.integrate import quad
+    from scipy.optimize import brentq
+
+    P, delta, drop = 600.0, 0.5 / np.sqrt(600.0), 2.0
+    h = jax.jit(lambda v, b: LINE3.h(v, b))
+    force = jax.jit(lambda v, b: LINE3.force(v, b))
+    saddle_of = jax.jit(lambda b: L._line_roots(LINE3, b).saddle)
+
+    def depth(b):
+        # P [Phi(ridge) - Phi(x_c)] by adaptive quadrature of the force, x_c a root of h.
+        ridge = _ridge(float(saddle_of(b)), delta)
+        x_c = brentq(lambda v: float(h(v, b)), 0.02, ridge - 0.01, xtol=1e-15)  # h's one root below the saddle
+        return -P * quad(lambda v: float(force(v, b)), x_c, ridge, epsabs=1e-13)[0], ridge
+
+    # The B where the old exit jumped (P d = drop), and where the new one joins the fixed
+    # drop ((1 + EXIT_SMOOTHING) drop / EXIT_DEPTH_SHARE), by bisection on the quadrature.
+    B_jump = brentq(lambda b: depth(b)[0] - drop, 0.735, 0.8, xtol=1e-12)
+    B_join = brentq(lambda b: depth(b)[0] - (1 + L.EXIT_SMOOTHING) * drop / L.EXIT_DEPTH_SHARE, 0.735, 0.8,
+                    xtol=1e-12)
+    exit_at = jax.jit(jax.vmap(lambda b: jax.jvp(lambda v: _exit_point(LINE3, v, drop), (b,), (1.0,))))
+    grid = np.linspace(B_jump - 2e-3, B_join + 2e-3, 1201)
+    step = 1e-6
+    probes = np.asarray([B_jump, B_join, 0.5 * (B_jump + B_join)])
+    x, slope = map(np.asarray, exit_at(jnp.asarray(np.concatenate([grid, probes, probes + step, probes - step]))))
+    k, p = grid.size, probes.size
+    steps = np.abs(np.diff(x[:k]))
+    assert steps.max() < 3 * np.median(steps)  # no jump (the old exit's was ~1e4 steps)
+    fd = (x[k + p:k + 2 * p] - x[k + 2 * p:]) / (2 * step)
+    # (1e-3: at the join the second derivative jumps, which central differences feel.)
+    np.testing.assert_allclose(slope[k:k + p], fd, rtol=1e-3)
+    # The drop the exit has below the ridge, by quadrature: a share of the depth on the
+    # shallow side, the full drop past the join.
+    for b, x_e in zip(probes, x[k:k + p]):
+        d, ridge = depth(b)
+        u = L.EXIT_DEPTH_SHARE * d / drop
+        eps = L.EXIT_SMOOTHING
+        want = drop * (u if u <= 1 - eps else 1.0 if u >= 1 + eps else u - (u - 1 + eps) ** 2 / (4 * eps))
+        length = np.sqrt((ridge - x_e) ** 2 - delta**2)
+        seen = -P * quad(lambda v: float(force(v, b)), ridge - length, ridge, epsabs=1e-13)[0]
+        assert seen == pytest.approx(want, rel=1e-6)
+        assert want < d  # short of the well
+
+
 @pytest.mark.slow(seconds=85)  # compiles the line roots of a row's two projected lines
 def test_uniform_exit_with_unequal_walls_drops_by_the_force_integral():
     # With unequal walls Phi on the line is the force's line integral (Gauss-Legendre in
