@@ -20,6 +20,7 @@ from .._core import bisect, newton_polish
 from .._dynamics import LineRoots, line_roots
 from .._model import tangent_basis
 from .._stochastic import linear_noise_covariance, linear_noise_step, noise_matrix
+from ._passage import blended_log_cumulative_hazard, inverse_gaussian_weight
 from ._reaction import MIN_FRACTION, Channels, ReactionLine, cholesky_small, solve_spd_small
 
 
@@ -910,11 +911,18 @@ def growth_rate_ratio(line: ReactionLine, n, B):
 
 
 class ChannelLaw(eqx.Module):
-    """One channel's escape: Weibull (shape, log_scale) of its passage, its barrier and
-    equilibria on its line."""
+    """One channel's escape: Weibull (shape, log_scale, Langer's prefactor folded into the
+    scale) of its passage, with a clustered start's blend with the inverse Gaussian
+    (`_passage`: the moments log_T1, log_T2, the blend's weight, Langer's log time rate
+    and log hazard factor), its barrier and equilibria on its line."""
 
     shape: jax.Array
     log_scale: jax.Array
+    log_T1: jax.Array
+    log_T2: jax.Array
+    ig_weight: jax.Array  # the inverse Gaussian's weight (0: the Weibull alone, as for a uniform start)
+    log_rate: jax.Array
+    log_hazard: jax.Array
     x_c: jax.Array
     x_s: jax.Array
     exists: jax.Array
@@ -923,8 +931,18 @@ class ChannelLaw(eqx.Module):
     x_return: jax.Array  # where a clustered start counts as escaped (its passage's end)
     x_exit: jax.Array  # where a uniform start counts as having left (`uniform_exit`)
 
+    def log_cumulative_hazard(self, t):
+        """log of the passage's cumulative hazard -ln P(T > t) at t > 0: the Weibull's
+        k (ln t - ln λ) where the blend's weight is 0, else `blended_log_cumulative_hazard`."""
+        weibull = self.shape * (jnp.log(t) - self.log_scale)
+        blended = blended_log_cumulative_hazard(t, self.shape, self.log_scale + self.log_rate
+                                                + self.log_hazard / self.shape, self.log_T1, self.log_T2,
+                                                self.ig_weight, self.log_rate, self.log_hazard)
+        return jnp.where(self.ig_weight > 0, blended, weibull)
 
-def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, exit_drop=EXIT_DROP):
+
+def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, exit_drop=EXIT_DROP,
+                 passage_blend=True):
     N = line.N
     P = counts_P
     uniform = 1.0 / N
@@ -945,7 +963,12 @@ def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, e
     x_return = jnp.minimum(phase * x_escape + (1 - phase) * (uniform - delta), uniform)
     x_from = jnp.where(clustered_start, 0.5 / P, uniform)
     x_to = jnp.where(clustered_start, x_return, x_exit)
-    shape, log_scale = passage_time_law(*passage_time_moments(line, B, P, x_from, x_to))
+    log_T1, log_T2 = passage_time_moments(line, B, P, x_from, x_to)
+    shape, log_scale = passage_time_law(log_T1, log_T2)
+    # A clustered start's passage: the Weibull blended with the inverse Gaussian by its CV
+    # (`_passage`: a nearly deterministic passage is skewed to the right); a uniform
+    # start's channels compete through their Weibull hazards (`run_law`).
+    ig_weight = jnp.where(clustered_start & passage_blend, inverse_gaussian_weight(log_T1, log_T2), 0.0)
     if langer:
         # Langer's N-1 dimensional prefactor over the 1-D one: the growth rate (time scale)
         # and the transverse curvatures at well and saddle (hazard), phased in with the
@@ -962,14 +985,16 @@ def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, e
         log_transverse = 0.5 * (N - 2) * (jnp.log(g_well) - jnp.log(g_saddle))
         # A uniform start's line leaves its well on one side only: half its hazard.
         log_hazard = weight * log_transverse + jnp.where(clustered_start, 0.0, jnp.log(0.5))
-        log_scale = log_scale - weight * jnp.log(R) - log_hazard / shape
+        log_rate = weight * jnp.log(R)
     else:
         weight = jnp.asarray(0.0)
         # The line model's count: the uniform start's one line carries the escapes of all
         # N boxes (its hazard is split evenly between them).
-        log_scale = log_scale + jnp.where(clustered_start, 0.0, jnp.log(N)) / shape
-    return ChannelLaw(shape, log_scale, x_c, x_s, exists, jnp.where(clustered_start, 0.0, x_exit), weight,
-                      x_return, x_exit)
+        log_rate = jnp.asarray(0.0)
+        log_hazard = -jnp.where(clustered_start, 0.0, jnp.log(N))
+    log_scale = log_scale - log_rate - log_hazard / shape
+    return ChannelLaw(shape, log_scale, log_T1, log_T2, ig_weight, log_rate, log_hazard, x_c, x_s, exists,
+                      jnp.where(clustered_start, 0.0, x_exit), weight, x_return, x_exit)
 
 
 def _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale, kept_lag=False):
@@ -1145,7 +1170,7 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
                        *, use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
                        linear_noise: bool = True, escape_drain: bool = False, kept_lag: bool = False,
                        ghost_phase: bool = True, exit_drop: float | None = EXIT_DROP,
-                       barrier_nodes: bool = True):
+                       barrier_nodes: bool = True, passage_blend: bool = True):
     r"""log p(counts | model) for one run (see the module docstring).
 
     `model`: a `GranularModel` at unit rate (A T is the shaking time in model units);
@@ -1169,6 +1194,11 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     switched and is followed by its drain (`uniform_exit`); None: δ past the saddle.
     `barrier_nodes=False` reads every uniform start that stayed by the uniform state's
     Gaussian, also those still on a barrier (N >= 3; `barrier_occupation`).
+    `passage_blend=False` gives a clustered start's passage the moment-matched Weibull
+    law alone (the line model's) instead of its blend with the inverse Gaussian
+    (`granjax._inference._passage`), which enters its probability of keeping its cluster
+    by the end of the shaking; the optional timings above (`escape_drain`, `kept_lag`)
+    use the Weibull.
 
     The composition of `run_law` (everything that depends on the run's conditions) and
     `log_counts_under` (the density of its counts); runs measured under the same
@@ -1177,7 +1207,7 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     law = run_law(model, channels, P, B, clustered_start, A_T, A_t_off, gamma,
                   use_spin_down=use_spin_down, langer=langer, lattice=lattice, linear_noise=linear_noise,
                   escape_drain=escape_drain, kept_lag=kept_lag, ghost_phase=ghost_phase, exit_drop=exit_drop,
-                  barrier_nodes=barrier_nodes)
+                  barrier_nodes=barrier_nodes, passage_blend=passage_blend)
     return log_counts_under(law, model, channels, counts, start_box)
 
 
@@ -1242,7 +1272,7 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
             use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
             linear_noise: bool = True, escape_drain: bool = False, kept_lag: bool = False,
             ghost_phase: bool = True, exit_drop: float | None = EXIT_DROP,
-            barrier_nodes: bool = True) -> RunLaw:
+            barrier_nodes: bool = True, passage_blend: bool = True) -> RunLaw:
     """The part of `run_log_likelihood` that does not depend on the counts (only on their
     total P): equilibria, escape laws, drains, spin-down, widths and outcome
     probabilities, as a `RunLaw`."""
@@ -1254,9 +1284,9 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
     # serves the pair's closed forms and the uniform state's precision.)
     first_line = channels.line(model, 0)
     laws = _per_channel(model, channels, lambda line: _channel_law(line, P, B, clustered_start, langer,
-                                                                   ghost_phase, exit_drop))
+                                                                   ghost_phase, exit_drop, passage_blend))
     # Cumulative hazards at S, per box of each channel; a uniform start's channels compete.
-    log_H = [law.shape * (jnp.log(S) - law.log_scale) for law in laws]
+    log_H = [law.log_cumulative_hazard(S) for law in laws]
     log_H_total = logsumexp(jnp.stack([jnp.log(float(m)) + h for m, h in zip(sizes, log_H)]))
     # The escape time of a uniform start that clustered through a channel has the total
     # hazard (taken with the channel's shape); a clustered start's is its own channel's.

@@ -54,7 +54,8 @@ def test_general_path_equals_the_line_model_where_they_coincide(name, spin):
                                                                     use_spin_down=spin, langer=False, lattice=False,
                                                                     linear_noise=False, escape_drain=False,
                                                                     kept_lag=False, ghost_phase=False,
-                                                                    exit_drop=None, barrier_nodes=False)))(*args)
+                                                                    exit_drop=None, barrier_nodes=False,
+                                                                    passage_blend=False)))(*args)
     np.testing.assert_allclose(np.asarray(new), np.asarray(old), rtol=1e-6)
 
 
