@@ -209,15 +209,16 @@ def _subset(tmp_path, name, keep):
     return str(path)
 
 
-@pytest.mark.slow(seconds=95)
+@pytest.mark.slow(seconds=50)
 @pytest.mark.parametrize("name, keep", [
     ("one_frequency.csv", lambda r: r["frequency_hz"] == "25.0"),
     ("clustered_only.csv", lambda r: r["start"] == "clustered"),
 ])
 def test_fit_on_small_valid_files_reports_instead_of_crashing(tmp_path, name, keep):
     # Issue 14: valid but uninformative files end in a result that says what the data cannot
-    # pin down (non_identifiable, NaN standard errors, notes), never in an exception.
-    fit = gj.fit(gj.load_counts(_subset(tmp_path, name, keep)), progress=False)
+    # pin down (non_identifiable, NaN standard errors, notes), never in an exception. (Two
+    # starts, not the default six: a third of the cost, and the same paths.)
+    fit = gj.fit(gj.load_counts(_subset(tmp_path, name, keep)), starts=2, progress=False)
     assert np.isfinite(fit.loss)
     for parameter in fit.free:  # a number or flagged, never both, never garbage
         se = fit.stderr[parameter]

@@ -256,14 +256,15 @@ def test_steep_law_gives_finite_gradients_at_an_empty_box():
         assert float(g) == pytest.approx(float(g_ref), rel=1e-8), ref
 
 
-@pytest.mark.slow(seconds=230)
+@pytest.mark.slow(seconds=150)
 def test_user_law_recovered_and_redundant_parameter_detected():
     # Known truth: exact jump-process data with SoftWall(c = 0.6) (experiments/fit_user_flux.py).
     import fit_user_flux as exp
 
     data = exp.simulate(7)
-    # (Only c's profile interval is checked: kappa's is not computed.)
-    r = gj.fit(data, flux=SoftWall(c=0.0), seed=7, profile=("c",), progress=False)
+    # (Only c's profile interval is checked: kappa's is not computed. Three starts, not the
+    # default six: half the cost of each evaluation.)
+    r = gj.fit(data, flux=SoftWall(c=0.0), starts=3, seed=7, profile=("c",), progress=False)
     assert r.converged and not r.non_identifiable
     assert abs(r.parameters["kappa"] / exp.TRUTH["kappa"] - 1) < 0.05
     lo, hi = r.profile_intervals["c"]
