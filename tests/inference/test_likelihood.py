@@ -334,12 +334,12 @@ def test_uniform_exit_is_continuously_differentiable_where_the_well_is_shallow()
     x, slope = map(np.asarray, exit_at(jnp.asarray(np.concatenate([grid, probes, probes + step, probes - step]))))
     k, p = grid.size, probes.size
     steps = np.abs(np.diff(x[:k]))
-    assert steps.max() < 3 * np.median(steps)  # no jump (the old exit's was ~1e4 steps)
+    assert steps.max() < 3 * np.median(steps)  # no jump (the old exit's 0.046 was thousands of steps)
     fd = (x[k + p:k + 2 * p] - x[k + 2 * p:]) / (2 * step)
     # (1e-3: at the join the second derivative jumps, which central differences feel.)
     np.testing.assert_allclose(slope[k:k + p], fd, rtol=1e-3)
     # The drop the exit has below the ridge, by quadrature: a share of the depth on the
-    # shallow side, the full drop past the join.
+    # shallow side (B_jump), the C1 join's formula between, the full drop at the join (B_join).
     for b, x_e in zip(probes, x[k:k + p]):
         d, ridge = depth(b)
         u = L.EXIT_DEPTH_SHARE * d / drop
