@@ -1,0 +1,130 @@
+"""The counts of a kept cluster's nearly empty boxes: exact runs, the exact stationary law,
+and the likelihood's Gaussian.
+
+A clustered start above B_bif keeps its cluster; what a run then tells about the
+parameters is in the few beads left in the other boxes. This script compares, on the ring
+of 3 at P = 600 (Eggers' law, rate 1, gamma = 2, clustered start in box 1, every run of
+which kept its cluster):
+
+- the exact jump process (`granjax.stochastic.experiment`, with the spin-down if given):
+  mean, variance and correlation of the two low boxes' counts;
+- the exact stationary product-form law of the zero-range process (equal walls, no
+  spin-down; the reference for T -> infinity): pi(m) proportional to prod_k w(m_k),
+  log w(m) = -sum_{j<=m} ln F(j/P), summed over m_2, m_3 <= a cut far past the cluster's
+  low-box spread;
+- the likelihood's law of a kept cluster (`granjax.inference.run_law`, its last node):
+  the counted state's low-box mean and the marginal variance of its Gaussian on the
+  simplex (with the lattice's 1/12 bead^2).
+
+    python experiments/check_kept_cluster_counts.py [--B 1.0,1.25,1.42] [--shake-time 300]
+        [--spin-down 0] [--runs 3000] [--seed 1]
+
+The continuous Gaussian sits at the mean-field state P n*, where the exact law of a box
+holding a few beads does not: the product form's sum over j <= m is the continuum's
+integral to m + 1/2 (half a bead lower) and its skew lifts the mean back by about
+1/(2 alpha) of a bead (F ~ n^alpha), so its mean is about P n* - 1/4 for alpha = 2 and
+further below once the box holds about one bead (issue 12, item 5: "the exact law where
+P and N are small").
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import granjax as gj  # noqa: E402
+from granjax.inference import Channels, run_law  # noqa: E402
+from granjax.stochastic import experiment  # noqa: E402
+
+BEADS = 600
+GAMMA = 2.0
+
+
+def exact_runs(model, B, shake_time, spin_down, runs, seed):
+    """(kept runs' low-box counts (k, 2), share kept) from the exact jump process."""
+    counts = np.asarray(experiment(model, BEADS, start="clustered", time=shake_time, key=jax.random.key(seed),
+                                   runs=runs, B=B, spin_down=spin_down if spin_down > 0 else None))
+    kept = (np.argmax(counts, axis=1) == 0) & (counts[:, 0] > 0.6 * BEADS)
+    return counts[kept][:, 1:].astype(float), float(np.mean(kept))
+
+
+def product_form_low_boxes(flux, B, cut):
+    """Mean (2,), covariance (2, 2) of the low boxes' counts under the stationary product
+    form restricted to m_2, m_3 <= cut (the cluster's basin; the mass near the cut is
+    returned too, as a check that the cut is far enough)."""
+    j = np.arange(1, BEADS + 1) / BEADS
+    log_F = np.log(np.asarray(flux(jnp.asarray(j), B, 3)))
+    log_w = np.concatenate([[0.0], -np.cumsum(log_F)])  # log w(m), m = 0..P
+    m = np.arange(cut + 1)
+    log_pi = log_w[m][:, None] + log_w[m][None, :] + log_w[BEADS - m[:, None] - m[None, :]]
+    pi = np.exp(log_pi - log_pi.max())
+    pi /= pi.sum()
+    m2, m3 = np.meshgrid(m, m, indexing="ij")
+    mean = np.array([np.sum(pi * m2), np.sum(pi * m3)])
+    d2, d3 = m2 - mean[0], m3 - mean[1]
+    cov = np.array([[np.sum(pi * d2 * d2), np.sum(pi * d2 * d3)], [np.sum(pi * d2 * d3), np.sum(pi * d3 * d3)]])
+    edge = float(pi[-1, :].sum() + pi[:, -1].sum())
+    return mean, cov, edge
+
+
+def likelihood_kept_cluster(model, B, shake_time, spin_down):
+    """The likelihood's kept cluster (last node of its clustered-start law): low-box mean
+    counts (2,) and the marginal covariance (2, 2) of its Gaussian on the simplex."""
+    channels = Channels.of(model.topology)
+    law = run_law(model, channels, jnp.float64(BEADS), jnp.float64(B), jnp.asarray(True), jnp.float64(shake_time),
+                  jnp.float64(spin_down), jnp.float64(GAMMA))
+    n = np.asarray(law.counted[0][-1])
+    g = np.asarray(law.g[0][-1])  # the precisions the density uses (floored, lattice cell added)
+    s = 1.0 / g
+    cov = BEADS * (np.diag(s) - np.outer(s, s) / s.sum())  # the Gaussian's covariance on sum m = P
+    return BEADS * n[1:], cov[1:, 1:], float(np.exp(np.asarray(law.log_p_kept)[0]))
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--B", default="1.0,1.25,1.42")
+    parser.add_argument("--shake-time", type=float, default=300.0)
+    parser.add_argument("--spin-down", type=float, default=0.0, help="t_off in model time (rate 1); 0: none")
+    parser.add_argument("--runs", type=int, default=3000)
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--cut", type=int, default=60, help="largest low-box count summed in the product form")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    truth = gj.GranularModel(gj.Topology.cyclic(3), gj.EggersFlux(A=1.0))
+    fitted = gj.GranularModel(gj.Topology.cyclic(3), gj.PowerFlux())  # alpha = beta = 2: the same law
+    rows = []
+    for B in (float(b) for b in args.B.split(",")):
+        low, kept = exact_runs(truth, B, args.shake_time, args.spin_down, args.runs, args.seed)
+        pf_mean, pf_cov, edge = product_form_low_boxes(truth.flux, B, args.cut)
+        lk_mean, lk_cov, lk_kept = likelihood_kept_cluster(fitted, B, args.shake_time, args.spin_down)
+        rows.append({
+            "B": B, "kept": kept, "kept_model": lk_kept, "runs": len(low),
+            "exact_mean": float(low.mean()), "exact_mean_se": float(low.std(ddof=1) / np.sqrt(2 * len(low))),
+            "exact_var": float(low.var(axis=0, ddof=1).mean()), "exact_corr": float(np.corrcoef(low.T)[0, 1]),
+            "product_form_mean": float(pf_mean.mean()), "product_form_var": float(np.diag(pf_cov).mean()),
+            "product_form_corr": float(pf_cov[0, 1] / np.sqrt(pf_cov[0, 0] * pf_cov[1, 1])),
+            "product_form_edge_mass": edge,
+            "likelihood_mean": float(lk_mean.mean()), "likelihood_var": float(np.diag(lk_cov).mean()),
+            "likelihood_corr": float(lk_cov[0, 1] / np.sqrt(lk_cov[0, 0] * lk_cov[1, 1])),
+        })
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return
+    print(f"ring of 3, P = {BEADS}, clustered start, T = {args.shake_time:g}, t_off = {args.spin_down:g} "
+          f"(product form: T -> infinity, no spin-down); low-box counts in beads, averaged over the two boxes")
+    print(f"{'B':>5s} {'kept':>5s} | {'exact mean':>14s} {'var':>6s} {'corr':>5s} | {'prod.form mean':>14s} "
+          f"{'var':>6s} {'corr':>5s} | {'likelihood mean':>15s} {'var':>6s} {'corr':>5s}")
+    for r in rows:
+        print(f"{r['B']:5.3f} {r['kept']:5.3f} | {r['exact_mean']:8.3f}+-{r['exact_mean_se']:.3f} "
+              f"{r['exact_var']:6.3f} {r['exact_corr']:5.2f} | {r['product_form_mean']:14.3f} "
+              f"{r['product_form_var']:6.3f} {r['product_form_corr']:5.2f} | {r['likelihood_mean']:15.3f} "
+              f"{r['likelihood_var']:6.3f} {r['likelihood_corr']:5.2f}")
+
+
+if __name__ == "__main__":
+    main()
