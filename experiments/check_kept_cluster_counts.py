@@ -14,7 +14,10 @@ which kept its cluster):
   low-box spread;
 - the likelihood's law of a kept cluster (`granjax.inference.run_law`, its last node):
   the counted state's low-box mean and the marginal variance of its Gaussian on the
-  simplex (with the lattice's 1/12 bead^2).
+  simplex (with the lattice's 1/12 bead^2);
+- without spin-down, the next order of the system-size expansion from the exact start
+  (`moment_closure_low_boxes`: the mean field plus the mean's offset driven by the
+  linear-noise covariance), the correction the likelihood's Gaussian lacks.
 
     python experiments/check_kept_cluster_counts.py [--B 1.0,1.25,1.42] [--shake-time 300]
         [--spin-down 0] [--runs 3000] [--seed 1]
@@ -85,6 +88,39 @@ def likelihood_kept_cluster(model, B, shake_time, spin_down):
     return BEADS * n[1:], cov[1:, 1:], float(np.exp(np.asarray(law.log_p_kept)[0]))
 
 
+def moment_closure_low_boxes(model, B, shake_time, steps=30000):
+    r"""Low-box mean counts (2,) of the next order of the system-size expansion from the
+    exact start (every bead in box 1), no spin-down: the mean field n(t), the linear-noise
+    covariance $\dot C = JC + CJ^\top + D$ and the mean's offset
+    $\dot\delta = J\delta + \tfrac12 \sum_{ij} \partial_i\partial_j v\, C_{ij}/P$
+    (classical RK4 on the three together; P(n + delta) is the mean in beads)."""
+    from granjax.stochastic import noise_matrix
+
+    v = lambda n: model.vector_field(n, B)  # noqa: E731
+    hessian = jax.hessian(v)
+
+    def rates(y):
+        n, C, delta = y
+        J = jax.jacfwd(v)(n)
+        return (v(n), J @ C + C @ J.T + noise_matrix(model, n, B),
+                J @ delta + 0.5 * jnp.einsum("kij,ij->k", hessian(n), C) / BEADS)
+
+    h = shake_time / steps
+
+    def step(y, _):
+        add = lambda y, k, c: jax.tree_util.tree_map(lambda a, b: a + c * b, y, k)  # noqa: E731
+        k1 = rates(y)
+        k2 = rates(add(y, k1, h / 2))
+        k3 = rates(add(y, k2, h / 2))
+        k4 = rates(add(y, k3, h))
+        return jax.tree_util.tree_map(lambda a, b1, b2, b3, b4: a + h / 6 * (b1 + 2 * b2 + 2 * b3 + b4),
+                                      y, k1, k2, k3, k4), None
+
+    start = (model.clustered_state(0), jnp.zeros((3, 3)), jnp.zeros(3))
+    (n, _, delta), _ = jax.jit(lambda y: jax.lax.scan(step, y, None, length=steps))(start)
+    return BEADS * np.asarray(n + delta)[1:]
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--B", default="1.0,1.25,1.42")
@@ -102,6 +138,7 @@ def main():
         low, kept = exact_runs(truth, B, args.shake_time, args.spin_down, args.runs, args.seed)
         pf_mean, pf_cov, edge = product_form_low_boxes(truth.flux, B, args.cut)
         lk_mean, lk_cov, lk_kept = likelihood_kept_cluster(fitted, B, args.shake_time, args.spin_down)
+        mc_mean = moment_closure_low_boxes(truth, B, args.shake_time) if args.spin_down == 0 else np.full(2, np.nan)
         rows.append({
             "B": B, "kept": kept, "kept_model": lk_kept, "runs": len(low),
             "exact_mean": float(low.mean()), "exact_mean_se": float(low.std(ddof=1) / np.sqrt(2 * len(low))),
@@ -111,6 +148,7 @@ def main():
             "product_form_edge_mass": edge,
             "likelihood_mean": float(lk_mean.mean()), "likelihood_var": float(np.diag(lk_cov).mean()),
             "likelihood_corr": float(lk_cov[0, 1] / np.sqrt(lk_cov[0, 0] * lk_cov[1, 1])),
+            "moment_closure_mean": float(mc_mean.mean()),
         })
     if args.json:
         print(json.dumps(rows, indent=1))
@@ -118,12 +156,12 @@ def main():
     print(f"ring of 3, P = {BEADS}, clustered start, T = {args.shake_time:g}, t_off = {args.spin_down:g} "
           f"(product form: T -> infinity, no spin-down); low-box counts in beads, averaged over the two boxes")
     print(f"{'B':>5s} {'kept':>5s} | {'exact mean':>14s} {'var':>6s} {'corr':>5s} | {'prod.form mean':>14s} "
-          f"{'var':>6s} {'corr':>5s} | {'likelihood mean':>15s} {'var':>6s} {'corr':>5s}")
+          f"{'var':>6s} {'corr':>5s} | {'likelihood mean':>15s} {'var':>6s} {'corr':>5s} | {'next order mean':>15s}")
     for r in rows:
         print(f"{r['B']:5.3f} {r['kept']:5.3f} | {r['exact_mean']:8.3f}+-{r['exact_mean_se']:.3f} "
               f"{r['exact_var']:6.3f} {r['exact_corr']:5.2f} | {r['product_form_mean']:14.3f} "
               f"{r['product_form_var']:6.3f} {r['product_form_corr']:5.2f} | {r['likelihood_mean']:15.3f} "
-              f"{r['likelihood_var']:6.3f} {r['likelihood_corr']:5.2f}")
+              f"{r['likelihood_var']:6.3f} {r['likelihood_corr']:5.2f} | {r['moment_closure_mean']:15.3f}")
 
 
 if __name__ == "__main__":
