@@ -9,9 +9,8 @@ which kept its cluster):
 - the exact jump process (`granjax.stochastic.experiment`, with the spin-down if given):
   mean, variance and correlation of the two low boxes' counts;
 - the exact stationary product-form law of the zero-range process (equal walls, no
-  spin-down; the reference for T -> infinity): pi(m) proportional to prod_k w(m_k),
-  log w(m) = -sum_{j<=m} ln F(j/P), summed over m_2, m_3 <= a cut far past the cluster's
-  low-box spread;
+  spin-down; the reference for T -> infinity; `product_form_stationary`), restricted to
+  m_2, m_3 <= a cut far past the cluster's low-box spread;
 - the likelihood's law of a kept cluster (`granjax.inference.run_law`, its last node):
   the counted state's low-box mean and the marginal variance of its Gaussian on the
   simplex (with the lattice's 1/12 bead^2);
@@ -42,7 +41,7 @@ import numpy as np  # noqa: E402
 
 import granjax as gj  # noqa: E402
 from granjax.inference import Channels, run_law  # noqa: E402
-from granjax.stochastic import experiment  # noqa: E402
+from granjax.stochastic import experiment, noise_matrix, product_form_stationary  # noqa: E402
 
 BEADS = 600
 GAMMA = 2.0
@@ -56,22 +55,19 @@ def exact_runs(model, B, shake_time, spin_down, runs, seed):
     return counts[kept][:, 1:].astype(float), float(np.mean(kept))
 
 
-def product_form_low_boxes(flux, B, cut):
+def product_form_low_boxes(model, B, cut):
     """Mean (2,), covariance (2, 2) of the low boxes' counts under the stationary product
-    form restricted to m_2, m_3 <= cut (the cluster's basin; the mass near the cut is
-    returned too, as a check that the cut is far enough)."""
-    j = np.arange(1, BEADS + 1) / BEADS
-    log_F = np.log(np.asarray(flux(jnp.asarray(j), B, 3)))
-    log_w = np.concatenate([[0.0], -np.cumsum(log_F)])  # log w(m), m = 0..P
-    m = np.arange(cut + 1)
-    log_pi = log_w[m][:, None] + log_w[m][None, :] + log_w[BEADS - m[:, None] - m[None, :]]
-    pi = np.exp(log_pi - log_pi.max())
-    pi /= pi.sum()
-    m2, m3 = np.meshgrid(m, m, indexing="ij")
-    mean = np.array([np.sum(pi * m2), np.sum(pi * m3)])
-    d2, d3 = m2 - mean[0], m3 - mean[1]
-    cov = np.array([[np.sum(pi * d2 * d2), np.sum(pi * d2 * d3)], [np.sum(pi * d2 * d3), np.sum(pi * d3 * d3)]])
-    edge = float(pi[-1, :].sum() + pi[:, -1].sum())
+    form (`granjax.stochastic.product_form_stationary`) restricted to m_2, m_3 <= cut (the
+    basin of the cluster in box 1), and the restricted law's mass on the cut's edge (a cut
+    that is not far enough past the cluster's spread is refused in `main`)."""
+    states, pi = product_form_stationary(model, BEADS, B)
+    states, pi = np.asarray(states), np.asarray(pi)
+    inside = (states[:, 1] <= cut) & (states[:, 2] <= cut)
+    low, pi = states[inside][:, 1:].astype(float), pi[inside] / pi[inside].sum()
+    mean = pi @ low
+    d = low - mean
+    cov = (d * pi[:, None]).T @ d
+    edge = float(pi[(low[:, 0] == cut) | (low[:, 1] == cut)].sum())
     return mean, cov, edge
 
 
@@ -94,8 +90,6 @@ def moment_closure_low_boxes(model, B, shake_time, steps=30000):
     covariance $\dot C = JC + CJ^\top + D$ and the mean's offset
     $\dot\delta = J\delta + \tfrac12 \sum_{ij} \partial_i\partial_j v\, C_{ij}/P$
     (classical RK4 on the three together; P(n + delta) is the mean in beads)."""
-    from granjax.stochastic import noise_matrix
-
     v = lambda n: model.vector_field(n, B)  # noqa: E731
     hessian = jax.hessian(v)
 
@@ -136,7 +130,10 @@ def main():
     rows = []
     for B in (float(b) for b in args.B.split(",")):
         low, kept = exact_runs(truth, B, args.shake_time, args.spin_down, args.runs, args.seed)
-        pf_mean, pf_cov, edge = product_form_low_boxes(truth.flux, B, args.cut)
+        pf_mean, pf_cov, edge = product_form_low_boxes(truth, B, args.cut)
+        if edge > 1e-9:
+            raise SystemExit(f"check_kept_cluster_counts: at B = {B} the product form has mass {edge:.1e} on the "
+                             f"cut m = {args.cut}: raise --cut")
         lk_mean, lk_cov, lk_kept = likelihood_kept_cluster(fitted, B, args.shake_time, args.spin_down)
         mc_mean = moment_closure_low_boxes(truth, B, args.shake_time) if args.spin_down == 0 else np.full(2, np.nan)
         rows.append({
