@@ -19,7 +19,7 @@ from jax.scipy.special import logsumexp
 from .._core import bisect, newton_polish
 from .._dynamics import LineRoots, line_roots
 from .._model import tangent_basis
-from .._stochastic import linear_noise_covariance, linear_noise_step, noise_matrix
+from .._stochastic import linear_noise_moments, linear_noise_step, noise_matrix
 from ._passage import blended_log_cumulative_hazard, inverse_gaussian_weight
 from ._reaction import MIN_FRACTION, Channels, ReactionLine, cholesky_small, solve_spd_small
 
@@ -1103,6 +1103,15 @@ def _channel_nodes(model, line, law, B, S, P, clustered_start, node_log_scale, A
             log_w = _kept_or_switched(line, law, B, S, clustered_start, x_mean, clock, log_w)
         else:
             log_w = _only_last_if(clustered_start, log_w)
+    if linear_noise:
+        # A clustered start that stayed is at the last node; its low boxes have the spread
+        # of the filling (linear noise along the drain from the exact start), not yet the
+        # product-form law's (about half of it in a nearly empty box while it drains), and
+        # its mean lies below the mean field there by the next order's offset (a convex
+        # emptying rate: about var/(2m), a third of a bead in a box of 8 at B = 1).
+        filling = path if path is not None else drain_path(model, model.clustered_state(line.box), B, S)
+        C, offset = linear_noise_moments(model, filling[::LINEAR_NOISE_STRIDE], B, S)
+        kept = jnp.where(clustered_start, _offset_last_node(line, kept, offset / P), kept)
     sets = [kept]
     if escape_drain:
         back, log_w_back = _return_fresh_nodes(model, line, law, B, S, P)
@@ -1114,11 +1123,6 @@ def _channel_nodes(model, line, law, B, S, P, clustered_start, node_log_scale, A
     spun = _spun_down(model, line, sets, B, A_t_off, gamma) if use_spin_down else sets
     counted, g, _, thinning = _counted_and_widths(model, line, kept, spun[0], B, use_spin_down)
     if linear_noise:
-        # A clustered start that stayed is at the last node; its low boxes have the spread
-        # of the filling (linear noise along the drain from the exact start), not yet the
-        # product-form law's (about half of it in a nearly empty box while it drains).
-        filling = path if path is not None else drain_path(model, model.clustered_state(line.box), B, S)
-        C = linear_noise_covariance(model, filling[::LINEAR_NOISE_STRIDE], B, S)
         g_kept = jnp.where(low, 1.0 / jnp.maximum(jnp.diagonal(C), MIN_LINEAR_NOISE_VARIANCE), g[-1])
         if use_spin_down:
             g_kept = jnp.where(low, g_kept * thinning[-1], g_kept)
@@ -1137,6 +1141,22 @@ def _channel_nodes(model, line, law, B, S, P, clustered_start, node_log_scale, A
         c_bar, g_bar, _, _ = _counted_and_widths(model, line, on_barrier, spun[-1], B, use_spin_down)
         stayed = (c_bar, g_bar, log_w_barrier, log_barrier_share)
     return counted, g, log_w, returned, stayed
+
+
+def _offset_last_node(line, nodes, offset):
+    r"""`nodes` (line fractions on an invariant line, else (nodes, N) states) with the last
+    one moved by the mean's offset (fractions, summing to 0; `linear_noise_moments`),
+    each box held at >= half its mean-field fraction (the expansion in 1/m breaks down
+    in a box of well under one bead; at B = 2 the offset is 0.001 of the box's 0.003
+    beads, so the floor is a guard, not a regime) and the beads it holds back taken from
+    the line's own box."""
+    if line.invariant:
+        low_mean = jnp.sum(jnp.where(line.low_boxes(), offset, 0.0)) / (line.N - 1)
+        return nodes.at[-1].set(jnp.maximum(nodes[-1] + low_mean, 0.5 * nodes[-1]))
+    n = nodes[-1]
+    moved = jnp.maximum(n + offset, 0.5 * n)
+    moved = moved.at[line.box].add(jnp.sum(n) - jnp.sum(moved))
+    return nodes.at[-1].set(moved)
 
 
 def _return_fresh_nodes(model, line, law, B, S, P):
@@ -1179,8 +1199,8 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     Langer's N-1 dimensional prefactor (the line model's rates, for comparison);
     `lattice=False` drops the integer-count cell from the widths (`lattice_precision`),
     which the line model also left out; `linear_noise=False` gives a kept clustered start
-    the product-form law's widths instead of the filling's (`linear_noise_covariance`),
-    as the line model did. A clustered start's timing, off by default (docs/likelihood.md,
+    the product-form law's widths instead of the filling's and its mean-field state
+    instead of the next order's mean (`linear_noise_moments`), as the line model did. A clustered start's timing, off by default (docs/likelihood.md,
     "A clustered start's timing": each brings a short run's law much closer to the exact
     process's near the fold but, with the ghost's detection in `line_roots` a switch in
     B, leaves the likelihood too rough for the fit's finite-difference Hessian):

@@ -8,7 +8,8 @@ from .._core import lazy_exports
 EXPORTS = {  # module -> names; granjax.stochastic re-exports them all
     "._jump": ("hop_rates", "JumpPath", "simulate_jump", "simulate_runs",),
     "._langevin": ("LangevinPath", "simulate_langevin",),
-    "._linear_noise": ("noise_matrix", "linear_noise_covariance", "linear_noise_step",),
+    "._linear_noise": ("noise_matrix", "linear_noise_covariance", "linear_noise_moments", "linear_noise_step",
+                       "mean_offset_step",),
     "._master": ("MAX_STATES", "state_space", "MasterEquation", "evolve", "product_form_stationary", "master_stationary",),
     "._protocols": ("STARTS", "start_counts", "constant_schedule", "function_schedule", "ramp_schedule", "spin_down_schedule", "experiment",),
     "._switching": ("is_clustered", "switching_probability", "mean_first_passage_time", "escape_rate", "apparent_transition", "apparent_ratio", "switched_fraction",),
@@ -28,7 +29,9 @@ if TYPE_CHECKING:
     from ._linear_noise import (
         noise_matrix as noise_matrix,
         linear_noise_covariance as linear_noise_covariance,
+        linear_noise_moments as linear_noise_moments,
         linear_noise_step as linear_noise_step,
+        mean_offset_step as mean_offset_step,
     )
     from ._master import (
         MAX_STATES as MAX_STATES,

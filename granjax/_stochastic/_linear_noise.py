@@ -11,6 +11,15 @@ equation's diffusion, `simulate_langevin`). With equal walls (detailed balance) 
 stationary C at a stable state is the inverse Hessian of the product-form law's
 quasi-potential on the tangent space; away from rest — a cluster draining into empty
 boxes — it is not, and only this equation gives the spread.
+
+At the next order the mean itself moves off the mean field: $E[n] = n(t) + \delta/P$ with
+
+$$\dot\delta = J\delta + \tfrac12\, v''(n(t)) : C, \qquad
+(v'':C)_k = \sum_{ij} \partial_i\partial_j v_k\, C_{ij},$$
+
+(the flux is convex in a box's own fraction, so the spread pulls the mean below the mean
+field: about $-\mathrm{var}/(2m)$ in a box holding m beads). $\delta$ is in beads, as C is
+in beads$^2$/P. `linear_noise_moments` steps C and $\delta$ together.
 """
 
 from __future__ import annotations
@@ -67,16 +76,59 @@ def linear_noise_covariance(model, path, B, duration, C0=None):
     $\Phi = F_{22}^\top$ and $C \to \Phi C \Phi^\top + \Phi F_{12}$), so fast modes that
     an explicit step would make unstable relax to their stationary spread. Second order in
     the step. Pure; jit/vmap/grad safe."""
+    return _linear_noise_scan(model, path, B, duration, C0, mean_offset=False)[0]
+
+
+def linear_noise_moments(model, path, B, duration, C0=None, delta0=None):
+    r"""(C, delta) at the end of a mean-field `path` (as `linear_noise_covariance`): the
+    covariance C = P Cov(n) and the mean's offset from the mean field in beads,
+    $\delta = P(E[n] - n(t))$, the next order of the system-size expansion (module
+    docstring), from C0 and delta0 (default 0: an exactly known start).
+
+    Each step freezes J at the step's midpoint and the drive $b = \tfrac12 v'':C$ at the
+    midpoint state with the mean of the step's two covariances, and takes the exact
+    solution of the frozen equation (`mean_offset_step`); C as in
+    `linear_noise_covariance`. Second order in the step. Pure; jit/vmap/grad safe."""
+    return _linear_noise_scan(model, path, B, duration, C0, mean_offset=True, delta0=delta0)
+
+
+def _linear_noise_scan(model, path, B, duration, C0, *, mean_offset, delta0=None):
     N = path.shape[-1]
     dt = duration / (path.shape[0] - 1)
-    zeros = jnp.zeros((N, N))
+    f = lambda n: model.vector_field(n, B)  # noqa: E731
+    hessian = jax.hessian(f)
 
-    def step(C, ends):
+    def step(carry, ends):
+        C, delta = carry
         n = 0.5 * (ends[0] + ends[1])
-        return linear_noise_step(C, jax.jacfwd(model.vector_field)(n, B), noise_matrix(model, n, B), dt), None
+        J = jax.jacfwd(f)(n)
+        C_next = linear_noise_step(C, J, noise_matrix(model, n, B), dt)
+        if mean_offset:
+            drive = 0.25 * jnp.einsum("kij,ij->k", hessian(n), C + C_next)
+            delta = mean_offset_step(delta, J, drive, dt)
+        return (C_next, delta), None
 
-    C, _ = jax.lax.scan(step, zeros if C0 is None else C0, (path[:-1], path[1:]))
-    return C
+    start = (jnp.zeros((N, N)) if C0 is None else C0, jnp.zeros(N) if delta0 is None else delta0)
+    (C, delta), _ = jax.lax.scan(step, start, (path[:-1], path[1:]))
+    return C, delta
+
+
+def mean_offset_step(delta, J, b, dt):
+    r"""delta after model time dt of $\dot\delta = J\delta + b$ with J and b frozen: the
+    exact solution $e^{J\Delta t}\delta + \int_0^{\Delta t} e^{Js}\,ds\; b$, read off the
+    exponential of the augmented $[[J, b], [0, 0]]\,\Delta t$ (which holds both, also where
+    J is singular: the bead total's direction). Above VAN_LOAN_NORM the exponential is of
+    the step halved k times, squared back k times (masked, as in `linear_noise_step`):
+    squaring multiplies decaying factors only. Pure; jit/vmap/grad safe."""
+    N = delta.shape[-1]
+    M = jnp.zeros((N + 1, N + 1)).at[:N, :N].set(J).at[:N, N].set(b) * dt
+    norm = jax.lax.stop_gradient(jnp.max(jnp.sum(jnp.abs(M), axis=0)))
+    needed = jnp.maximum(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / VAN_LOAN_NORM)), 0.0)
+    halvings = jnp.minimum(needed, float(MAX_HALVINGS))
+    E = _expm_taylor(M * 2.0**-halvings)
+    E = jax.lax.fori_loop(0, MAX_HALVINGS, lambda i, E: jnp.where(i < halvings, E @ E, E), E)
+    out = E[:N, :N] @ delta + E[:N, N]
+    return jnp.where(needed <= MAX_HALVINGS, out, jnp.nan)
 
 
 def linear_noise_step(C, J, D, dt):

@@ -12,7 +12,7 @@ import granjax as gj
 from granjax._inference import _likelihood as L
 from granjax.inference import Channels
 from granjax.model import tangent_basis
-from granjax.stochastic import experiment, linear_noise_covariance, noise_matrix
+from granjax.stochastic import experiment, linear_noise_covariance, linear_noise_moments, noise_matrix
 
 
 def rk4_linear_noise(model, n0, B, S, steps):
@@ -315,3 +315,95 @@ def test_a_drain_too_stiff_for_its_steps_is_flagged_not_clipped_into_counts():
     mild = gj.GranularModel(gj.Topology.row(3), gj.EggersFlux(A=1e2))
     path = np.asarray(L.drain_path(mild, mild.clustered_state(0), 0.5, 120.0))
     np.testing.assert_allclose(path[-1], 1 / 3, atol=1e-9)
+
+
+def rk4_mean_offset(model, n0, B, S, steps):
+    """Reference for the next order: mean field, covariance and the mean's offset
+    (d delta/dt = J delta + v'':C / 2, the Hessian of the vector field by jax.hessian)
+    integrated together by classical RK4 at fine steps from the exact start."""
+    dt = S / steps
+    field = lambda n: model.vector_field(n, B)  # noqa: E731
+    jac, hessian = jax.jacfwd(field), jax.hessian(field)
+
+    def rhs(y):
+        n, C, delta = y
+        J = jac(n)
+        return field(n), J @ C + C @ J.T + noise_matrix(model, n, B), J @ delta + 0.5 * jnp.einsum(
+            "kij,ij->k", hessian(n), C)
+
+    def step(y, _):
+        add = lambda y, k, c: jax.tree_util.tree_map(lambda a, b: a + c * b, y, k)  # noqa: E731
+        k1 = rhs(y)
+        k2 = rhs(add(y, k1, dt / 2))
+        k3 = rhs(add(y, k2, dt / 2))
+        k4 = rhs(add(y, k3, dt))
+        return jax.tree_util.tree_map(lambda a, b1, b2, b3, b4: a + dt / 6 * (b1 + 2 * b2 + 2 * b3 + b4),
+                                      y, k1, k2, k3, k4), None
+
+    N = n0.shape[0]
+    (n, C, delta), _ = jax.lax.scan(step, (n0, jnp.zeros((N, N)), jnp.zeros(N)), None, length=steps)
+    return n, C, delta
+
+
+def test_the_mean_offset_along_a_filling_matches_fine_rk4_and_ends_at_the_stationary_offset():
+    # A row of 3 whose second wall is 20% higher, filled from its end box at B = 1.2 and
+    # S = 60 (the low boxes still filling, B above the fold): the likelihood's scheme (exact
+    # frozen steps on every 4th state of the 128-step drain) against RK4 on (n, C, delta)
+    # at 4096 steps. Then at S = 6000 (the slowest mode, the far box filling through the
+    # middle one, decays at 0.0035: e^-21) the offset must be at rest, solving
+    # J delta + v'':C / 2 = 0 on the tangent space (a linear solve at the drain's end),
+    # through steps of 190 units (the halvings).
+    topology = gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.2], name="row")
+    model = gj.GranularModel(topology, gj.PowerFlux(alpha=2.0, beta=2.0))
+    B, n0 = 1.2, model.clustered_state(0)
+    moments = jax.jit(lambda path, S: linear_noise_moments(model, path[::L.LINEAR_NOISE_STRIDE], B, S))
+    S = 60.0
+    path = L.drain_path(model, n0, B, S)
+    C, delta = (np.asarray(a) for a in moments(path, S))
+    n_ref, C_ref, delta_ref = (np.asarray(a) for a in rk4_mean_offset(model, n0, B, S, 4096))
+    np.testing.assert_allclose(np.asarray(path[-1]), n_ref, rtol=1e-6)
+    np.testing.assert_allclose(np.diagonal(C), np.diagonal(C_ref), rtol=5e-3, atol=1e-9)
+    np.testing.assert_allclose(delta, delta_ref, rtol=5e-3, atol=1e-6 * np.abs(delta_ref).max())
+    np.testing.assert_allclose(delta.sum(), 0.0, atol=1e-12)  # the offset moves beads, never adds them
+    assert delta[1] < -0.05  # the spread pulls the box next to the cluster below the mean field
+    S = 6000.0
+    path = L.drain_path(model, n0, B, S)
+    C, delta = (np.asarray(a) for a in moments(path, S))
+    n = path[-1]
+    Q = tangent_basis(3)
+    J = np.asarray(jax.jacfwd(model.vector_field)(n, B))
+    drive = 0.5 * np.einsum("kij,ij->k", np.asarray(jax.hessian(model.vector_field)(n, B)), C)
+    at_rest = -Q @ np.linalg.solve(Q.T @ J @ Q, Q.T @ drive)
+    np.testing.assert_allclose(delta, at_rest, rtol=1e-4)
+
+
+def test_mean_offset_step_is_the_exact_frozen_solution_under_jit_vmap_and_grad():
+    # Reference: e^{J dt} delta0 + int_0^dt e^{J s} ds b, the integral by Gauss-Legendre
+    # with scipy's expm, over unit cells (an independent route); dt = 400 is far past the
+    # Van Loan range (halvings), where the answer is the rest point -J^{-1} b.
+    from granjax.stochastic import mean_offset_step
+
+    rng = np.random.default_rng(7)
+    J = -np.diag([1.0, 1.8, 2.6]) + 0.2 * rng.standard_normal((3, 3))
+    b, delta0 = rng.standard_normal(3), rng.standard_normal(3)
+    s, w = np.polynomial.legendre.leggauss(40)
+    step = jax.jit(mean_offset_step)
+    for dt in (0.7, 12.0, 400.0):
+        integral = np.zeros(3)
+        for a in np.arange(0.0, min(dt, 40.0)):
+            width = min(1.0, dt - a)
+            for sk, wk in zip(a + 0.5 * width * (s + 1), 0.5 * width * w):
+                integral += wk * scipy.linalg.expm(J * sk) @ b
+        reference = scipy.linalg.expm(J * dt) @ delta0 + integral
+        if dt == 400.0:
+            np.testing.assert_allclose(reference, -np.linalg.solve(J, b), rtol=1e-10)
+        np.testing.assert_allclose(np.asarray(step(delta0, J, b, dt)), reference, rtol=1e-5)
+    batch = jax.vmap(step, in_axes=(None, None, None, 0))(delta0, J, b, jnp.array([0.7, 12.0]))
+    np.testing.assert_allclose(np.asarray(batch[1]), np.asarray(step(delta0, J, b, 12.0)), rtol=1e-13)
+    # The derivative in dt is the equation itself: d delta / dt = J delta + b.
+    for dt in (0.7, 12.0):
+        end = np.asarray(step(delta0, J, b, dt))
+        rate = jax.jit(jax.jacfwd(lambda h: mean_offset_step(delta0, J, b, h)))(dt)
+        np.testing.assert_allclose(np.asarray(rate), J @ end + b, rtol=1e-4, atol=1e-6)
+        first = jax.jit(jax.grad(lambda h: mean_offset_step(delta0, J, b, h)[0]))(dt)
+        np.testing.assert_allclose(float(first), (J @ end + b)[0], rtol=1e-4, atol=1e-6)
