@@ -12,17 +12,19 @@ which kept its cluster):
   spin-down; the reference for T -> infinity; `product_form_stationary`), restricted to
   m_2, m_3 <= a cut far past the cluster's low-box spread;
 - the likelihood's law of a kept cluster (`granjax.inference.run_law`, its last node):
-  the counted state's low-box mean and the marginal variance of its Gaussian on the
-  simplex (with the lattice's 1/12 bead^2);
-- without spin-down, the next order of the system-size expansion from the exact start
-  (`moment_closure_low_boxes`: the mean field plus the mean's offset driven by the
-  linear-noise covariance), the correction the likelihood's Gaussian lacks.
+  the counted state's low-box mean (the mean field moved by the next order's offset,
+  `granjax.stochastic.linear_noise_moments`) and the marginal variance of its Gaussian
+  on the simplex (with the lattice's 1/12 bead^2);
+- without spin-down, the same next order of the system-size expansion from the exact
+  start by an independent route (`moment_closure_low_boxes`: classical RK4 on the mean
+  field, the linear-noise covariance and the mean's offset together at 30000 steps).
 
     python experiments/check_kept_cluster_counts.py [--B 1.0,1.25,1.42] [--shake-time 300]
         [--spin-down 0] [--runs 3000] [--seed 1]
 
-The continuous Gaussian sits at the mean-field state P n*, where the exact law of a box
-holding a few beads does not: the product form's sum over j <= m is the continuum's
+Before the offset (to 2026-12-24) the likelihood's Gaussian sat at the mean-field state
+P n* (8.260 / 1.828 / 0.477 beads at the default B), where the exact law of a box holding
+a few beads does not: the product form's sum over j <= m is the continuum's
 integral to m + 1/2 (half a bead lower) and its skew lifts the mean back by about
 1/(2 alpha) of a bead (F ~ n^alpha), so its mean is about P n* - 1/4 for alpha = 2 and
 further below once the box holds about one bead (issue 12, item 5: "the exact law where

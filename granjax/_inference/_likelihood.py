@@ -20,7 +20,7 @@ from .._core import bisect, newton_polish
 from .._dynamics import LineRoots, line_roots
 from .._model import tangent_basis
 from .._stochastic import linear_noise_moments, linear_noise_step, noise_matrix
-from ._passage import blended_log_cumulative_hazard, inverse_gaussian_weight
+from ._passage import blended_log_cumulative_hazard, inverse_gaussian_weight, smoothstep
 from ._reaction import MIN_FRACTION, Channels, ReactionLine, cholesky_small, solve_spd_small
 
 
@@ -173,7 +173,7 @@ def bottleneck_phase(line: ReactionLine, roots: LineRoots, B):
     r_0 = line.root_function(jnp.asarray(1e-14), B)
     resolved = r_0 > 1e-6 * roots.rate_scale
     t = jnp.clip(1.0 - r_m / jnp.where(resolved, r_0, 1.0), 0.0, 1.0)
-    phase = jnp.where(resolved, t * t * (3 - 2 * t), 1.0)
+    phase = jnp.where(resolved, smoothstep(t), 1.0)
     return jnp.where(roots.exists, 1.0, jnp.where(roots.bottleneck, phase, 0.0))
 
 
@@ -1109,9 +1109,15 @@ def _channel_nodes(model, line, law, B, S, P, clustered_start, node_log_scale, A
         # product-form law's (about half of it in a nearly empty box while it drains), and
         # its mean lies below the mean field there by the next order's offset (a convex
         # emptying rate: about var/(2m), a third of a bead in a box of 8 at B = 1).
+        # The expansion is about a well: it is phased in with the cluster's barrier P ΔΦ
+        # and is off where no cluster exists (below the fold a kept run is still
+        # dissolving, and the frozen offset there is tens of beads at the ghost).
         filling = path if path is not None else drain_path(model, model.clustered_state(line.box), B, S)
         C, offset = linear_noise_moments(model, filling[::LINEAR_NOISE_STRIDE], B, S)
-        kept = jnp.where(clustered_start, _offset_last_node(line, kept, offset / P), kept)
+        x_saddle = jnp.where(law.exists, law.x_s, law.x_c)  # (no NaN from a saddle that is not there)
+        depth = P * (line.potential(x_saddle, B) - line.potential(law.x_c, B))
+        in_well = jnp.where(law.exists, -jnp.expm1(-jnp.maximum(depth, 0.0)), 0.0)
+        kept = jnp.where(clustered_start, _offset_last_node(line, kept, in_well * offset / P), kept)
     sets = [kept]
     if escape_drain:
         back, log_w_back = _return_fresh_nodes(model, line, law, B, S, P)

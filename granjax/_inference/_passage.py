@@ -37,11 +37,16 @@ LOG_TINY = -1e4  # log of an empty probability: finite, so that gradients stay f
 _HALF_LOG_2PI = 0.5 * jnp.log(2.0 * jnp.pi)
 
 
+def smoothstep(u):
+    """$u^2 (3 - 2u)$ for u in [0, 1]: 0 and 1 at the ends with zero slope there, so a
+    blend phased in by it is continuously differentiable (callers clip u)."""
+    return u * u * (3.0 - 2.0 * u)
+
+
 def inverse_gaussian_weight(log_T1, log_T2):
     """The inverse Gaussian's weight in the blend, from the CV of the passage time."""
     cv = jnp.sqrt(jnp.expm1(jnp.clip(log_T2 - 2 * log_T1, 2e-4, 2.5)))
-    u = jnp.clip((IG_NONE_CV - cv) / (IG_NONE_CV - IG_FULL_CV), 0.0, 1.0)
-    return u * u * (3.0 - 2.0 * u)
+    return smoothstep(jnp.clip((IG_NONE_CV - cv) / (IG_NONE_CV - IG_FULL_CV), 0.0, 1.0))
 
 
 def inverse_gaussian_log_cdf_and_survival(t, log_mean, log_T2):

@@ -106,6 +106,9 @@ def _linear_noise_scan(model, path, B, duration, C0, *, mean_offset, delta0=None
         if mean_offset:
             drive = 0.25 * jnp.einsum("kij,ij->k", hessian(n), C + C_next)
             delta = mean_offset_step(delta, J, drive, dt)
+            # The offset moves beads, never adds them: keep it on the tangent space, where
+            # J's zero mode (the bead total) would otherwise keep every rounding error.
+            delta = delta - jnp.mean(delta)
         return (C_next, delta), None
 
     start = (jnp.zeros((N, N)) if C0 is None else C0, jnp.zeros(N) if delta0 is None else delta0)
@@ -116,18 +119,23 @@ def _linear_noise_scan(model, path, B, duration, C0, *, mean_offset, delta0=None
 def mean_offset_step(delta, J, b, dt):
     r"""delta after model time dt of $\dot\delta = J\delta + b$ with J and b frozen: the
     exact solution $e^{J\Delta t}\delta + \int_0^{\Delta t} e^{Js}\,ds\; b$, read off the
-    exponential of the augmented $[[J, b], [0, 0]]\,\Delta t$ (which holds both, also where
-    J is singular: the bead total's direction). Above VAN_LOAN_NORM the exponential is of
-    the step halved k times, squared back k times (masked, as in `linear_noise_step`):
-    squaring multiplies decaying factors only. Pure; jit/vmap/grad safe."""
+    exponential of the augmented $[[J, b/s], [0, 0]]\,\Delta t$ (which holds both, also where
+    J is singular: the bead total's direction), its last column times s. The scale
+    $s = \|b\|_1$ (held constant under differentiation: the result is linear in b) keeps
+    the drive out of the exponential's norm, which a frozen step through a fast transient
+    would otherwise blow past the halvings' cap (a row of 4 dissolving in one 150-unit
+    step: b ~ 1e7). Above VAN_LOAN_NORM the exponential is of the step halved k times,
+    squared back k times (masked, as in `linear_noise_step`): squaring multiplies
+    decaying factors only. Pure; jit/vmap/grad safe."""
     N = delta.shape[-1]
-    M = jnp.zeros((N + 1, N + 1)).at[:N, :N].set(J).at[:N, N].set(b) * dt
+    scale = jax.lax.stop_gradient(jnp.maximum(jnp.sum(jnp.abs(b)), 1e-300))
+    M = jnp.zeros((N + 1, N + 1)).at[:N, :N].set(J).at[:N, N].set(b / scale) * dt
     norm = jax.lax.stop_gradient(jnp.max(jnp.sum(jnp.abs(M), axis=0)))
     needed = jnp.maximum(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / VAN_LOAN_NORM)), 0.0)
     halvings = jnp.minimum(needed, float(MAX_HALVINGS))
     E = _expm_taylor(M * 2.0**-halvings)
     E = jax.lax.fori_loop(0, MAX_HALVINGS, lambda i, E: jnp.where(i < halvings, E @ E, E), E)
-    out = E[:N, :N] @ delta + E[:N, N]
+    out = E[:N, :N] @ delta + scale * E[:N, N]
     return jnp.where(needed <= MAX_HALVINGS, out, jnp.nan)
 
 
