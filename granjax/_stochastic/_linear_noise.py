@@ -92,11 +92,23 @@ def linear_noise_moments(model, path, B, duration, C0=None, delta0=None):
     return _linear_noise_scan(model, path, B, duration, C0, mean_offset=True, delta0=delta0)
 
 
+def hop_flux_curvatures(model, n, B):
+    r"""$F_h''(n_{src(h)})$ over every directed hop (`topology.hops` order): each hop's flux
+    depends on its source box's fraction alone, so the vector field's Hessian is
+    $\partial_i\partial_j v_k = \sum_h E_{kh} F_h''\,[i = j = src(h)]$ and
+    $v'':C = E\,(F''_h\, C_{src(h)\,src(h)})$ — two forward passes along the ones vector,
+    not an N x N x N Hessian."""
+    fluxes = lambda n: model.hop_fluxes(n, B)  # noqa: E731
+    ones = jnp.ones_like(n)
+    return jax.jvp(lambda m: jax.jvp(fluxes, (m,), (ones,))[1], (n,), (ones,))[1]
+
+
 def _linear_noise_scan(model, path, B, duration, C0, *, mean_offset, delta0=None):
     N = path.shape[-1]
     dt = duration / (path.shape[0] - 1)
     f = lambda n: model.vector_field(n, B)  # noqa: E731
-    hessian = jax.hessian(f)
+    E = hop_changes(model)
+    src = np.asarray(model.topology.hops[0])
 
     def step(carry, ends):
         C, delta = carry
@@ -104,7 +116,8 @@ def _linear_noise_scan(model, path, B, duration, C0, *, mean_offset, delta0=None
         J = jax.jacfwd(f)(n)
         C_next = linear_noise_step(C, J, noise_matrix(model, n, B), dt)
         if mean_offset:
-            drive = 0.25 * jnp.einsum("kij,ij->k", hessian(n), C + C_next)
+            variance = 0.5 * (jnp.diagonal(C) + jnp.diagonal(C_next))
+            drive = 0.5 * E @ (hop_flux_curvatures(model, n, B) * variance[src])
             delta = mean_offset_step(delta, J, drive, dt)
             # The offset moves beads, never adds them: keep it on the tangent space, where
             # J's zero mode (the bead total) would otherwise keep every rounding error.
