@@ -941,6 +941,14 @@ class ChannelLaw(eqx.Module):
         return jnp.where(self.ig_weight > 0, blended, weibull)
 
 
+def _barrier_weight(line: ReactionLine, x_saddle, x_well, B, P, ok):
+    r"""$1 - e^{-P\Delta\Phi}$ with $\Delta\Phi$ the line's potential from the well to the
+    saddle (floored at 0), 0 where `ok` is False: 1 deep in Kramers' regime, 0 without a
+    barrier, smooth in between."""
+    depth = P * (line.potential(x_saddle, B) - line.potential(x_well, B))
+    return jnp.where(ok, -jnp.expm1(-jnp.maximum(depth, 0.0)), 0.0)
+
+
 def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, exit_drop=EXIT_DROP,
                  passage_blend=True):
     N = line.N
@@ -976,8 +984,7 @@ def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, e
         saddle_ok = exists & (clustered_start | uniform_stable)
         x_saddle = jnp.where(saddle_ok, x_s, jnp.where(exists, x_c, uniform))
         x_well = jnp.where(clustered_start, x_c, uniform)
-        barrier = P * (line.potential(x_saddle, B) - line.potential(x_well, B))
-        weight = jnp.where(saddle_ok, -jnp.expm1(-jnp.maximum(barrier, 0.0)), 0.0)
+        weight = _barrier_weight(line, x_saddle, x_well, B, P, saddle_ok)
         # (On an invariant line the line is the unstable direction: R = 1 exactly.)
         R = 1.0 if line.invariant else growth_rate_ratio(line, line.state(x_saddle), B)
         g_well = soft_floor_curvature(curvature(line, x_well, B))
@@ -1115,8 +1122,7 @@ def _channel_nodes(model, line, law, B, S, P, clustered_start, node_log_scale, A
         filling = path if path is not None else drain_path(model, model.clustered_state(line.box), B, S)
         C, offset = linear_noise_moments(model, filling[::LINEAR_NOISE_STRIDE], B, S)
         x_saddle = jnp.where(law.exists, law.x_s, law.x_c)  # (no NaN from a saddle that is not there)
-        depth = P * (line.potential(x_saddle, B) - line.potential(law.x_c, B))
-        in_well = jnp.where(law.exists, -jnp.expm1(-jnp.maximum(depth, 0.0)), 0.0)
+        in_well = _barrier_weight(line, x_saddle, law.x_c, B, P, law.exists)
         kept = jnp.where(clustered_start, _offset_last_node(line, kept, in_well * offset / P), kept)
     sets = [kept]
     if escape_drain:
@@ -1206,7 +1212,8 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     `lattice=False` drops the integer-count cell from the widths (`lattice_precision`),
     which the line model also left out; `linear_noise=False` gives a kept clustered start
     the product-form law's widths instead of the filling's and its mean-field state
-    instead of the next order's mean (`linear_noise_moments`), as the line model did. A clustered start's timing, off by default (docs/likelihood.md,
+    instead of the next order's mean (`linear_noise_moments`), as the line model did. A
+    clustered start's timing, off by default (docs/likelihood.md,
     "A clustered start's timing": each brings a short run's law much closer to the exact
     process's near the fold but, with the ghost's detection in `line_roots` a switch in
     B, leaves the likelihood too rough for the fit's finite-difference Hessian):

@@ -55,6 +55,14 @@ MAX_HALVINGS = 20  # |M|_1 up to 9.6 * 2^20 ~ 1e7: far past any drain (a step pa
 # a static count of masked doublings, so that reverse mode runs through the step
 
 
+def _halvings(M):
+    """(halvings the step M needs to bring its 1-norm under VAN_LOAN_NORM, those capped at
+    MAX_HALVINGS): piecewise constant in the step, so held out of differentiation."""
+    norm = jax.lax.stop_gradient(jnp.max(jnp.sum(jnp.abs(M), axis=0)))
+    needed = jnp.maximum(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / VAN_LOAN_NORM)), 0.0)
+    return needed, jnp.minimum(needed, float(MAX_HALVINGS))
+
+
 def _expm_taylor(M):
     # Scaling and squaring with a fixed count (static shapes, no data-dependent loop).
     A = M / 2.0**SQUARINGS
@@ -143,9 +151,7 @@ def mean_offset_step(delta, J, b, dt):
     N = delta.shape[-1]
     scale = jax.lax.stop_gradient(jnp.maximum(jnp.sum(jnp.abs(b)), 1e-300))
     M = jnp.zeros((N + 1, N + 1)).at[:N, :N].set(J).at[:N, N].set(b / scale) * dt
-    norm = jax.lax.stop_gradient(jnp.max(jnp.sum(jnp.abs(M), axis=0)))
-    needed = jnp.maximum(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / VAN_LOAN_NORM)), 0.0)
-    halvings = jnp.minimum(needed, float(MAX_HALVINGS))
+    needed, halvings = _halvings(M)
     E = _expm_taylor(M * 2.0**-halvings)
     E = jax.lax.fori_loop(0, MAX_HALVINGS, lambda i, E: jnp.where(i < halvings, E @ E, E), E)
     out = E[:N, :N] @ delta + scale * E[:N, N]
@@ -166,9 +172,7 @@ def linear_noise_step(C, J, D, dt):
     a loop whose count depends on the data); a step that would need more is NaN."""
     N = C.shape[-1]
     M = jnp.block([[-J, D], [jnp.zeros_like(J), J.T]]) * dt
-    norm = jax.lax.stop_gradient(jnp.max(jnp.sum(jnp.abs(M), axis=0)))
-    needed = jnp.maximum(jnp.ceil(jnp.log2(jnp.maximum(norm, 1e-300) / VAN_LOAN_NORM)), 0.0)
-    halvings = jnp.minimum(needed, float(MAX_HALVINGS))
+    needed, halvings = _halvings(M)
     F = _expm_taylor(M * 2.0**-halvings)
     Phi = F[N:, N:].T
     Q = Phi @ F[:N, N:]

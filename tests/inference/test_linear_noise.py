@@ -15,28 +15,33 @@ from granjax.model import tangent_basis
 from granjax.stochastic import experiment, linear_noise_covariance, linear_noise_moments, noise_matrix
 
 
-def rk4_linear_noise(model, n0, B, S, steps):
-    """Reference: mean and covariance integrated together by classical RK4 at fine steps,
-    with the Jacobian by jax.jacfwd (dn = f dt, dC = (J C + C J^T + D) dt, C(0) = 0)."""
+def rk4_mean_offset(model, n0, B, S, steps):
+    """Reference: mean field, covariance and the mean's offset integrated together by
+    classical RK4 at fine steps from the exact start, with the Jacobian by jax.jacfwd and
+    the vector field's Hessian by jax.hessian (dn = f dt, dC = (J C + C J^T + D) dt,
+    d delta = (J delta + v'':C / 2) dt, C(0) = 0, delta(0) = 0)."""
     dt = S / steps
-    jac = jax.jacfwd(lambda n: model.vector_field(n, B))
+    field = lambda n: model.vector_field(n, B)  # noqa: E731
+    jac, hessian = jax.jacfwd(field), jax.hessian(field)
 
     def rhs(y):
-        n, C = y
+        n, C, delta = y
         J = jac(n)
-        return model.vector_field(n, B), J @ C + C @ J.T + noise_matrix(model, n, B)
+        return field(n), J @ C + C @ J.T + noise_matrix(model, n, B), J @ delta + 0.5 * jnp.einsum(
+            "kij,ij->k", hessian(n), C)
 
     def step(y, _):
+        add = lambda y, k, c: jax.tree_util.tree_map(lambda a, b: a + c * b, y, k)  # noqa: E731
         k1 = rhs(y)
-        k2 = rhs(jax.tree_util.tree_map(lambda a, b: a + dt / 2 * b, y, k1))
-        k3 = rhs(jax.tree_util.tree_map(lambda a, b: a + dt / 2 * b, y, k2))
-        k4 = rhs(jax.tree_util.tree_map(lambda a, b: a + dt * b, y, k3))
+        k2 = rhs(add(y, k1, dt / 2))
+        k3 = rhs(add(y, k2, dt / 2))
+        k4 = rhs(add(y, k3, dt))
         return jax.tree_util.tree_map(lambda a, b1, b2, b3, b4: a + dt / 6 * (b1 + 2 * b2 + 2 * b3 + b4),
                                       y, k1, k2, k3, k4), None
 
     N = n0.shape[0]
-    (n, C), _ = jax.lax.scan(step, (n0, jnp.zeros((N, N))), None, length=steps)
-    return n, C
+    (n, C, delta), _ = jax.lax.scan(step, (n0, jnp.zeros((N, N)), jnp.zeros(N)), None, length=steps)
+    return n, C, delta
 
 
 def test_noise_matrix_is_the_sum_over_both_directions_of_every_wall():
@@ -65,7 +70,7 @@ def test_the_drains_covariance_matches_fine_rk4_during_the_transient():
     B, S = 0.6, 120.0
     path = L.drain_path(model, model.clustered_state(0), B, S)
     C = np.asarray(linear_noise_covariance(model, path, B, S))
-    n_ref, C_ref = rk4_linear_noise(model, model.clustered_state(0), B, S, 2048)
+    n_ref, C_ref, _ = rk4_mean_offset(model, model.clustered_state(0), B, S, 2048)
     np.testing.assert_allclose(np.asarray(path[-1]), np.asarray(n_ref), rtol=1e-6)
     np.testing.assert_allclose(np.diagonal(C)[1:], np.diagonal(np.asarray(C_ref))[1:], rtol=5e-3)
 
@@ -315,34 +320,6 @@ def test_a_drain_too_stiff_for_its_steps_is_flagged_not_clipped_into_counts():
     mild = gj.GranularModel(gj.Topology.row(3), gj.EggersFlux(A=1e2))
     path = np.asarray(L.drain_path(mild, mild.clustered_state(0), 0.5, 120.0))
     np.testing.assert_allclose(path[-1], 1 / 3, atol=1e-9)
-
-
-def rk4_mean_offset(model, n0, B, S, steps):
-    """Reference for the next order: mean field, covariance and the mean's offset
-    (d delta/dt = J delta + v'':C / 2, the Hessian of the vector field by jax.hessian)
-    integrated together by classical RK4 at fine steps from the exact start."""
-    dt = S / steps
-    field = lambda n: model.vector_field(n, B)  # noqa: E731
-    jac, hessian = jax.jacfwd(field), jax.hessian(field)
-
-    def rhs(y):
-        n, C, delta = y
-        J = jac(n)
-        return field(n), J @ C + C @ J.T + noise_matrix(model, n, B), J @ delta + 0.5 * jnp.einsum(
-            "kij,ij->k", hessian(n), C)
-
-    def step(y, _):
-        add = lambda y, k, c: jax.tree_util.tree_map(lambda a, b: a + c * b, y, k)  # noqa: E731
-        k1 = rhs(y)
-        k2 = rhs(add(y, k1, dt / 2))
-        k3 = rhs(add(y, k2, dt / 2))
-        k4 = rhs(add(y, k3, dt))
-        return jax.tree_util.tree_map(lambda a, b1, b2, b3, b4: a + dt / 6 * (b1 + 2 * b2 + 2 * b3 + b4),
-                                      y, k1, k2, k3, k4), None
-
-    N = n0.shape[0]
-    (n, C, delta), _ = jax.lax.scan(step, (n0, jnp.zeros((N, N)), jnp.zeros(N)), None, length=steps)
-    return n, C, delta
 
 
 def test_the_mean_offset_along_a_filling_matches_fine_rk4_and_ends_at_the_stationary_offset():
