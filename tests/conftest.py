@@ -12,6 +12,42 @@ jax.config.update("jax_enable_x64", True)
 # a test sets GRANJAX_CACHE_DIR itself.
 os.environ.setdefault("GRANJAX_CACHE_DIR", "")
 
+# The suite is compile-bound: many tests and subprocesses compile the same programs (the
+# shipped ring of 3's likelihood and its gradient, ~60 s of XLA each on 2 cores, in the
+# fit, posterior, design and command-line tests). One persistent XLA cache for the whole
+# run, shared by the xdist workers and the command-line subprocesses (through JAX's own
+# JAX_COMPILATION_CACHE_DIR, which the command line leaves alone when GRANJAX_CACHE_DIR is
+# ""), turns every repeat into a load. It is keyed on the compiled program, the XLA
+# options and jax's version, so it cannot change a result. It sits in pytest's own cache
+# folder (.pytest_cache/d/granjax-xla; `pytest --cache-clear` empties it);
+# GRANJAX_TEST_XLA_CACHE="" switches it off, GRANJAX_TEST_XLA_CACHE=DIR moves it. The
+# command line's own stores (its XLA cache in ~/.cache and its jax.export artifacts) stay
+# off, as above; `count_compiles` counts a load from this cache as a compile.
+XLA_CACHE_SETTING = "GRANJAX_TEST_XLA_CACHE"
+
+# The tests' own jax.jit programs compiled as granjax compiles its programs (XLA's CPU
+# fusion emitters off, `granjax._core.CPU_COMPILE_OPTIONS`): 30-40% less compile time for
+# these loops of small operations, results equal to rounding. Set through XLA_FLAGS before
+# the first computation (which reads it), so the subprocesses have it too; a user's own
+# setting of the option wins.
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+
+
+def pytest_configure(config):
+    path = os.environ.get(XLA_CACHE_SETTING)
+    if path is None:
+        cache = getattr(config, "cache", None)  # None under -p no:cacheprovider: no cache
+        path = str(cache.mkdir("granjax-xla")) if cache is not None else ""
+    if not path:
+        return
+    os.makedirs(path, exist_ok=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = path  # the subprocesses'
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+    jax.config.update("jax_compilation_cache_dir", path)
+    # Programs that compile in under a second are cheaper to compile than to store.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
 
 # Each program XLA compiles for the CPU holds about three memory maps until JAX's caches
 # drop it; a pytest worker that compiles for half an hour (the slow suite) reached 25,000
@@ -40,8 +76,9 @@ def _release_compiled_programs():
 
 @pytest.fixture
 def count_compiles():
-    """`count_compiles(fn)`: how many programs XLA compiles while `fn()` runs (JAX's own
-    compile event), for tests that a repeated call reuses its program."""
+    """`count_compiles(fn)`: how many programs XLA compiles or loads from the persistent
+    cache while `fn()` runs (JAX's own events), for tests that a repeated call reuses its
+    program."""
 
     def count(fn):
         events = []
@@ -50,11 +87,18 @@ def count_compiles():
             if event == "/jax/core/compile/backend_compile_duration":
                 events.append(duration)
 
+        def cache_hit_listener(event, **kwargs):
+            # A program the suite's persistent cache supplied is still a program built.
+            if event == "/jax/compilation_cache/cache_hits":
+                events.append(0.0)
+
         jax.monitoring.register_event_duration_secs_listener(listener)
+        jax.monitoring.register_event_listener(cache_hit_listener)
         try:
             fn()
         finally:
             jax.monitoring.unregister_event_duration_listener(listener)
+            jax.monitoring.unregister_event_listener(cache_hit_listener)
         return len(events)
 
     return count
