@@ -4,6 +4,8 @@ import os
 import jax
 import pytest
 
+from granjax._core import CPU_COMPILE_OPTIONS
+
 
 jax.config.update("jax_enable_x64", True)
 
@@ -25,13 +27,21 @@ os.environ.setdefault("GRANJAX_CACHE_DIR", "")
 # off, as above; `count_compiles` counts a load from this cache as a compile.
 XLA_CACHE_SETTING = "GRANJAX_TEST_XLA_CACHE"
 
-# The tests' own jax.jit programs compiled as granjax compiles its programs (XLA's CPU
-# fusion emitters off, `granjax._core.CPU_COMPILE_OPTIONS`): 30-40% less compile time for
-# these loops of small operations, results equal to rounding. Set through XLA_FLAGS before
-# the first computation (which reads it), so the subprocesses have it too; a user's own
-# setting of the option wins.
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+# The tests' own jax.jit programs compiled with the options granjax compiles its programs
+# with (`granjax._core.CPU_COMPILE_OPTIONS`: XLA's CPU fusion emitters off, 30-40% less
+# compile time for these loops of small operations, results equal to rounding). Set
+# through XLA_FLAGS before the first computation (which reads it; importing granjax
+# computes nothing), so the subprocesses have them too; a user's own setting of an option
+# wins, as in `granjax._core.compile_options`.
+_user_flags = os.environ.get("XLA_FLAGS", "")
+_granjax_flags = [f"--{name}={str(value).lower() if isinstance(value, bool) else value}"
+                  for name, value in CPU_COMPILE_OPTIONS.items() if name not in _user_flags]
+if _granjax_flags:
+    os.environ["XLA_FLAGS"] = " ".join([_user_flags, *_granjax_flags]).strip()
+
+# Programs that compile in under a second are cheaper to compile than to store (JAX's own
+# default, stated once for this process and the subprocesses).
+MIN_CACHED_COMPILE_SECONDS = 1.0
 
 
 def pytest_configure(config):
@@ -42,11 +52,11 @@ def pytest_configure(config):
     if not path:
         return
     os.makedirs(path, exist_ok=True)
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = path  # the subprocesses'
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+    # The subprocesses' (through JAX's own environment settings) and this process's.
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = path
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = str(MIN_CACHED_COMPILE_SECONDS)
     jax.config.update("jax_compilation_cache_dir", path)
-    # Programs that compile in under a second are cheaper to compile than to store.
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_CACHED_COMPILE_SECONDS)
 
 
 # Each program XLA compiles for the CPU holds about three memory maps until JAX's caches

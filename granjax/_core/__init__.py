@@ -35,4 +35,5 @@ from ._roots import (
     newton_polish as newton_polish,
     newton_system as newton_system,
 )
-from ._programs import compile_options as compile_options, compiled as compiled, set_program_compiler as set_program_compiler
+from ._programs import (CPU_COMPILE_OPTIONS as CPU_COMPILE_OPTIONS, compile_options as compile_options, compiled as compiled,
+                        set_program_compiler as set_program_compiler)
