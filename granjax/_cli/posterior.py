@@ -23,7 +23,12 @@ def add_sampler_options(p) -> None:
                    help="chains one after another (the default on a CPU, where a vmapped batch costs about "
                    "the sum of its rows) or vmapped side by side (the default on an accelerator)")
     p.add_argument("--warmup", type=integer(low=0, high=100_000), default=300,
-                   help="window-adaptation steps per chain (step size and diagonal mass matrix)")
+                   help="warm-up steps per chain (the step size, and with --mass-matrix diagonal the mass matrix)")
+    p.add_argument("--mass-matrix", choices=("identity", "diagonal"), default="identity",
+                   help="identity (default): the chains move in coordinates whitened by the fit's covariance "
+                   "and the warm-up tunes the step size alone; diagonal: blackjax's window adaptation also "
+                   "estimates a diagonal mass matrix (for a posterior far from the fit's Gaussian; needs a "
+                   "longer warm-up)")
     p.add_argument("--target-acceptance", type=real(low=0.5, high=0.99), default=0.9, metavar="A",
                    help="mean acceptance the warm-up tunes the step size for (raise towards 0.95 if "
                    "divergences are reported)")
@@ -61,7 +66,8 @@ def sample(args, dataset, law, free, topology):
                                 use_spin_down=not args.no_spin_down, default_shake_time_s=args.shake_time,
                                 chains=args.chains, draws=args.draws, warmup=args.warmup, seed=args.seed,
                                 step_size=args.step_size, target_acceptance=args.target_acceptance,
-                                chain_method=args.chain_method, progress=not args.quiet)
+                                chain_method=args.chain_method, mass_matrix=args.mass_matrix,
+                                progress=not args.quiet)
     except PosteriorCheckError as err:
         print(f"granjax {args.action}: error: {err}", file=sys.stderr)
         return None
@@ -101,8 +107,9 @@ def run(args) -> int:
         "derived_failed_draws": post.derived_failed, "derived_notes": list(post.derived_notes),
         "diagnostics": {"r_hat_max": d["r_hat_max"], "ess_min": d["ess_min"], "divergences": d["divergences"],
                         "r_hat": d["r_hat"], "ess": d["ess"], "step_size": d["step_size"],
-                        "mean_leapfrog_steps": d["mean_leapfrog_steps"], "chains": d["chains"], "draws": d["draws"],
-                        "warmup": d["warmup"]},
+                        "mean_leapfrog_steps": d["mean_leapfrog_steps"], "mean_acceptance": d["mean_acceptance"],
+                        "chains": d["chains"], "draws": d["draws"], "warmup": d["warmup"],
+                        "mass_matrix": d["mass_matrix"]},
         "priors": {n: {"coordinate": _coordinate(n), "normal_loc": float(m), "normal_scale": float(s)}
                    for n, m, s in zip(post.prior.names, np.asarray(post.prior.loc), np.asarray(post.prior.scale))},
         "loo": loo.as_dict(), "waic": w.as_dict(),

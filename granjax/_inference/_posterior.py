@@ -21,12 +21,14 @@ to a standard normal and NUTS needs short trajectories), chain after chain on a 
 vmapped side by side on an accelerator (`chain_method`, `run_nuts_on_host`: what each
 costs), the log density and its gradient compiled once on their own and called back from
 the sampler's programs (`_called_back`: otherwise each program compiles the likelihood),
-the fit's own compiled program when the posterior runs the fit; blackjax's
-window adaptation (step size for a mean acceptance of 0.9, and a diagonal mass matrix in
-z) per chain, then NUTS in chunks of steps with progress between them. (0.9, not blackjax's
-0.8: on the shipped ring of 3, 0.8 gave 40 divergent transitions in 4 x 1000 draws, 0.9
-none in 4 x 300; the likelihood is steep where a condition's outcome turns
-near-deterministic.) Diagnostics (`MIN_ESS_PER_CHAIN`,
+the fit's own compiled program when the posterior runs the fit; a warm-up per chain that
+tunes NUTS's step size by dual averaging for a mean acceptance of 0.9 with a unit mass
+matrix in z (`mass_matrix="identity"`, `_step_size_warmup`: z is already whitened), or
+blackjax's window adaptation, which also estimates a diagonal mass matrix in z
+(`mass_matrix="diagonal"`, for a posterior far from the fit's Gaussian), then NUTS in
+chunks of steps with progress between them. (0.9, not blackjax's 0.8: on the shipped ring
+of 3, 0.8 gave 40 divergent transitions in 4 x 1000 draws, 0.9 none in 4 x 300; the
+likelihood is steep where a condition's outcome turns near-deterministic.) Diagnostics (`MIN_ESS_PER_CHAIN`,
 `MAX_R_HAT`): split R-hat and the multi-chain effective sample size of every coordinate,
 and the divergent transitions; a posterior that fails any of them raises
 `PosteriorCheckError` unless `check=False`.
@@ -105,7 +107,8 @@ class Posterior:
     physical draws (chains × draws, flattened); `derived`: name -> draws of the derived
     quantities (a thinned subset, NaN where a solve failed), `derived_failed`: how many
     failed; `diagnostics`: r_hat and ess per coordinate, r_hat_max, ess_min,
-    divergences, step sizes, mean leapfrog steps; `passed` and `problems` (why not)."""
+    divergences, step sizes, mean leapfrog steps, each chain's mean acceptance, the mass
+    matrix; `passed` and `problems` (why not)."""
 
     free: tuple
     theta: np.ndarray
@@ -244,13 +247,16 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
                      seed: int = 0, prior: Prior | None = None, step_size: float | None = None,
                      fit_result: FitResult | None = None, derived_draws_max: int = 400,
                      max_tree_depth: int = 8, chunk: int = 50, target_acceptance: float = 0.9,
-                     chain_method: str | None = None, progress: bool = True, check: bool = True) -> Posterior:
+                     chain_method: str | None = None, mass_matrix: str = "identity", progress: bool = True,
+                     check: bool = True) -> Posterior:
     """NUTS posterior of the fit's free parameters (see the module docstring).
 
     The data, law, topology and free parameters are as in `fit`; `fit_result` (a `fit` of
     the same problem) saves the maximum-likelihood fit that places the chains. `step_size`
     fixes NUTS's step size (no adaptation; identity mass matrix in the whitened
-    coordinates) — for checks of the diagnostics, not for use. `derived_draws_max`: the
+    coordinates) — for checks of the diagnostics, not for use. `mass_matrix`: "identity"
+    (the step size alone is tuned; the default, the coordinates being whitened by the
+    fit's covariance) or "diagonal" (`run_nuts_on_host`). `derived_draws_max`: the
     derived quantities are computed on that many evenly thinned draws. `chain_method`:
     "sequential" or "vectorized" (`run_nuts_on_host`; default by backend). **Raises**
     `PosteriorCheckError` when the diagnostics fail (unless `check=False`)."""
@@ -258,6 +264,7 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
         if int(value) != value or value < low:
             raise ValueError(f"sample_posterior({name}={value!r}): need an integer >= {low}")
     chain_method = resolve_chain_method(chain_method, "sample_posterior")
+    check_mass_matrix(mass_matrix, "sample_posterior")
     vectorized = chain_method == "vectorized"
     say = (lambda msg: print(msg, file=sys.stderr, flush=True)) if progress else (lambda msg: None)
     problem = build_problem(dataset, free=free, fixed=fixed, use_spin_down=use_spin_down,
@@ -307,8 +314,8 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
 
     z, run_info = run_nuts_on_host(log_density, p, chains=chains, draws=draws, warmup=warmup, seed=seed,
                                    step_size=step_size, max_tree_depth=max_tree_depth, chunk=chunk,
-                                   target_acceptance=target_acceptance, chain_method=chain_method, say=say,
-                                   traced_log_density=traced_log_density)
+                                   target_acceptance=target_acceptance, chain_method=chain_method,
+                                   mass_matrix=mass_matrix, say=say, traced_log_density=traced_log_density)
     timings.update(run_info.pop("timings"))
     theta = coordinates.theta(coordinates.phi(z))[0]
     divergences = run_info["divergences"]
@@ -329,7 +336,9 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
         "r_hat": dict(zip(problem.free, map(float, r_hat))), "ess": dict(zip(problem.free, map(float, ess))),
         "r_hat_max": float(np.max(r_hat)), "ess_min": float(np.min(ess)), "divergences": divergences,
         "step_size": run_info["step_size"], "mean_leapfrog_steps": run_info["mean_leapfrog_steps"],
+        "mean_acceptance": run_info["mean_acceptance"],
         "chains": chains, "draws": draws, "warmup": warmup if step_size is None else 0,
+        "mass_matrix": mass_matrix if step_size is None and warmup > 0 else "identity",
         "chain_method": chain_method, "log_density": run_info["log_density"],
         "divergent_at": divergent_at,
     }
@@ -362,15 +371,17 @@ def resolve_chain_method(chain_method: str | None, caller: str) -> str:
 
 
 def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0, step_size=None,
-             max_tree_depth=8, chunk=50, target_acceptance=0.9, chain_method=None, say=lambda msg: None):
+             max_tree_depth=8, chunk=50, target_acceptance=0.9, chain_method=None, mass_matrix="diagonal",
+             say=lambda msg: None):
     """NUTS on `log_density` (a function of a (dimension,) array), `chains` chains, each
     started from N(0, 0.5²): blackjax's window adaptation (`warmup` steps; step size for a
-    mean acceptance of `target_acceptance`, and a diagonal mass matrix, per chain) or,
-    with `step_size`, that step size and a unit mass matrix; then `draws` steps in jitted
+    mean acceptance of `target_acceptance`, and a diagonal mass matrix, per chain), with
+    `mass_matrix="identity"` the step size alone (`_step_size_warmup`), or, with
+    `step_size`, that step size and a unit mass matrix; then `draws` steps in jitted
     chunks of `chunk`, with progress lines through `say`; the chains one after another or
     vmapped side by side (`chain_method`, see `run_nuts_on_host`). Returns ((chains,
     draws, dimension) positions, info) with info's divergences, step sizes, mean leapfrog
-    steps and timings."""
+    steps, each chain's mean acceptance and timings."""
     batched = jax.jit(jax.vmap(jax.value_and_grad(log_density)))
 
     def on_host(z):
@@ -379,8 +390,8 @@ def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0
 
     return run_nuts_on_host(on_host, dimension, chains=chains, draws=draws, warmup=warmup, seed=seed,
                             step_size=step_size, max_tree_depth=max_tree_depth, chunk=chunk,
-                            target_acceptance=target_acceptance, chain_method=chain_method, say=say,
-                            traced_log_density=log_density)
+                            target_acceptance=target_acceptance, chain_method=chain_method,
+                            mass_matrix=mass_matrix, say=say, traced_log_density=log_density)
 
 
 def callbacks_deadlock() -> bool:
@@ -399,7 +410,7 @@ def callbacks_deadlock() -> bool:
 
 
 def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=300, seed=0, step_size=None,
-                     max_tree_depth=8, chunk=50, target_acceptance=0.9, chain_method=None,
+                     max_tree_depth=8, chunk=50, target_acceptance=0.9, chain_method=None, mass_matrix="diagonal",
                      say=lambda msg: None, traced_log_density=None):
     """`run_nuts` with the log density given as a host function: `value_and_grad`, numpy
     (k, dimension) positions -> ((k,) log densities, (k, dimension) gradients), called
@@ -422,6 +433,11 @@ def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=
     split from `seed` by chain in both methods, so they give the same chains up to
     rounding.
 
+    `mass_matrix`: "diagonal" (blackjax's window adaptation of the step size and a
+    diagonal mass matrix) or "identity" (a unit mass matrix and the step size tuned by
+    dual averaging over the whole warm-up, `_step_size_warmup`: for coordinates already
+    whitened).
+
     `traced_log_density`: the same log density as a JAX function of one position. Where
     calling back would hang (`callbacks_deadlock`: a CPU with one usable core) it is
     compiled into the sampler's programs instead (each then compiles the likelihood: a
@@ -431,6 +447,7 @@ def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=
     from blackjax.adaptation.base import get_filter_adapt_info_fn
 
     chain_method = resolve_chain_method(chain_method, "run_nuts")
+    check_mass_matrix(mass_matrix, "run_nuts")
     vectorized = chain_method == "vectorized"
     p = int(dimension)
     timings = {}
@@ -478,15 +495,19 @@ def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=
 
     t0 = time.perf_counter()
     if step_size is None and warmup > 0:
-        say(f"granjax posterior: warm-up, {warmup} adaptation steps x {chains} chains (compiles first)")
-        adapt = blackjax.window_adaptation(blackjax.nuts, log_density, is_mass_matrix_diagonal=True,
-                                           initial_step_size=0.5, target_acceptance_rate=target_acceptance,
-                                           adaptation_info_fn=get_filter_adapt_info_fn(),
-                                           max_num_doublings=max_tree_depth)
+        say(f"granjax posterior: warm-up, {warmup} adaptation steps x {chains} chains, {mass_matrix} mass matrix "
+            "(compiles first)")
+        if mass_matrix == "diagonal":
+            adapt = blackjax.window_adaptation(blackjax.nuts, log_density, is_mass_matrix_diagonal=True,
+                                               initial_step_size=0.5, target_acceptance_rate=target_acceptance,
+                                               adaptation_info_fn=get_filter_adapt_info_fn(),
+                                               max_num_doublings=max_tree_depth)
 
-        def warm_one(k, z):
-            result = adapt.run(k, z, num_steps=warmup)[0]
-            return result.state, result.parameters["step_size"], result.parameters["inverse_mass_matrix"]
+            def warm_one(k, z):
+                result = adapt.run(k, z, num_steps=warmup)[0]
+                return result.state, result.parameters["step_size"], result.parameters["inverse_mass_matrix"]
+        else:
+            warm_one = _step_size_warmup(log_density, p, warmup, target_acceptance, max_tree_depth)
 
         t1 = time.perf_counter()
         warm = program(warm_one, warm_keys, z0)
@@ -507,7 +528,7 @@ def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=
 
         def body(state, k):
             new, info = kernel.step(k, state)
-            return new, (new.position, info.is_divergent, info.num_integration_steps)
+            return new, (new.position, info.is_divergent, info.num_integration_steps, info.acceptance_rate)
 
         return jax.lax.scan(body, state, keys)
 
@@ -520,16 +541,17 @@ def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=
     compiled = program(run_chunk, states, chunk_keys(chain_keys), step_sizes, inverse_mass)
     timings["compile_sampling_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    positions, divergent, steps = [], [], []
+    positions, divergent, steps, acceptance = [], [], [], []
     done = 0
     while done < draws:
         pair = split(chain_keys)
         chain_keys, sub = pair[:, 0], pair[:, 1]
-        states, (z, div, n_steps) = per_chain(compiled, states, chunk_keys(sub), step_sizes, inverse_mass)
+        states, (z, div, n_steps, accept) = per_chain(compiled, states, chunk_keys(sub), step_sizes, inverse_mass)
         take = min(chunk, draws - done)
         positions.append(np.asarray(z)[:, :take])
         divergent.append(np.asarray(div)[:, :take])
         steps.append(np.asarray(n_steps)[:, :take])
+        acceptance.append(np.asarray(accept)[:, :take])
         done += take
         say(f"granjax posterior: {done}/{draws} draws x {chains} chains, "
             f"{int(np.sum(np.concatenate(divergent, axis=1)))} divergent ({time.perf_counter() - t0:.1f} s)")
@@ -539,7 +561,54 @@ def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=
     return z, {"divergences": int(np.sum(divergent)), "divergent": divergent,
                "step_size": [float(s) for s in step_sizes], "chain_method": chain_method,
                "log_density": density_mode,
-               "mean_leapfrog_steps": float(np.mean(np.concatenate(steps, axis=1))), "timings": timings}
+               "mean_leapfrog_steps": float(np.mean(np.concatenate(steps, axis=1))),
+               # per chain: what the warm-up tuned the step size for (`target_acceptance`)
+               "mean_acceptance": np.mean(np.concatenate(acceptance, axis=1), axis=1).tolist(), "timings": timings}
+
+
+MASS_MATRICES = ("diagonal", "identity")
+
+
+def check_mass_matrix(mass_matrix: str, caller: str) -> str:
+    """`mass_matrix`, checked (`run_nuts_on_host`)."""
+    if mass_matrix not in MASS_MATRICES:
+        raise ValueError(f"{caller}(mass_matrix={mass_matrix!r}): use one of {', '.join(MASS_MATRICES)}")
+    return mass_matrix
+
+
+def _step_size_warmup(log_density, dimension, warmup, target_acceptance, max_tree_depth, initial_step_size=0.5):
+    """The warm-up of one chain with a unit mass matrix: NUTS steps whose step size is
+    tuned by dual averaging (Hoffman & Gelman 2014, sect. 3.2.1; blackjax's
+    `dual_averaging_adaptation`) to a mean acceptance of `target_acceptance` over all
+    `warmup` steps; returns (k, z0) -> (state, step size, unit inverse mass matrix).
+
+    Why not the window adaptation where the coordinates are already whitened: its
+    diagonal mass matrix is estimated in a slow window of a few dozen correlated draws
+    and its step size re-tuned in a last fast window of a few steps (80 warm-up steps:
+    about 60 and 8), which left one of two chains of the shipped ring of 3 at a step size
+    of 0.09 against 0.57 for the other (about six times as many leapfrog steps per draw).
+    A standard normal target needs no mass matrix, and the step size alone settles in a
+    few dozen steps."""
+    import blackjax
+    from blackjax.adaptation.step_size import dual_averaging_adaptation
+
+    unit = jnp.ones(dimension)
+    da_init, da_update, da_final = dual_averaging_adaptation(target_acceptance)
+
+    def warm_one(k, z):
+        state = blackjax.nuts(log_density, step_size=initial_step_size, inverse_mass_matrix=unit).init(z)
+
+        def body(carry, key):
+            state, da = carry
+            kernel = blackjax.nuts(log_density, step_size=jnp.exp(da.log_step_size), inverse_mass_matrix=unit,
+                                   max_num_doublings=max_tree_depth)
+            state, info = kernel.step(key, state)
+            return (state, da_update(da, info.acceptance_rate)), None
+
+        (state, da), _ = jax.lax.scan(body, (state, da_init(initial_step_size)), jax.random.split(k, warmup))
+        return state, da_final(da), unit
+
+    return warm_one
 
 
 def _called_back(value_and_grad):

@@ -41,6 +41,32 @@ def test_nuts_recovers_a_known_gaussian(gaussian_draws):
     assert check_diagnostics(r_hat, ess, info["divergences"], 4, ("a", "b", "c")) == ()
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
+def test_step_size_warmup_reaches_its_acceptance_and_recovers_a_whitened_gaussian():
+    # The warm-up `sample_posterior` uses in its whitened coordinates: a unit mass matrix
+    # and the step size tuned by dual averaging. On a Gaussian of unit-order scales (a
+    # whitened posterior) the draws must have its mean and covariance, and each chain's
+    # mean acceptance over the draws must be the one the step size was tuned for.
+    mean, cov = np.array([0.3, -0.2, 0.1]), np.array([[1.0, 0.3, 0.0], [0.3, 0.8, 0.1], [0.0, 0.1, 1.2]])
+
+    def whitened(z):
+        d = z - jnp.asarray(mean)
+        return -0.5 * d @ jnp.linalg.solve(jnp.asarray(cov), d)
+
+    z, info = run_nuts(whitened, 3, chains=2, draws=600, warmup=150, seed=5, mass_matrix="identity")
+    flat = z.reshape(-1, 3)
+    se = np.sqrt(np.diag(cov) / effective_sample_size(z))
+    assert np.all(np.abs(flat.mean(axis=0) - mean) < 4 * se), (flat.mean(axis=0), se)
+    np.testing.assert_allclose(np.cov(flat, rowvar=False), cov, atol=0.2)
+    assert info["divergences"] == 0
+    # Dual averaging's target is the mean acceptance: 0.9 by default.
+    assert all(abs(a - 0.9) < 0.06 for a in info["mean_acceptance"]), info["mean_acceptance"]
+    # A unit-scale 3-d Gaussian at acceptance 0.9 takes steps of order one (not the
+    # tenth that a badly tuned warm-up left), so trajectories are a few steps long.
+    assert all(0.3 < s < 1.5 for s in info["step_size"]), info["step_size"]
+    with pytest.raises(ValueError, match="mass_matrix='dense'"):
+        run_nuts(whitened, 3, chains=1, draws=10, warmup=0, mass_matrix="dense")
+
 def test_split_r_hat_sees_chains_that_disagree():
     # Independent normal chains, one shifted by 1 sd: R-hat must exceed the threshold; the
     # same draws without the shift must not (a check that cannot be passed by accident).
@@ -60,13 +86,14 @@ def test_split_r_hat_sees_chains_that_disagree():
 
 def test_effective_sample_size_of_an_ar1_chain():
     # AR(1) with coefficient phi: ESS / draws -> (1 - phi) / (1 + phi).
+    # (x_t = phi x_{t-1} + e_t from x_0 = 0, as a recursive filter: the Python loop took 9 s.)
+    from scipy.signal import lfilter
+
     rng = np.random.default_rng(1)
     phi, n = 0.8, 20_000
-    x = np.zeros((2, n, 1))
-    for c in range(2):
-        e = rng.normal(size=n)
-        for t in range(1, n):
-            x[c, t, 0] = phi * x[c, t - 1, 0] + e[t]
+    e = rng.normal(size=(2, n))
+    e[:, 0] = 0.0
+    x = lfilter([1.0], [1.0, -phi], e, axis=1)[..., None]
     ratio = effective_sample_size(x)[0] / (2 * n)
     assert abs(ratio / ((1 - phi) / (1 + phi)) - 1) < 0.15, ratio
 
