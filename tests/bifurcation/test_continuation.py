@@ -83,6 +83,7 @@ def test_fixed_buffers_valid_mask_and_jit(pair_branch):
     assert br.B[k - 1] > SETTINGS.B_max and np.all(np.asarray(br.B[: k - 1]) <= SETTINGS.B_max)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_vmap_equals_loop(pair_branch):
     model, run, _ = pair_branch
     starts = jnp.array([[0.95, 0.05], [0.05, 0.95]])

@@ -153,7 +153,8 @@ def _branch_states_at(diagram, B, group):
     return out
 
 
-@pytest.mark.parametrize("N", [3, pytest.param(4, marks=pytest.mark.slow)])
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
+@pytest.mark.parametrize("N", [3, 4])
 def test_brute_force_finds_nothing_the_branches_miss(N, diagram3):
     model = gj.GranularModel(gj.Topology.cyclic(N))
     diagram = diagram3 if N == 3 else gj.bifurcation_diagram(model, 0.05, 2.0)
@@ -282,6 +283,7 @@ def _mp_derivatives(N, alpha, beta, guess=None, h=mp.mpf("1e-15")):
     return float(dB_da), float(dB_db)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_fold_gradient_against_mpmath_finite_differences(fold0):
     f = lambda p: _power_fold(p[0], p[1], fold0).B
     p = jnp.array([2.0, 2.0])
@@ -361,8 +363,8 @@ def test_branch_switching_from_the_uniform_branch_point(diagram3):
     assert fam.origin == "switch"
 
 
-@pytest.mark.parametrize("topology", [gj.Topology.cyclic(3), pytest.param(gj.Topology.cyclic(4), marks=pytest.mark.slow),
-                                      pytest.param(gj.Topology.row(4), marks=pytest.mark.slow)],
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
+@pytest.mark.parametrize("topology", [gj.Topology.cyclic(3), gj.Topology.cyclic(4), gj.Topology.row(4)],
                          ids=["ring3", "ring4", "row4"])
 def test_no_spurious_branch_points_deep_in_the_clustered_regime(topology):
     # With equal walls and a one-humped F, F(n_i) = F(n_j) across every wall allows two

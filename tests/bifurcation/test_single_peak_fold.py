@@ -25,8 +25,9 @@ def _closed_form_fold(N, alpha, beta, x_lo):
 @pytest.mark.parametrize("topology, alpha, beta", [
     (gj.Topology.cyclic(3), 2.0, 2.0),   # the seed's ring of 3: B_sn ~ 0.728, x ~ 0.1255
     (gj.Topology.row(4), 2.0, 2.5),
-    (gj.Topology.cyclic(8), 2.0, 2.0),
-    (gj.Topology.row(5), 2.0, 1.5),
+    # (each topology compiles its own fold: the ring of 8 and the row of 5 in the slow suite)
+    pytest.param(gj.Topology.cyclic(8), 2.0, 2.0, marks=pytest.mark.slow),
+    pytest.param(gj.Topology.row(5), 2.0, 1.5, marks=pytest.mark.slow),
     (gj.Topology.cyclic(3), 2.0, 8.0),   # the fold at ~B_bif/150, below the old continuation window
 ])
 def test_fold_matches_the_closed_form_of_the_family(topology, alpha, beta):

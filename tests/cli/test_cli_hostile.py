@@ -184,6 +184,7 @@ def test_ramp_never_leaves_the_simplex_and_flags_missing_switches(capsys, sigma)
         assert "never crossed" in out["note"] and "never crossed" in captured.err
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_fast_ramp_null_switches_are_flagged(capsys):
     assert main(["ramp", "--B", "0.5:1.5", "--rate", "10", "--points", "51", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)

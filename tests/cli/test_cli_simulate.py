@@ -40,6 +40,7 @@ def test_json_counts_are_conserved_and_reproducible(tmp_path, capsys):
     assert plot.stat().st_size > 5_000
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_frequency_with_kappa_equals_B_and_spin_down_and_record(tmp_path, capsys):
     # kappa / f^gamma = 360 / 20^2 = 0.9.
     f = json.loads(in_process(capsys, *BASE, "--frequency", "20", "--kappa", "360", "--spin-down", "2", "--json")[1])

@@ -1,8 +1,12 @@
 import json
+import os
 import subprocess
 import sys
 
 import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+import hostile_cli  # noqa: E402
 
 
 def granjax(*args, check=True):
@@ -54,9 +58,18 @@ def test_single_B_value_and_power_flux():
     ],
 )
 def test_bad_arguments_are_named(args, message):
-    done = granjax("sweep", *args, check=False)
-    assert done.returncode == 2
-    assert message in done.stderr
+    # In-process (each case fails before any numerical work; a new process costs ~2.5 s
+    # of imports); one case from the shell below.
+    status, out, err = hostile_cli.run_case(["sweep", *args])
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert status == 2 and out == "" and len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith("granjax sweep: error: ") and message in lines[0], lines[0]
+
+
+def test_a_bad_argument_from_the_shell_exits_with_status_2():
+    done = granjax("sweep", "--B", "-1", check=False)
+    assert done.returncode == 2 and done.stdout == ""
+    assert "--B needs B > 0, got B=-1.0." in done.stderr and "Traceback" not in done.stderr
 
 
 @pytest.mark.slow

@@ -48,7 +48,10 @@ def test_clustered_equilibrium_matches_independent_1d_root():
             assert int(st.n_unstable) == 1 and not bool(st.stable)
 
 
-@pytest.mark.parametrize("param", ["B", "alpha", "beta", "A"])
+# B in the default suite; each flux parameter compiles its own gradient (3-4 s each).
+@pytest.mark.parametrize("param", ["B", pytest.param("alpha", marks=pytest.mark.slow),
+                                   pytest.param("beta", marks=pytest.mark.slow),
+                                   pytest.param("A", marks=pytest.mark.slow)])
 def test_implicit_gradients_match_central_differences(param):
     guess = jnp.array([0.8, 0.1, 0.1])
 
@@ -162,7 +165,8 @@ def _mp_eigenvalues_of_cluster(L, n64, B, digits=50):
     return np.sort(lam[1:])  # drop the structural zero of mass conservation
 
 
-@pytest.mark.parametrize("N, B", [(4, 4.0), (5, 2.0), pytest.param(6, 1.5, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("N, B", [(4, 4.0), pytest.param(5, 2.0, marks=pytest.mark.slow),
+                                  pytest.param(6, 1.5, marks=pytest.mark.slow)])
 def test_deep_cluster_is_stable_and_counts_agree_with_high_precision(N, B):
     # Deep in the clustered regime the nearly empty boxes' eigenvalues are tiny (-1e-11 to
     # -1e-14 here) but resolved: 50-digit arithmetic agrees with float64, and the state
@@ -199,6 +203,7 @@ def test_traced_bad_inputs_are_flagged_not_answered():
         gj.stability(model, -1.0, guess)
 
 
+@pytest.mark.slow  # 11 s compiling settle and locate_fold with their checks: keeps the default suite under 5 minutes
 def test_traced_bad_B_raises_a_runtime_error_that_names_the_call():
     # What the README promises for the other verbs inside a user's jit.
     import equinox as eqx

@@ -2,11 +2,13 @@
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from scipy.optimize import brentq
 
 import granjax as gj
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_repeated_eager_calls_compile_nothing_new(count_compiles):
     # Each eager `settle` traced and compiled its loop afresh (a closure per call: 3-4 s
     # a call, and, over a loop of calls, the worker's memory maps until LLVM could not

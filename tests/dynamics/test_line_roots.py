@@ -86,6 +86,7 @@ def test_roots_differentiate_by_the_implicit_function_theorem():
             assert float(mode(f)(B)) == pytest.approx(float(exact), rel=1e-9)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_vmap_over_B_equals_one_at_a_time():
     Bs = jnp.array([0.7, 0.8, 1.2, 2.0])
     batched = jax.jit(jax.vmap(lambda b: _roots(3, b)))(Bs)
@@ -96,6 +97,7 @@ def test_vmap_over_B_equals_one_at_a_time():
                                        rtol=1e-14)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_far_below_the_fold_there_is_no_bottleneck():
     # At B = 0.5 (N = 3) the rate rises from x = 0 and falls to the uniform state: no
     # interior minimum, so no ghost; for the pair below B_bif the rate falls all the way.
@@ -127,6 +129,7 @@ def test_cluster_is_found_where_the_rate_near_zero_is_rounding_noise():
     assert abs(float(r.cluster) - float(ref)) <= 1e-13 * float(ref)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_a_rate_that_vanishes_at_zero_with_noisy_sign_has_no_false_cluster():
     # A projected rate vanishes with the low boxes' mobility as x -> 0 (~x^2 here), so
     # below the fold it is least there, at the level of rounding: a negative rounding

@@ -88,6 +88,7 @@ def test_row_topology_and_N2_pitchfork():
     assert r4.final[1].max() > 0.8
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_unreachable_steady_state_is_reported_not_hidden(three_cyclic):
     # At B = 5 a nearly empty box drains like dn/dt ~ -n^2 (F ~ n^2 there): from 0.1 it is
     # still ~1e-4 above its equilibrium (1.7e-10) at t_max = 1e4, far beyond steady_tol.
@@ -97,6 +98,7 @@ def test_unreachable_steady_state_is_reported_not_hidden(three_cyclic):
     assert 1e-5 < float(np.sort(np.asarray(r.final[0]))[1]) < 1e-3
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_a_start_within_steady_tol_of_a_slow_cluster_is_at_rest(three_cyclic):
     # From {1, 0, 0} at B = 5 the empty boxes fill at ~e^-45 per unit time, far slower
     # than t_max, but the state is already 1.7e-10 from the stable cluster: at rest
@@ -142,6 +144,7 @@ def test_sharded_sweep_is_identical_to_single_device(tmp_path):
     np.testing.assert_array_equal(outputs[1], outputs[2])
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_a_cluster_whose_empty_boxes_drain_like_one_over_t_comes_to_rest_by_default():
     # Issue 14: a ring of 6 swept from the uniform state flagged 86 of 120 elements
     # "time limit reached" at t_max = 1e7. Past B_bif the uniform state breaks into one

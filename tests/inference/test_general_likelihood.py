@@ -78,9 +78,12 @@ def test_full_ode_path_matches_the_line_fast_path_on_the_ring_of_3():
 
 
 @pytest.mark.parametrize("topology, reps, invariant", [
-    (gj.Topology.pair(), (0,), (True,)),
+    # (Each case compiles its own likelihood, 5-7 s: the pair and the row of 3 run in the
+    # slow suite, the ring of 3 and the unequal-walls row, which has every kind of channel,
+    # in the default one.)
+    pytest.param(gj.Topology.pair(), (0,), (True,), marks=pytest.mark.slow),
     (gj.Topology.cyclic(3), (0,), (True,)),
-    (gj.Topology.row(3), (0, 1), (False, True)),
+    pytest.param(gj.Topology.row(3), (0, 1), (False, True), marks=pytest.mark.slow),
     pytest.param(gj.Topology.cyclic(4), (0,), (False,), marks=pytest.mark.slow),
     pytest.param(gj.Topology.row(4), (0, 1), (False, False), marks=pytest.mark.slow),
     (gj.Topology.from_walls(3, [(0, 1), (1, 2)], [1.0, 1.2], name="row"), (0, 1, 2), (False, False, False)),
@@ -332,8 +335,10 @@ def test_line_wall_fluxes_are_the_models_at_the_line_state(topology):
                 np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
 
 
-@pytest.mark.parametrize("topology", [gj.Topology.cyclic(4), gj.Topology.row(3), gj.Topology.row(4),
-                                      gj.Topology.cyclic(6)], ids=["ring4", "row3", "row4", "ring6"])
+@pytest.mark.parametrize("topology", [gj.Topology.cyclic(4), gj.Topology.row(3),
+                                      pytest.param(gj.Topology.row(4), marks=pytest.mark.slow),
+                                      pytest.param(gj.Topology.cyclic(6), marks=pytest.mark.slow)],
+                         ids=["ring4", "row3", "row4", "ring6"])
 def test_line_drift_and_mobility_are_exact_for_a_nearly_empty_box(topology):
     # h = v^T M^-1 n_dot / v^T M^-1 v and D = 1/(v^T M^-1 v) against the same algebra in
     # 80-digit arithmetic (mpmath) from the model's wall fluxes at n(x). Where the low
@@ -382,6 +387,7 @@ def test_line_drift_and_mobility_are_exact_for_a_nearly_empty_box(topology):
                 assert diff[k] == pytest.approx(float(1 / along), rel=1e-13, abs=0.0), (i, B, x)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_force_along_a_line_is_minus_the_potentials_slope_and_has_the_rates_sign():
     # With equal walls the force h/D along the line is -dPhi/dx of the product form,
     # (N-1)(ln F(high) - ln F(x)) (Eggers: ln F = 2 ln n - N^2 B n^2). With unequal walls

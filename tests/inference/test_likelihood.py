@@ -122,8 +122,9 @@ def test_spin_down_matches_radau(B0, x0, A_t_off):
 LINE2 = make_line(2)
 
 
-@pytest.mark.parametrize("line, B0, A_t_off", [(LINE2, 0.9, 0.5), (LINE2, 0.8, 4.0), (LINE2, 1.2, 1.0),
-                                               (LINE3, 0.95, 2.0), (LINE3, 0.5, 8.0)])
+@pytest.mark.parametrize("line, B0, A_t_off", [(LINE2, 0.9, 0.5), pytest.param(LINE2, 0.8, 4.0, marks=pytest.mark.slow),
+                                               (LINE2, 1.2, 1.0), (LINE3, 0.95, 2.0),
+                                               pytest.param(LINE3, 0.5, 8.0, marks=pytest.mark.slow)])
 def test_uniform_spin_down_variance_matches_radau(line, B0, A_t_off):
     # dV/dt = 2 N F(1/N) (1 - G''(1/N) V) in real time under B(t) = B0 (1 - t/t_off)^-2,
     # by an implicit solver, from the floored stationary spread 1/G''.
@@ -303,6 +304,7 @@ def test_uniform_exit_is_smooth_through_B_bif_and_vmaps(drop):
         assert ridge - x_e > 1.5 * delta  # farther than the fixed distance here
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_uniform_exit_is_continuously_differentiable_where_the_well_is_shallow():
     # Just above the fold the cluster's well is shallower than EXIT_DROP below the ridge.
     # The exit there drops by a share of the well's depth d (`uniform_exit`); it used to
@@ -408,6 +410,7 @@ def _ring3_fold_mpmath():
     return float(B_sn), float(x_fold), h
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_escape_point_is_smooth_through_the_fold():
     # A clustered start's escape point was x_s + delta, whose slope in B diverges at the
     # fold (x_s - x_fold ~ sqrt(B - B_sn)); `escape_point` continues it with a C^1 blend.

@@ -75,6 +75,7 @@ def test_the_drains_covariance_matches_fine_rk4_during_the_transient():
     np.testing.assert_allclose(np.diagonal(C)[1:], np.diagonal(np.asarray(C_ref))[1:], rtol=5e-3)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_long_shaking_reaches_the_stationary_covariance_of_the_product_form_law():
     # Ring of 3 at B = 0.8, where the one-high cluster is stable: after a long time (its
     # slowest mode decays at 0.044, so by S = 600 both mean and covariance have) the
@@ -180,7 +181,8 @@ def test_unequal_walls_uniform_covariance_is_the_master_equations_and_the_produc
     assert np.linalg.norm(lyapunov_eq - ref_eq) / np.linalg.norm(ref_eq) < 0.08
 
 
-@pytest.mark.parametrize("topology", [gj.Topology.row(3), pytest.param(gj.Topology.cyclic(4), marks=pytest.mark.slow)])
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
+@pytest.mark.parametrize("topology", [gj.Topology.row(3), gj.Topology.cyclic(4)])
 def test_uniform_precision_of_equal_walls_is_the_same_by_the_linear_noise_path(topology):
     # The general (unequal-walls) path run on equal walls against the product-form path:
     # at rest G''(1/N) I exactly; through the spin-down, the matrix Lyapunov recursion
@@ -322,6 +324,7 @@ def test_a_drain_too_stiff_for_its_steps_is_flagged_not_clipped_into_counts():
     np.testing.assert_allclose(path[-1], 1 / 3, atol=1e-9)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_the_mean_offset_along_a_filling_matches_fine_rk4_and_ends_at_the_stationary_offset():
     # A row of 3 whose second wall is 20% higher, filled from its end box at B = 1.2 and
     # S = 60 (the low boxes still filling, B above the fold): the likelihood's scheme (exact

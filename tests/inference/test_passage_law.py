@@ -161,6 +161,7 @@ def test_blended_hazard_gradients_match_finite_differences_and_vmap():
     assert np.all(np.isfinite(np.asarray(gradient(jnp.asarray(far)))))
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_a_clustered_start_keeps_its_cluster_with_the_blends_probability():
     # In the likelihood: the channel law of a clustered start below the fold carries the
     # blend (weight 1), a uniform start's the Weibull alone, whose hazard is unchanged.

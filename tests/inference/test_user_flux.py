@@ -229,6 +229,7 @@ def test_cli_loads_a_law_file_by_class_and_by_instance(tmp_path):
         build_problem(ds, flux=law, free=("kappa", "order"))
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_subclass_that_changes_the_law_gets_the_generic_forms():
     class SoftEggers(gj.EggersFlux):  # inherits EggersFlux's closed forms, which no longer hold
         c: float = 0.5
@@ -295,6 +296,7 @@ def test_cli_fit_with_a_user_law(tmp_path):
     assert (tmp_path / "fit.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_a_users_flux_law_keeps_no_exported_programs(tmp_path):
     # A user's law is code the exported programs' keys do not hash: a command that runs one
     # (`fit --flux FILE.py:NAME`, `posterior --compare ...`) enables only the XLA cache

@@ -125,6 +125,7 @@ def test_separatrix_vmap_equals_single_call():
     np.testing.assert_allclose(jitted, single.fraction, rtol=1e-12)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_separatrix_is_the_settled_boundary(separatrices):
     # Independent of the area formula: starts just inside the traced boundary settle to
     # the uniform state, starts just outside to a single peak (forward integration).

@@ -105,6 +105,7 @@ def test_fold_matches_zero_count_change():
     assert count(float(B_sn) + 1e-5) == 3
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_line_zeros_jit_vmap():
     f = lambda B: gj.phase_plane.symmetry_line_zeros(RING, B).n
     Bs = jnp.array([0.78, 0.9, 1.56])
@@ -252,6 +253,7 @@ def test_fold_gradient_matches_power_law_scaling():
     np.testing.assert_allclose(grad, value / 2, rtol=1e-9)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_triangle_equilibria_vmap_over_B():
     Bs = jnp.array([0.78, 1.56])
     batched = jax.vmap(lambda B: gj.phase_plane.triangle_equilibria(RING, B))(Bs)

@@ -76,6 +76,7 @@ def test_exact_histogram_unequal_walls_row():
     assert chi_square_pvalue(final_state_indices(me, runs.counts[:, -1]), p_true) > 1e-3
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_long_runs_reach_product_form():
     # N = 2, P = 40, B = 0.5: relaxation time ~ 1/(2 |F'(1/2)|) ~ 1; T = 40 is stationary.
     model = gj.GranularModel(gj.Topology.pair(), gj.EggersFlux())
@@ -86,6 +87,7 @@ def test_long_runs_reach_product_form():
     assert chi_square_pvalue(final_state_indices(me, runs.counts[:, -1]), np.asarray(pi)) > 1e-3
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_tau_leaping_total_variation_against_master():
     # N = 2, P = 600, 20,000 runs. Stated bound: the TV distance of the epsilon = 0.01 (default)
     # histogram to the exact law stays below the 99.9 % quantile of the TV of exact multinomial

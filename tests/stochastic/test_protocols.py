@@ -69,6 +69,7 @@ def test_frequency_drive_equals_B_drive():
     assert batch.shape == (2, 20, 2) and np.all(np.asarray(batch).sum(-1) == 50)
 
 
+@pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_spin_down_biases_counts_towards_one_zero():
     # N = 2, P = 200, B = 1.5 (beyond the pitchfork), A = 20/s. Counted while shaking, the
     # mean minority fraction matches the exact product-form law; counted after a 5 s
