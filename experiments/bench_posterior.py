@@ -9,6 +9,11 @@ for all chains at once ("vectorized"): the sampler's unit of work, so the sampli
 also given in units of it.
 
     python experiments/bench_posterior.py [--draws 1000] [--chains 4] [--warmup 300] [--no-design]
+        [--baseline-mass-matrix diagonal]
+
+`--baseline-mass-matrix diagonal` first samples with blackjax's window adaptation (the
+warm-up before 2026-12-25) from the same fit and seed, and reports the default warm-up's
+times and leapfrog steps as ratios against it.
 
 Targets (issue 16): 4 chains x 1000 draws under 300 s including compile; a design of 10
 runs under 60 s; on 2 cores.
@@ -37,10 +42,25 @@ def main():
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--no-design", action="store_true")
     parser.add_argument("--chain-method", choices=("sequential", "vectorized"), default=None)
+    parser.add_argument("--baseline-mass-matrix", choices=("diagonal",), default=None)
     args = parser.parse_args()
     ds = gj.load_counts(SHIPPED)
+    baseline = None
+    fit_result = None
+    if args.baseline_mass_matrix:
+        # One fit for both runs (as sample_posterior's own on a CPU: 2 starts, no profiles).
+        t0 = time.perf_counter()
+        fit_result = gj.fit(ds, starts=2, profile=(), progress=False)
+        fit_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        base = sample_posterior(ds, chains=args.chains, draws=args.draws, warmup=args.warmup, fit_result=fit_result,
+                                chain_method=args.chain_method, mass_matrix=args.baseline_mass_matrix, check=False)
+        baseline = {"mass_matrix": args.baseline_mass_matrix, "total_s": time.perf_counter() - t0,
+                    **{k: base.timings[k] for k in ("warmup_s", "sampling_s")},
+                    **{k: base.diagnostics[k] for k in ("step_size", "mean_leapfrog_steps", "r_hat_max", "ess_min",
+                                                        "divergences")}}
     t_start = time.perf_counter()
-    post = sample_posterior(ds, chains=args.chains, draws=args.draws, warmup=args.warmup,
+    post = sample_posterior(ds, chains=args.chains, draws=args.draws, warmup=args.warmup, fit_result=fit_result,
                             chain_method=args.chain_method, check=False)
     method = post.diagnostics["chain_method"]
     total_s = time.perf_counter() - t_start
@@ -64,8 +84,15 @@ def main():
         "mean_leapfrog_steps": post.diagnostics["mean_leapfrog_steps"],
         "r_hat_max": post.diagnostics["r_hat_max"], "ess_min": post.diagnostics["ess_min"],
         "divergences": post.diagnostics["divergences"], "passed": post.passed,
+        "mass_matrix": post.diagnostics["mass_matrix"], "step_size": post.diagnostics["step_size"],
         "target_s": 300.0, "within_target": total_s < 300.0,
     }
+    if baseline is not None:
+        # (total_s here is without the shared fit, fit_s.)
+        report["fit_s"] = fit_s
+        report["baseline"] = baseline
+        report["ratio_to_baseline"] = {k: report[k] / baseline[k] for k in ("warmup_s", "sampling_s", "total_s",
+                                                                               "mean_leapfrog_steps")}
     if not args.no_design and post.passed:
         t0 = time.perf_counter()
         design = design_runs(post, runs=10, target="beta")

@@ -51,8 +51,9 @@ def test_a_step_size_far_too_large_is_refused_with_status_3():
 def test_posterior_json_and_plot(tmp_path):
     # The command line's wiring (JSON, plot, exit status) on a short run of kappa and beta
     # only (rate and spin-down at their start values): 2 chains x 400 draws after 120
-    # warm-up steps (2 x 600 after 150 had R-hat 0.9992, ESS 530, no divergences, in
-    # 500 s on 2 cores with the other worker busy; 2 x 200 failed the checks: ESS 167).
+    # warm-up steps (with the window adaptation, 2 x 600 after 150 had R-hat 0.9992, ESS
+    # 530, no divergences, in 500 s on 2 cores with the other worker busy; 2 x 200 failed
+    # the checks: ESS 167; with the step-size-only warm-up this test took 467 s).
     # The four-parameter posterior itself is tested in tests/inference/test_posterior.py.
     plot = tmp_path / "ppc.png"
     status, out, err = hostile_cli.run_case(["posterior", SHIPPED, "--json", "--quiet", "--free", "kappa,beta",

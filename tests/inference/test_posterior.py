@@ -10,7 +10,7 @@ import granjax as gj
 from granjax.inference import (design_runs, fit, pointwise_log_likelihood, psis_loo,
                                sample_posterior, waic)
 
-# ~700 s on 2 cores together, most of it the fixture's fit and NUTS run.
+# ~600 s on 2 cores together, most of it the fixture's fit and NUTS run (475 s, 2026-12-25).
 pytestmark = pytest.mark.slow(seconds=175)
 
 
