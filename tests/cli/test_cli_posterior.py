@@ -20,6 +20,7 @@ SHIPPED = "data/seed_N3_simulated.csv"
     (["posterior", SHIPPED, "--free", "kappa,nope"], "--free has unknown parameter(s) ['nope']"),
     (["posterior", SHIPPED, "--compare", "nonsense"], "--flux expects power, eggers, MODULE:NAME or FILE.py:NAME"),
     (["posterior", "missing.csv"], "missing.csv"),
+    (["posterior", SHIPPED, "--mass-matrix", "dense"], "--mass-matrix: invalid choice: 'dense'"),
 ])
 def test_posterior_and_design_errors_are_one_line(argv, message):
     status, out, err = hostile_cli.run_case(argv)
