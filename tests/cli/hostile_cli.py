@@ -134,6 +134,17 @@ def run_case(argv):
     return status, out.getvalue(), err.getvalue()
 
 
+def one_line_error(argv):
+    """The single stderr line of `granjax ARGV` run in-process, after asserting what every
+    user error must give: exit status 2, nothing on stdout, one line, no traceback, and the
+    prefix `granjax ACTION: error: `."""
+    status, out, err = run_case(argv)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert status == 2 and out == "" and len(lines) == 1 and "Traceback" not in err, err
+    assert lines[0].startswith(f"granjax {argv[0]}: error: "), lines[0]
+    return lines[0]
+
+
 def main():
     with tempfile.TemporaryDirectory() as folder:
         rows = [(action, argv, *run_case(argv)) for action, argv in cases(folder)]

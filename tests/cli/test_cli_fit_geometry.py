@@ -41,11 +41,8 @@ def files(tmp_path):
     ("ring4", ["--topology", "star"], "argument --topology: invalid choice: 'star'"),
 ])
 def test_geometry_errors_are_one_line(files, key, extra, message):
-    status, out, err = hostile_cli.run_case(["fit", files[key], *extra])
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert status == 2 and out == "" and len(lines) == 1 and "Traceback" not in err, err
-    assert lines[0].startswith("granjax fit: error: ")
-    assert message in lines[0], lines[0]
+    line = hostile_cli.one_line_error(["fit", files[key], *extra])
+    assert message in line, line
 
 
 @pytest.mark.slow(seconds=160)

@@ -23,11 +23,8 @@ SHIPPED = "data/seed_N3_simulated.csv"
     (["posterior", SHIPPED, "--mass-matrix", "dense"], "--mass-matrix: invalid choice: 'dense'"),
 ])
 def test_posterior_and_design_errors_are_one_line(argv, message):
-    status, out, err = hostile_cli.run_case(argv)
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert status == 2 and out == "" and len(lines) == 1 and "Traceback" not in err, err
-    assert lines[0].startswith(f"granjax {argv[0]}: error: ")
-    assert message in lines[0], lines[0]
+    line = hostile_cli.one_line_error(argv)
+    assert message in line, line
 
 
 def test_design_needs_runs():

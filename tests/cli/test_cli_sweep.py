@@ -60,10 +60,8 @@ def test_single_B_value_and_power_flux():
 def test_bad_arguments_are_named(args, message):
     # In-process (each case fails before any numerical work; a new process costs ~2.5 s
     # of imports); one case from the shell below.
-    status, out, err = hostile_cli.run_case(["sweep", *args])
-    lines = [ln for ln in err.splitlines() if ln.strip()]
-    assert status == 2 and out == "" and len(lines) == 1 and "Traceback" not in err, err
-    assert lines[0].startswith("granjax sweep: error: ") and message in lines[0], lines[0]
+    line = hostile_cli.one_line_error(["sweep", *args])
+    assert message in line, line
 
 
 def test_a_bad_argument_from_the_shell_exits_with_status_2():
