@@ -338,7 +338,7 @@ def sample_posterior(dataset, *, flux=None, topology=None, free=None, fixed=None
         "step_size": run_info["step_size"], "mean_leapfrog_steps": run_info["mean_leapfrog_steps"],
         "mean_acceptance": run_info["mean_acceptance"],
         "chains": chains, "draws": draws, "warmup": warmup if step_size is None else 0,
-        "mass_matrix": mass_matrix if step_size is None and warmup > 0 else "identity",
+        "mass_matrix": run_info["mass_matrix"],
         "chain_method": chain_method, "log_density": run_info["log_density"],
         "divergent_at": divergent_at,
     }
@@ -381,7 +381,8 @@ def run_nuts(log_density, dimension, *, chains=4, draws=1000, warmup=300, seed=0
     chunks of `chunk`, with progress lines through `say`; the chains one after another or
     vmapped side by side (`chain_method`, see `run_nuts_on_host`). Returns ((chains,
     draws, dimension) positions, info) with info's divergences, step sizes, mean leapfrog
-    steps, each chain's mean acceptance and timings."""
+    steps, each chain's mean acceptance, the mass matrix used ("identity" without a
+    warm-up) and timings."""
     batched = jax.jit(jax.vmap(jax.value_and_grad(log_density)))
 
     def on_host(z):
@@ -494,7 +495,8 @@ def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=
         return jax.jit(fn).lower(*example).compile()
 
     t0 = time.perf_counter()
-    if step_size is None and warmup > 0:
+    adapted = step_size is None and warmup > 0
+    if adapted:
         say(f"granjax posterior: warm-up, {warmup} adaptation steps x {chains} chains, {mass_matrix} mass matrix "
             "(compiles first)")
         if mass_matrix == "diagonal":
@@ -560,6 +562,7 @@ def run_nuts_on_host(value_and_grad, dimension, *, chains=4, draws=1000, warmup=
     divergent = np.concatenate(divergent, axis=1)  # (chains, draws)
     return z, {"divergences": int(np.sum(divergent)), "divergent": divergent,
                "step_size": [float(s) for s in step_sizes], "chain_method": chain_method,
+               "mass_matrix": mass_matrix if adapted else "identity",
                "log_density": density_mode,
                "mean_leapfrog_steps": float(np.mean(np.concatenate(steps, axis=1))),
                # per chain: what the warm-up tuned the step size for (`target_acceptance`)

@@ -58,7 +58,7 @@ def test_step_size_warmup_reaches_its_acceptance_and_recovers_a_whitened_gaussia
     se = np.sqrt(np.diag(cov) / effective_sample_size(z))
     assert np.all(np.abs(flat.mean(axis=0) - mean) < 4 * se), (flat.mean(axis=0), se)
     np.testing.assert_allclose(np.cov(flat, rowvar=False), cov, atol=0.2)
-    assert info["divergences"] == 0
+    assert info["divergences"] == 0 and info["mass_matrix"] == "identity"
     # Dual averaging's target is the mean acceptance: 0.9 by default.
     assert all(abs(a - 0.9) < 0.06 for a in info["mean_acceptance"]), info["mean_acceptance"]
     # A unit-scale 3-d Gaussian at acceptance 0.9 takes steps of order one (not the
@@ -101,7 +101,7 @@ def test_effective_sample_size_of_an_ar1_chain():
 @pytest.mark.slow  # compile-bound: keeps the default suite under 5 minutes
 def test_a_step_size_far_too_large_is_caught():
     z, info = run_nuts(_gaussian, 3, chains=2, draws=40, warmup=0, step_size=50.0, seed=2)
-    assert info["divergences"] > 0
+    assert info["divergences"] > 0 and info["mass_matrix"] == "identity"  # (no warm-up adapted one)
     problems = check_diagnostics(split_r_hat(z), effective_sample_size(z), info["divergences"], 2, ("a", "b", "c"))
     assert problems and "divergent transition" in problems[0]
 
