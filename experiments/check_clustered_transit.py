@@ -22,6 +22,15 @@ and 0.348 (the lag is applied to the whole drain). Before the passage-time quadr
 was fixed (2026-12-20) the default law put 99.6% at 0.448 at B = 0.679: this condition
 held 85% of the variance of the beta score in `fit_score_test.py --geometry ring3
 --kappa 500 --shake-time 60 --coverage-design`.
+
+Row of 3 (2026-12-25, `--geometry row3 --B 0.655,0.69 --time 120 --runs 800`, B_sn =
+0.728; 0.655 is the lowest B of `fit_geometries.py`'s design): at B = 0.655 the jump
+process's fullest box is at 0.33-0.4 in 67% of the runs, 0.4-0.5 in 22%, 0.5-0.6 in 9%,
+0.6-0.7 in 1.5%; the default law puts every run below 0.4 (total variation 0.332, mean
+log-likelihood of the exact runs -11.51), the timing reading 0.191 (-8.98). B = 0.69:
+0.289 and 0.166 (-8.60 both). That condition (clustered starts at 30.88 Hz) held 95% of
+the variance of the beta score in `fit_score_test.py --geometry row3`, with mean scores
+at the truth t = +2.3 (kappa) and -2.3 (beta) over 10 seeds x 3 runs.
 """
 
 import jax

@@ -77,8 +77,17 @@ def main():
         x = S[:, idx, :].reshape(-1, len(free))
         m, se = x.mean(0), x.std(0, ddof=1) / np.sqrt(len(x))
         share = S[:, idx, beta].sum(1).var(ddof=1) / total[:, beta].var(ddof=1)
-        print(f"{c[0]:>8} {c[1]:>2} " + " ".join(f"{mm:+8.3f} t={mm / max(ss, 1e-300):+5.1f}" for mm, ss in zip(m, se))
+        print(f"{c[0]:>8} {c[1]:>2} " + " ".join(f"{mm:+8.3f} {_t_statistic(mm, ss)}" for mm, ss in zip(m, se))
               + f"  {share:6.2f}")
+
+
+def _t_statistic(mean, se):
+    # Where every run of a condition gave the same counts (a cluster that holds every bead)
+    # the score is the same in each and its standard error is rounding: a t statistic
+    # would be meaningless (it printed as 1e300), so "t=const" instead.
+    if not se > 1e-9 * max(abs(mean), 1e-12):
+        return "t=const"
+    return f"t={mean / se:+5.1f}"
 
 
 if __name__ == "__main__":
