@@ -55,10 +55,7 @@ def main():
         t0 = time.perf_counter()
         base = sample_posterior(ds, chains=args.chains, draws=args.draws, warmup=args.warmup, fit_result=fit_result,
                                 chain_method=args.chain_method, mass_matrix=args.baseline_mass_matrix, check=False)
-        baseline = {"mass_matrix": args.baseline_mass_matrix, "total_s": time.perf_counter() - t0,
-                    **{k: base.timings[k] for k in ("warmup_s", "sampling_s")},
-                    **{k: base.diagnostics[k] for k in ("step_size", "mean_leapfrog_steps", "r_hat_max", "ess_min",
-                                                        "divergences")}}
+        baseline = {"total_s": time.perf_counter() - t0, **_run_summary(base)}
     t_start = time.perf_counter()
     post = sample_posterior(ds, chains=args.chains, draws=args.draws, warmup=args.warmup, fit_result=fit_result,
                             chain_method=args.chain_method, check=False)
@@ -75,17 +72,14 @@ def main():
         out = batched(thetas + 1e-3, problem)
     jax.block_until_ready(out)
     evaluation_s = (time.perf_counter() - t0) / 5
-    t = post.timings
+    # The target includes the fit: where it was shared with the baseline, add its time.
+    with_fit_s = total_s + (fit_s if baseline is not None else 0.0)
     report = {
         "dataset": SHIPPED, "chains": args.chains, "draws": args.draws, "warmup": args.warmup,
-        "total_s": total_s, **{k: t[k] for k in sorted(t)},
+        "total_s": total_s, **_run_summary(post),
         "chain_method": method, "unit_gradient_s": evaluation_s,
-        "sampling_in_units": t["sampling_s"] / evaluation_s,
-        "mean_leapfrog_steps": post.diagnostics["mean_leapfrog_steps"],
-        "r_hat_max": post.diagnostics["r_hat_max"], "ess_min": post.diagnostics["ess_min"],
-        "divergences": post.diagnostics["divergences"], "passed": post.passed,
-        "mass_matrix": post.diagnostics["mass_matrix"], "step_size": post.diagnostics["step_size"],
-        "target_s": 300.0, "within_target": total_s < 300.0,
+        "sampling_in_units": post.timings["sampling_s"] / evaluation_s, "passed": post.passed,
+        "target_s": 300.0, "within_target": with_fit_s < 300.0,
     }
     if baseline is not None:
         # (total_s here is without the shared fit, fit_s.)
@@ -100,6 +94,14 @@ def main():
         report["design_target_s"] = 60.0
         report["design_expected_sd_beta"] = design.expected_sd["beta"]
     print(json.dumps(report, indent=1))
+
+
+def _run_summary(post):
+    """A posterior run's timings and the sampler diagnostics both runs report."""
+    d = post.diagnostics
+    return {**{k: post.timings[k] for k in sorted(post.timings)},
+            **{k: d[k] for k in ("mean_leapfrog_steps", "r_hat_max", "ess_min", "divergences", "mass_matrix",
+                                 "step_size")}}
 
 
 if __name__ == "__main__":
