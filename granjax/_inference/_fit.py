@@ -178,6 +178,7 @@ class Problem(eqx.Module):
     free: tuple[str, ...] = eqx.field(static=True)
     use_spin_down: bool = eqx.field(static=True)
     langer: bool = eqx.field(static=True, default=True)
+    clustered_timing: bool = eqx.field(static=True, default=True)
 
     @property
     def n_boxes(self) -> int:
@@ -212,7 +213,8 @@ def run_log_likelihoods(theta, problem: Problem):
     beads = jnp.sum(problem.counts[rep], axis=1).astype(jnp.float64)
     laws = jax.vmap(
         lambda P, b, c, at: run_law(model, problem.channels, P, b, c, at, A_t_off, p["gamma"],
-                                    use_spin_down=problem.use_spin_down, langer=problem.langer)
+                                    use_spin_down=problem.use_spin_down, langer=problem.langer,
+                                    escape_drain=problem.clustered_timing, kept_lag=problem.clustered_timing)
     )(beads, B[rep], problem.clustered[rep], A_T[rep])
     per_run = jax.vmap(lambda law, m, k: log_counts_under(law, model, problem.channels, m, k))(
         jax.tree_util.tree_map(lambda x: x[problem.run_condition], laws), problem.counts, problem.start_box)
@@ -351,12 +353,14 @@ def fit_topology(dataset, topology=None) -> Topology:
 
 
 def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default_shake_time_s=60.0,
-                  flux=None, topology=None, langer=True) -> Problem:
+                  flux=None, topology=None, langer=True, clustered_timing=True) -> Problem:
     """The data of `dataset` as arrays, with the flux law `flux` (default `PowerFlux()`;
     any `AbstractFlux`, whose scalar float fields become parameters, their values the
     start point), the wall graph (`fit_topology`) and the free parameters (default
     `default_free(flux)`). `langer=False` uses the line model's escape rates (no N-1
-    dimensional Langer prefactor), for comparison."""
+    dimensional Langer prefactor), for comparison; `clustered_timing=False` reads clustered
+    starts without their timing (`run_log_likelihood`'s `escape_drain`, `kept_lag`), as
+    before 2026-12-25."""
     default_shake_time_s = check_tolerance("build_problem", "default_shake_time_s", default_shake_time_s)
     require_x64("fit")
     law = _shape_law(PowerFlux() if flux is None else flux)
@@ -402,6 +406,7 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
         free=free,
         use_spin_down=use_spin_down,
         langer=langer,
+        clustered_timing=clustered_timing,
     )
 
 
@@ -650,7 +655,7 @@ MAX_FIT_BYTES = 8 * 2**30
 def fit(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_down=True,
         starts=6, adam_steps=40, learning_rate=0.05, seed=0, profile=None,
         progress=True, default_shake_time_s=60.0, initial=None,
-        max_bytes: int = MAX_FIT_BYTES, langer: bool = True) -> FitResult:
+        max_bytes: int = MAX_FIT_BYTES, langer: bool = True, clustered_timing: bool = True) -> FitResult:
     """Maximum-likelihood calibration of a `CountsDataset`; see the module docstring.
 
     `topology`: the wall graph (`fit_topology`: a `Topology`, with any wall factors, or
@@ -669,7 +674,7 @@ def fit(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_do
     anything is allocated."""
     problem = build_problem(dataset, free=free, fixed=fixed, use_spin_down=use_spin_down,
                             default_shake_time_s=default_shake_time_s, flux=flux, topology=topology,
-                            langer=langer)
+                            langer=langer, clustered_timing=clustered_timing)
     free = problem.free
     need = BYTES_PER_RUN_AND_START * len(dataset) * starts
     if need > max_bytes:

@@ -643,13 +643,17 @@ def line_drain_clock(line: ReactionLine, B, x, x_attractor):
     # integrand |x - x*|/|h| tends to 1/|h'(x*)|, smooth, where 1/|h| itself diverges.
     gap = jnp.maximum(jnp.abs(x - x_attractor), 1e-300)
     w = jnp.log(gap)
-    # A node where h is 0 (a drain that ends at a fixed point other than x*, e.g. the
-    # uniform state below the fold) is never reached: a huge time with no derivative.
-    # (Dividing by h floored at 1e-300 gave that time, but its derivative's 1/h^2
-    # underflowed to 0/0: NaN gradients at such nodes, as the flux's rounding decided.)
+    # A cell with a node where h is 0 (a drain that ends at a fixed point other than x*,
+    # e.g. the uniform state below the fold, or nodes that all sit at the uniform state,
+    # where an escaped start's escape point is the uniform state itself) is never
+    # reached: a huge time with no derivative. (Dividing by h floored at 1e-300 gave that
+    # time, but its derivative's 1/h^2 underflowed to 0/0: NaN gradients at such nodes.
+    # A huge g times the cell's width in w gave 1e300 times the width's derivative where
+    # the width was 0 to rounding: gradients of 1e185 in a fit over a high barrier.)
     moving = rate > 1e-300
-    g = jnp.where(moving, gap / jnp.where(moving, rate, 1.0), 1e300)
-    return jnp.concatenate([jnp.zeros(1), jnp.cumsum(0.5 * (g[1:] + g[:-1]) * jnp.abs(jnp.diff(w)))])
+    g = jnp.where(moving, gap / jnp.where(moving, rate, 1.0), 0.0)
+    cell = jnp.where(moving[1:] & moving[:-1], 0.5 * (g[1:] + g[:-1]) * jnp.abs(jnp.diff(w)), 1e300)
+    return jnp.concatenate([jnp.zeros(1), jnp.cumsum(cell)])
 
 
 MAX_LAG = 1e8  # model time: τ_det is clamped at S + MAX_LAG (overflow, and no difference beyond)
@@ -927,9 +931,14 @@ class ChannelLaw(eqx.Module):
     x_s: jax.Array
     exists: jax.Array
     x_start: jax.Array
-    barrier_weight: jax.Array  # 1 - exp(-P ΔΦ): 1 deep in Kramers' regime, 0 without a barrier
+    barrier_depth: jax.Array  # P ΔΦ from the well to the saddle (0 without a barrier)
     x_return: jax.Array  # where a clustered start counts as escaped (its passage's end)
     x_exit: jax.Array  # where a uniform start counts as having left (`uniform_exit`)
+
+    @property
+    def barrier_weight(self):
+        r"""$1 - e^{-P\Delta\Phi}$: 1 deep in Kramers' regime, 0 without a barrier."""
+        return -jnp.expm1(-self.barrier_depth)
 
     def log_cumulative_hazard(self, t):
         """log of the passage's cumulative hazard -ln P(T > t) at t > 0: the Weibull's
@@ -941,12 +950,17 @@ class ChannelLaw(eqx.Module):
         return jnp.where(self.ig_weight > 0, blended, weibull)
 
 
-def _barrier_weight(line: ReactionLine, x_saddle, x_well, B, P, ok):
-    r"""$1 - e^{-P\Delta\Phi}$ with $\Delta\Phi$ the line's potential from the well to the
-    saddle (floored at 0), 0 where `ok` is False: 1 deep in Kramers' regime, 0 without a
-    barrier, smooth in between."""
+def _barrier_depth(line: ReactionLine, x_saddle, x_well, B, P, ok):
+    r"""$P\Delta\Phi$, the line's potential from the well to the saddle times P, floored at
+    0, and 0 where `ok` is False."""
     depth = P * (line.potential(x_saddle, B) - line.potential(x_well, B))
-    return jnp.where(ok, -jnp.expm1(-jnp.maximum(depth, 0.0)), 0.0)
+    return jnp.where(ok, jnp.maximum(depth, 0.0), 0.0)
+
+
+def _barrier_weight(line: ReactionLine, x_saddle, x_well, B, P, ok):
+    r"""$1 - e^{-P\Delta\Phi}$ (`_barrier_depth`): 1 deep in Kramers' regime, 0 without a
+    barrier, smooth in between."""
+    return -jnp.expm1(-_barrier_depth(line, x_saddle, x_well, B, P, ok))
 
 
 def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, exit_drop=EXIT_DROP,
@@ -984,7 +998,8 @@ def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, e
         saddle_ok = exists & (clustered_start | uniform_stable)
         x_saddle = jnp.where(saddle_ok, x_s, jnp.where(exists, x_c, uniform))
         x_well = jnp.where(clustered_start, x_c, uniform)
-        weight = _barrier_weight(line, x_saddle, x_well, B, P, saddle_ok)
+        depth = _barrier_depth(line, x_saddle, x_well, B, P, saddle_ok)
+        weight = -jnp.expm1(-depth)
         # (On an invariant line the line is the unstable direction: R = 1 exactly.)
         R = 1.0 if line.invariant else growth_rate_ratio(line, line.state(x_saddle), B)
         g_well = soft_floor_curvature(curvature(line, x_well, B))
@@ -994,14 +1009,14 @@ def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, e
         log_hazard = weight * log_transverse + jnp.where(clustered_start, 0.0, jnp.log(0.5))
         log_rate = weight * jnp.log(R)
     else:
-        weight = jnp.asarray(0.0)
+        depth = jnp.asarray(0.0)
         # The line model's count: the uniform start's one line carries the escapes of all
         # N boxes (its hazard is split evenly between them).
         log_rate = jnp.asarray(0.0)
         log_hazard = -jnp.where(clustered_start, 0.0, jnp.log(N))
     log_scale = log_scale - log_rate - log_hazard / shape
     return ChannelLaw(shape, log_scale, log_T1, log_T2, ig_weight, log_rate, log_hazard, x_c, x_s, exists,
-                      jnp.where(clustered_start, 0.0, x_exit), weight, x_return, x_exit)
+                      jnp.where(clustered_start, 0.0, x_exit), depth, x_return, x_exit)
 
 
 def _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale, kept_lag=False):
@@ -1015,7 +1030,12 @@ def _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale, kept_lag
         return x_nodes, _only_last_if(clustered_start, log_w)
     # `switch_time_nodes`' nodes and weights, with their clock kept for the kept runs' lag.
     x_nodes = _sqrt_spaced(law.x_start, x_end, SWITCH_NODES)
-    clock = line_drain_clock(line, B, x_nodes, law.x_c)
+    # The drain's attractor: the cluster where it exists; below the fold a clustered start
+    # drains through the ghost (law.x_c there) to the uniform state. (The ghost as x* put
+    # a node next to it at ln|x - x*| -> -inf: the clock, and ln P(counts), had spikes of
+    # up to 20 at single values of B, ring of 3, B = 0.68-0.70.)
+    attractor = jnp.where(clustered_start & ~law.exists, 1.0 / line.N, law.x_c)
+    clock = line_drain_clock(line, B, x_nodes, attractor)
     log_w = drain_time_log_weights(clock, law.shape, node_log_scale, S)
     return x_nodes, _kept_or_switched(line, law, B, S, clustered_start, x_nodes, clock, log_w)
 
@@ -1028,10 +1048,12 @@ def _kept_or_switched(line, law, B, S, clustered_start, x_nodes, clock, log_w):
     log_mean = law.log_scale + jax.scipy.special.gammaln(1 + 1 / law.shape)
     tau_det = jnp.exp(jnp.minimum(log_mean, jnp.log(S + MAX_LAG)))
     lag = kept_lag_log_weights(clock, tau_det, law.shape, law.log_scale, S)
-    # Over a barrier (weight w -> 1) the kept runs are at the drain's end, next to the cluster.
-    w = jnp.clip(law.barrier_weight, 0.0, 1.0)
+    # Over a barrier (weight w = 1 - e^{-P ΔΦ} -> 1) the kept runs are at the drain's end,
+    # next to the cluster. (ln(1 - w) = -P ΔΦ exactly: 1 - w from w in floats had steps of
+    # 1e-16 where w rounds to 1, which left ln P(counts) flat with jumps of ln 2 over B.)
+    log_w_barrier = jnp.log(jnp.maximum(law.barrier_weight, 1e-300))
     last = jnp.where(jnp.arange(log_w.shape[0]) == log_w.shape[0] - 1, 0.0, -jnp.inf)
-    kept = jnp.logaddexp(jnp.log1p(-jnp.minimum(w, 1 - 1e-16)) + lag, jnp.log(jnp.maximum(w, 1e-300)) + last)
+    kept = jnp.logaddexp(-law.barrier_depth + lag, log_w_barrier + last)
     return jnp.where(clustered_start, kept, log_w)
 
 
@@ -1200,7 +1222,7 @@ def _return_fresh_nodes(model, line, law, B, S, P):
 
 def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, start_box, A_T, A_t_off, gamma,
                        *, use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
-                       linear_noise: bool = True, escape_drain: bool = False, kept_lag: bool = False,
+                       linear_noise: bool = True, escape_drain: bool = True, kept_lag: bool = True,
                        ghost_phase: bool = True, exit_drop: float | None = EXIT_DROP,
                        barrier_nodes: bool = True, passage_blend: bool = True):
     r"""log p(counts | model) for one run (see the module docstring).
@@ -1213,14 +1235,12 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     which the line model also left out; `linear_noise=False` gives a kept clustered start
     the product-form law's widths instead of the filling's and its mean-field state
     instead of the next order's mean (`linear_noise_moments`), as the line model did. A
-    clustered start's timing, off by default (docs/likelihood.md,
-    "A clustered start's timing": each brings a short run's law much closer to the exact
-    process's near the fold but, with the ghost's detection in `line_roots` a switch in
-    B, leaves the likelihood too rough for the fit's finite-difference Hessian):
-    `escape_drain=True` reads an escaped clustered start on its way back to the uniform
-    state (`_return_fresh_nodes`) instead of at it; `kept_lag=True` spreads a kept one
-    along its drain by its timing (`kept_lag_log_weights`) instead of putting it at the
-    drain's end. `ghost_phase=False` moves a clustered start's escape point to the
+    clustered start's timing (docs/likelihood.md, "A clustered start's timing"; on by
+    default since 2026-12-25, when it had become smoother in B than the reading without
+    it): `escape_drain=False` reads an escaped clustered start at the uniform state
+    instead of on its way back to it (`_return_fresh_nodes`); `kept_lag=False` puts a kept
+    one at its drain's end instead of spreading it along the drain by its timing
+    (`kept_lag_log_weights`). Both False is the line model's reading. `ghost_phase=False` moves a clustered start's escape point to the
     ghost's bottleneck at once where the ghost is detected (the line model's, a jump in
     B) instead of continuously (`bottleneck_phase`). `exit_drop`: how far below the
     saddle's product form, in units of $P\Phi$, a uniform start that left counts as
@@ -1303,7 +1323,7 @@ def _per_channel(model, channels: Channels, fn, *per_channel_args):
 
 def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamma, *,
             use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
-            linear_noise: bool = True, escape_drain: bool = False, kept_lag: bool = False,
+            linear_noise: bool = True, escape_drain: bool = True, kept_lag: bool = True,
             ghost_phase: bool = True, exit_drop: float | None = EXIT_DROP,
             barrier_nodes: bool = True, passage_blend: bool = True) -> RunLaw:
     """The part of `run_log_likelihood` that does not depend on the counts (only on their

@@ -16,9 +16,20 @@ Weibull gives 0.45-0.58 (7-15% low) and the inverse Gaussian 0.52-0.63 (1-4%); a
 T_1 (B = 0.70) the Weibull is 19 times the true probability and the inverse Gaussian
 3.6 times: a Weibull of large k is skewed to the left, a drifting passage to the right.
 Over a barrier (B = 0.74, CV 0.985) the Weibull is within 1% and the inverse Gaussian
-6% off at T_1. Hence the weight of the inverse Gaussian: 1 for CV <= `IG_FULL_CV`, 0
-for CV >= `IG_NONE_CV`, a smooth step between; both laws keep the two moments, so the
-blend does too.
+6% off at T_1. Hence the weight w of the inverse Gaussian: 1 for CV <= `IG_FULL_CV`, 0
+for CV >= `IG_NONE_CV`, a smooth step between.
+
+The two laws are blended in the log of their cumulative hazards, $\ln H = w \ln H_{IG} +
+(1 - w) \ln H_W$ ($S = e^{-H}$), not as a mixture of probabilities: their left tails differ
+by orders of magnitude (ring of 3, CV 0.81, t = 0.1 T_1: the inverse Gaussian 4e-4, the
+Weibull 5e-2), so a mixture is the Weibull's tail as soon as w leaves 1; a clustered
+start's escape probability at a short shaking time then jumped with B (row of 3, T = 120,
+B = 0.7318-0.7320: ln P(escaped) from -12.3 to -8.0). Against the backward equation
+(ring of 3, B = 0.731-0.735, w = 0.97-0.10) the blend in logs is 1.05-1.4 times the
+exact P(T <= 0.2 T_1) (the mixture 1.24-1.48) and 2.7-7.7 times at 0.1 T_1 where that
+is above 1e-4 (the mixture 3.6-36). The blend keeps the two moments exactly only where w is 0
+or 1; between (CV 0.76-0.94), its mean is within 0.4% of T_1 and its CV within 2%
+(`tests/inference/test_passage_law.py`).
 
 Langer's N-1 dimensional prefactor acts on the blended law as it does on the Weibull's
 scale: time runs faster by the growth-rate ratio R^w and the hazard is multiplied by the
@@ -83,35 +94,32 @@ def inverse_gaussian_log_cdf_and_survival(t, log_mean, log_T2):
     return log_G, jnp.maximum(log_S, LOG_TINY)
 
 
+def log_cumulative_hazard_of(log_G, log_S):
+    r"""$\ln(-\ln S)$ from a law's (log G, log S) at one time, accurate in both tails: from G
+    where G is small ($-\ln(1 - G) = G + G^2/2 + \dots$; ln S would lose it), else from S."""
+    G = jnp.exp(jnp.minimum(log_G, 0.0))
+    tiny = log_G < -18.0
+    mid = ~tiny & (G < 0.5)
+    return jnp.where(tiny, log_G + 0.5 * G,
+                     jnp.where(mid, jnp.log(-jnp.log1p(-jnp.where(mid, G, 0.25))),
+                               jnp.log(jnp.maximum(-log_S, 1e-300))))
+
+
 def blended_log_cumulative_hazard(t, shape, log_scale0, log_T1, log_T2, weight, log_rate, log_hazard):
     r"""log of the cumulative hazard $-\ln S(t)$ of the blend (module docstring) at t > 0:
-    $S(t) = S_0(t R)^c$, $S_0 = w\,S_{IG} + (1 - w)\,e^{-(t/\lambda_0)^k}$, with the
-    Weibull (`shape` k, `log_scale0` ln λ_0) and the inverse Gaussian both of mean
+    $S(t) = S_0(t R)^c$ with $\ln(-\ln S_0) = w \ln H_{IG} + (1 - w)\,k \ln(t/\lambda_0)$,
+    with the Weibull (`shape` k, `log_scale0` ln λ_0) and the inverse Gaussian both of mean
     exp(`log_T1`) and second moment exp(`log_T2`), w = `weight`, ln R = `log_rate`,
     ln c = `log_hazard`. With w = 0 this is k (ln t + ln R - ln λ_0) + ln c, the Weibull's."""
     log_t = jnp.log(jnp.maximum(t, 1e-300)) + log_rate
     log_z = shape * (log_t - log_scale0)  # the Weibull's log cumulative hazard
-    z = jnp.exp(jnp.minimum(log_z, 700.0))
-    log_G_ig, log_S_ig = inverse_gaussian_log_cdf_and_survival(jnp.exp(log_t), log_T1, log_T2)
-    w = jnp.clip(weight, 1e-300, 1.0)
-    log_w, log_1mw = jnp.log(w), jnp.log1p(-jnp.minimum(w, 1.0 - 1e-16))
-    # log G_W = log(1 - e^{-z}), accurate for small z (log z - z/2).
-    log_G_w = jnp.where(log_z < -20.0, log_z - 0.5 * jnp.exp(jnp.minimum(log_z, -20.0)),
-                        jnp.log(-jnp.expm1(-jnp.maximum(z, 1e-300))))
-    log_G0 = jnp.logaddexp(log_w + log_G_ig, log_1mw + log_G_w)
-    log_S0 = jnp.logaddexp(log_w + log_S_ig, log_1mw - z)
-    G0 = jnp.exp(jnp.minimum(log_G0, 0.0))
-    # -ln S_0: from G_0 where G_0 is small (ln S_0 = ln(1 - G_0) would lose it), else -ln S_0.
-    tiny = log_G0 < -18.0
-    mid = ~tiny & (G0 < 0.5)
-    log_H0 = jnp.where(tiny, log_G0 + 0.5 * G0,  # -ln(1 - G) = G + G^2/2 + ...
-                       jnp.where(mid, jnp.log(-jnp.log1p(-jnp.where(mid, G0, 0.25))),
-                                 jnp.log(jnp.maximum(-log_S0, 1e-300))))
-    return log_hazard + jnp.where(weight > 0, log_H0, log_z)
+    log_H_ig = log_cumulative_hazard_of(*inverse_gaussian_log_cdf_and_survival(jnp.exp(log_t), log_T1, log_T2))
+    w = jnp.clip(weight, 0.0, 1.0)
+    # (The where keeps w = 0 the Weibull's to every digit, whatever the inverse Gaussian's
+    # tail does there.)
+    return log_hazard + jnp.where(weight > 0, w * log_H_ig + (1.0 - w) * log_z, log_z)
 
 
 def blended_survival(t, *law_args):
     """S(t) of the blend (`blended_log_cumulative_hazard`'s arguments after t)."""
     return jnp.exp(-jnp.exp(blended_log_cumulative_hazard(t, *law_args)))
-
-

@@ -117,6 +117,47 @@ def test_blend_is_the_exact_passage_law_through_the_ghost_where_the_weibull_is_n
     assert blend[0] / exact[0] < 8.0 and weibull[0] / exact[0] > 15.0
 
 
+@pytest.mark.parametrize("B", [0.733, 0.735])
+def test_blend_in_logs_keeps_the_short_time_tail_where_the_weights_are_mixed(B):
+    # Between the two laws (CV 0.85 and 0.91: weights 0.51 and 0.10) their left tails
+    # differ a hundredfold at 0.1 T1, and a mixture of their probabilities is the
+    # Weibull's tail: 36 and 3.6 times the exact P(T <= 0.1 T1), 1.33 and 1.24 times at
+    # 0.2 T1 (measured 2026-12-25). The blend of their log cumulative hazards is 7.7 and
+    # 2.7 times, 1.05 and 1.18.
+    x_from, x_to, log_T1, log_T2 = clustered_passage(B)
+    w = float(Q.inverse_gaussian_weight(log_T1, log_T2))
+    assert 0.05 < w < 0.6  # the test is about the mixed weights
+    T1 = np.exp(log_T1)
+    times = T1 * np.array([0.1, 0.2, 1.0, 6.0])  # (the last one for the solve's mean)
+    exact, mean = exact_passage_cdf(LINE3, B, P, x_from, x_to, times, points=1201, steps=8000)
+    assert mean == pytest.approx(T1, rel=0.03)
+    shape, log_scale = (float(v) for v in L.passage_time_law(log_T1, log_T2))
+    law = (shape, log_scale, log_T1, log_T2, w, 0.0, 0.0)
+    blend = 1 - np.asarray(jax.vmap(lambda t: Q.blended_survival(t, *law))(jnp.asarray(times)))
+    ig = np.exp([float(Q.inverse_gaussian_log_cdf_and_survival(t, log_T1, log_T2)[0]) for t in times])
+    mixture = w * ig + (1 - w) * weibull_min.cdf(times, shape, scale=np.exp(log_scale))
+    ratio, mixture_ratio = blend / exact, mixture / exact
+    assert 1e-4 < exact[0] and 1.0 < ratio[0] < 10.0 and ratio[0] < 0.8 * mixture_ratio[0]
+    assert abs(ratio[1] - 1) < 0.2 and abs(ratio[1] - 1) < abs(mixture_ratio[1] - 1)
+    assert abs(ratio[2] - 1) < 0.03
+
+
+def test_blend_keeps_the_mean_and_spread_between_the_two_laws():
+    # Both laws have the moments T1, T2; their blend in logs keeps them only at weights 0
+    # and 1: between, its mean must stay within 0.5% of T1 and its CV within 3%.
+    T1 = 100.0
+    t = jnp.linspace(1e-6, 30 * T1, 300_001)
+    for cv in (0.8, 0.85, 0.9):
+        log_T1, log_T2 = np.log(T1), np.log(T1**2 * (1 + cv**2))
+        w = float(Q.inverse_gaussian_weight(log_T1, log_T2))
+        assert 0.1 < w < 0.9
+        shape, log_scale = (float(v) for v in L.passage_time_law(log_T1, log_T2))
+        S = jax.vmap(lambda x: Q.blended_survival(x, shape, log_scale, log_T1, log_T2, w, 0.0, 0.0))(t)
+        m1, m2 = float(jnp.trapezoid(S, t)), float(jnp.trapezoid(2 * t * S, t))
+        assert m1 == pytest.approx(T1, rel=5e-3)
+        assert np.sqrt(m2 / m1**2 - 1) == pytest.approx(cv, rel=0.03)
+
+
 def test_blend_is_the_weibull_over_a_barrier():
     # Above the fold (B = 0.76) the passage is Kramers' escape: CV ~ 1, the blend's weight
     # 0, and the Weibull (k ~ 1) is the exact law to 1%.
