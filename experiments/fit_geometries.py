@@ -6,7 +6,8 @@ print the table: kappa within 5% and beta within 0.15 of the truth, and whether 
 profile intervals cover it.
 
     python experiments/fit_geometries.py [--geometry row3 ring4 ...] [--seeds 10]
-        [--first-seed 100] [--starts 4] [--repetitions 3] [--no-langer] [--out FILE]
+        [--first-seed 100] [--starts 4] [--repetitions 3] [--no-langer] [--clustered-timing]
+        [--out FILE]
 
 Geometries: pair, ring3, row3, ring4, row4, ring5, row3_high (a row of 3 whose
 middle-to-right wall is 20% higher). Writes experiments/output/fit_geometries.json
@@ -93,7 +94,8 @@ def fit_row(geometry, topology, seed, args, truth=TRUTH, **simulate_kw):
     t0 = time.perf_counter()
     try:
         r = gj.fit(dataset, topology=topology, starts=args.starts, seed=seed, progress=False,
-                   **({"langer": False} if args.no_langer else {}))
+                   **({"langer": False} if args.no_langer else {}),
+                   **({"clustered_timing": True} if args.clustered_timing else {}))
     except Exception as err:  # a failed fit is reported, not dropped
         return {"geometry": geometry, "seed": seed, "failed": f"{type(err).__name__}: {err}"}
     row = {"geometry": geometry, "seed": seed, "runs": len(dataset), "fit_s": time.perf_counter() - t0,
@@ -135,6 +137,8 @@ def main():
     parser.add_argument("--starts", type=int, default=4)
     parser.add_argument("--repetitions", type=int, default=3)
     parser.add_argument("--no-langer", action="store_true", help="the line model's escape rates")
+    parser.add_argument("--clustered-timing", action="store_true",
+                        help="read clustered starts by their timing (fit(..., clustered_timing=True))")
     parser.add_argument("--out", default=str(pathlib.Path(__file__).resolve().parent / "output" / "fit_geometries.json"))
     args = parser.parse_args()
     rows = []

@@ -178,7 +178,7 @@ class Problem(eqx.Module):
     free: tuple[str, ...] = eqx.field(static=True)
     use_spin_down: bool = eqx.field(static=True)
     langer: bool = eqx.field(static=True, default=True)
-    clustered_timing: bool = eqx.field(static=True, default=True)
+    clustered_timing: bool = eqx.field(static=True, default=False)
 
     @property
     def n_boxes(self) -> int:
@@ -353,14 +353,13 @@ def fit_topology(dataset, topology=None) -> Topology:
 
 
 def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default_shake_time_s=60.0,
-                  flux=None, topology=None, langer=True, clustered_timing=True) -> Problem:
+                  flux=None, topology=None, langer=True, clustered_timing=False) -> Problem:
     """The data of `dataset` as arrays, with the flux law `flux` (default `PowerFlux()`;
     any `AbstractFlux`, whose scalar float fields become parameters, their values the
     start point), the wall graph (`fit_topology`) and the free parameters (default
     `default_free(flux)`). `langer=False` uses the line model's escape rates (no N-1
-    dimensional Langer prefactor), for comparison; `clustered_timing=False` reads clustered
-    starts without their timing (`run_log_likelihood`'s `escape_drain`, `kept_lag`), as
-    before 2026-12-25."""
+    dimensional Langer prefactor), for comparison; `clustered_timing=True` reads clustered
+    starts with their timing (`run_log_likelihood`'s `escape_drain` and `kept_lag`)."""
     default_shake_time_s = check_tolerance("build_problem", "default_shake_time_s", default_shake_time_s)
     require_x64("fit")
     law = _shape_law(PowerFlux() if flux is None else flux)
@@ -655,7 +654,7 @@ MAX_FIT_BYTES = 8 * 2**30
 def fit(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_down=True,
         starts=6, adam_steps=40, learning_rate=0.05, seed=0, profile=None,
         progress=True, default_shake_time_s=60.0, initial=None,
-        max_bytes: int = MAX_FIT_BYTES, langer: bool = True, clustered_timing: bool = True) -> FitResult:
+        max_bytes: int = MAX_FIT_BYTES, langer: bool = True, clustered_timing: bool = False) -> FitResult:
     """Maximum-likelihood calibration of a `CountsDataset`; see the module docstring.
 
     `topology`: the wall graph (`fit_topology`: a `Topology`, with any wall factors, or

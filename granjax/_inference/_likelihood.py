@@ -1222,7 +1222,7 @@ def _return_fresh_nodes(model, line, law, B, S, P):
 
 def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, start_box, A_T, A_t_off, gamma,
                        *, use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
-                       linear_noise: bool = True, escape_drain: bool = True, kept_lag: bool = True,
+                       linear_noise: bool = True, escape_drain: bool = False, kept_lag: bool = False,
                        ghost_phase: bool = True, exit_drop: float | None = EXIT_DROP,
                        barrier_nodes: bool = True, passage_blend: bool = True):
     r"""log p(counts | model) for one run (see the module docstring).
@@ -1235,12 +1235,13 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     which the line model also left out; `linear_noise=False` gives a kept clustered start
     the product-form law's widths instead of the filling's and its mean-field state
     instead of the next order's mean (`linear_noise_moments`), as the line model did. A
-    clustered start's timing (docs/likelihood.md, "A clustered start's timing"; on by
-    default since 2026-12-25, when it had become smoother in B than the reading without
-    it): `escape_drain=False` reads an escaped clustered start at the uniform state
-    instead of on its way back to it (`_return_fresh_nodes`); `kept_lag=False` puts a kept
-    one at its drain's end instead of spreading it along the drain by its timing
-    (`kept_lag_log_weights`). Both False is the line model's reading. `ghost_phase=False` moves a clustered start's escape point to the
+    clustered start's timing (docs/likelihood.md, "A clustered start's timing"; off by
+    default: smooth in B since 2026-12-25, but on the row of 3 it did not bring the
+    intervals of beta closer to their coverage and it costs 30%): `escape_drain=True`
+    reads an escaped clustered start on its way back to the uniform state
+    (`_return_fresh_nodes`) instead of at it; `kept_lag=True` spreads a kept one along its
+    drain by its timing (`kept_lag_log_weights`) instead of putting it at the drain's end.
+    Both False is the line model's reading. `ghost_phase=False` moves a clustered start's escape point to the
     ghost's bottleneck at once where the ghost is detected (the line model's, a jump in
     B) instead of continuously (`bottleneck_phase`). `exit_drop`: how far below the
     saddle's product form, in units of $P\Phi$, a uniform start that left counts as
@@ -1323,7 +1324,7 @@ def _per_channel(model, channels: Channels, fn, *per_channel_args):
 
 def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamma, *,
             use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
-            linear_noise: bool = True, escape_drain: bool = True, kept_lag: bool = True,
+            linear_noise: bool = True, escape_drain: bool = False, kept_lag: bool = False,
             ghost_phase: bool = True, exit_drop: float | None = EXIT_DROP,
             barrier_nodes: bool = True, passage_blend: bool = True) -> RunLaw:
     """The part of `run_log_likelihood` that does not depend on the counts (only on their
