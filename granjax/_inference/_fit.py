@@ -214,7 +214,8 @@ def run_log_likelihoods(theta, problem: Problem):
     laws = jax.vmap(
         lambda P, b, c, at: run_law(model, problem.channels, P, b, c, at, A_t_off, p["gamma"],
                                     use_spin_down=problem.use_spin_down, langer=problem.langer,
-                                    escape_drain=problem.clustered_timing, kept_lag=problem.clustered_timing)
+                                    escape_drain=problem.clustered_timing, kept_lag=problem.clustered_timing,
+                                    passage_on_drain=problem.clustered_timing)
     )(beads, B[rep], problem.clustered[rep], A_T[rep])
     per_run = jax.vmap(lambda law, m, k: log_counts_under(law, model, problem.channels, m, k))(
         jax.tree_util.tree_map(lambda x: x[problem.run_condition], laws), problem.counts, problem.start_box)
@@ -359,7 +360,8 @@ def build_problem(dataset, *, free=None, fixed=None, use_spin_down=True, default
     start point), the wall graph (`fit_topology`) and the free parameters (default
     `default_free(flux)`). `langer=False` uses the line model's escape rates (no N-1
     dimensional Langer prefactor), for comparison; `clustered_timing=True` reads clustered
-    starts with their timing (`run_log_likelihood`'s `escape_drain` and `kept_lag`)."""
+    starts with their timing (`run_log_likelihood`'s `escape_drain`, `kept_lag` and
+    `passage_on_drain`)."""
     default_shake_time_s = check_tolerance("build_problem", "default_shake_time_s", default_shake_time_s)
     require_x64("fit")
     law = _shape_law(PowerFlux() if flux is None else flux)

@@ -999,7 +999,7 @@ def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, e
         x_saddle = jnp.where(saddle_ok, x_s, jnp.where(exists, x_c, uniform))
         x_well = jnp.where(clustered_start, x_c, uniform)
         depth = _barrier_depth(line, x_saddle, x_well, B, P, saddle_ok)
-        weight = -jnp.expm1(-depth)
+        weight = -jnp.expm1(-depth)  # (`_barrier_weight`; the depth is kept for ln(1 - w))
         # (On an invariant line the line is the unstable direction: R = 1 exactly.)
         R = 1.0 if line.invariant else growth_rate_ratio(line, line.state(x_saddle), B)
         g_well = soft_floor_curvature(curvature(line, x_well, B))
@@ -1017,6 +1017,41 @@ def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, e
     log_scale = log_scale - log_rate - log_hazard / shape
     return ChannelLaw(shape, log_scale, log_T1, log_T2, ig_weight, log_rate, log_hazard, x_c, x_s, exists,
                       jnp.where(clustered_start, 0.0, x_exit), depth, x_return, x_exit)
+
+
+def passage_on_drain_law(model, line: ReactionLine, law: ChannelLaw, B, S, clustered_start, law_start) -> ChannelLaw:
+    r"""A clustered start's passage law with its time scale taken from the full N-box
+    drain: mean and scale times $r = t_\mathrm{ODE}(x^*)/t_\mathrm{line}(x^*)$, the CV kept,
+    phased out over a barrier by $1 - w$ (Kramers' time has nothing to do with the
+    drain's). $x^*$ is the escape point, or the full drain's progress by S where it has not
+    got there (mean low-box fraction of the line's box), $t_\mathrm{ODE}$ the full drain's
+    time to it (`drain_path`), $t_\mathrm{line}$ the line's (`line_drain_clock`).
+
+    Why: where the line is not invariant (rows, rings of 4 and more, unequal walls) the
+    flow from a full box does not follow it, and the line's passage below the fold is
+    slower than the drain's (row of 3, end box, B = 0.655: T1 = 209 against the full
+    drain's 118 to the same escape point; ring of 4 at 0.9 B_sn: 136 against 100).
+    `law_start`: where the line's passage starts (0.5/P: the line's h vanishes with the
+    low boxes' mobility at x = 0). Part of the clustered-timing reading
+    (`fit(..., clustered_timing=True)`), off by default (docs/likelihood.md)."""
+    if line.invariant:
+        return law
+    N = line.N
+    # The full drain over the line's own passage time (it is the faster of the two).
+    horizon = jnp.clip(jnp.exp(law.log_T1), 1.0, 1e4)
+    path = drain_path(model, model.clustered_state(line.box), B, horizon)
+    times = jnp.linspace(0.0, 1.0, path.shape[0]) * horizon
+    progress = jax.lax.cummax((1 - path[:, line.box]) / (N - 1))
+    x_star = jnp.minimum(law.x_return, progress[-1])
+    t_ode = jnp.interp(x_star, progress, times)
+    attractor = jnp.where(law.exists, law.x_c, 1.0 / N)
+    # From the line's own start (0.5/P: h vanishes with the low boxes' mobility at x = 0).
+    t_line = line_drain_clock(line, B, _sqrt_spaced(jnp.asarray(law_start), x_star, SWITCH_NODES), attractor)[-1]
+    ok = (t_ode > 0) & (t_line > 0) & (t_line < 1e250)
+    log_r = jnp.where(ok, jnp.log(jnp.where(ok, t_ode, 1.0)) - jnp.log(jnp.where(ok, t_line, 1.0)), 0.0)
+    log_r = jnp.where(clustered_start, (1 - law.barrier_weight) * log_r, 0.0)
+    return eqx.tree_at(lambda l: (l.log_T1, l.log_T2, l.log_scale), law,
+                       (law.log_T1 + log_r, law.log_T2 + 2 * log_r, law.log_scale + log_r))
 
 
 def _fresh_line_nodes(line, law, B, S, clustered_start, node_log_scale, kept_lag=False):
@@ -1224,7 +1259,8 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
                        *, use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
                        linear_noise: bool = True, escape_drain: bool = False, kept_lag: bool = False,
                        ghost_phase: bool = True, exit_drop: float | None = EXIT_DROP,
-                       barrier_nodes: bool = True, passage_blend: bool = True):
+                       barrier_nodes: bool = True, passage_blend: bool = True,
+                       passage_on_drain: bool = False):
     r"""log p(counts | model) for one run (see the module docstring).
 
     `model`: a `GranularModel` at unit rate (A T is the shaking time in model units);
@@ -1241,9 +1277,9 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     reads an escaped clustered start on its way back to the uniform state
     (`_return_fresh_nodes`) instead of at it; `kept_lag=True` spreads a kept one along its
     drain by its timing (`kept_lag_log_weights`) instead of putting it at the drain's end.
-    Both False is the line model's reading. `ghost_phase=False` moves a clustered start's escape point to the
-    ghost's bottleneck at once where the ghost is detected (the line model's, a jump in
-    B) instead of continuously (`bottleneck_phase`). `exit_drop`: how far below the
+    Both False is the line model's reading. `ghost_phase=False` moves a clustered start's
+    escape point to the ghost's bottleneck at once where the ghost is detected (the line
+    model's, a jump in B) instead of continuously (`bottleneck_phase`). `exit_drop`: how far below the
     saddle's product form, in units of $P\Phi$, a uniform start that left counts as
     switched and is followed by its drain (`uniform_exit`); None: δ past the saddle.
     `barrier_nodes=False` reads every uniform start that stayed by the uniform state's
@@ -1252,7 +1288,8 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     law alone (the line model's) instead of its blend with the inverse Gaussian
     (`granjax._inference._passage`), which enters its probability of keeping its cluster
     by the end of the shaking; the optional timings above (`escape_drain`, `kept_lag`)
-    use the Weibull.
+    use the Weibull. `passage_on_drain=True` times a clustered start's passage on a
+    line that is not invariant by the full N-box drain (`passage_on_drain_law`).
 
     The composition of `run_law` (everything that depends on the run's conditions) and
     `log_counts_under` (the density of its counts); runs measured under the same
@@ -1261,7 +1298,7 @@ def run_log_likelihood(model, channels: Channels, counts, B, clustered_start, st
     law = run_law(model, channels, P, B, clustered_start, A_T, A_t_off, gamma,
                   use_spin_down=use_spin_down, langer=langer, lattice=lattice, linear_noise=linear_noise,
                   escape_drain=escape_drain, kept_lag=kept_lag, ghost_phase=ghost_phase, exit_drop=exit_drop,
-                  barrier_nodes=barrier_nodes, passage_blend=passage_blend)
+                  barrier_nodes=barrier_nodes, passage_blend=passage_blend, passage_on_drain=passage_on_drain)
     return log_counts_under(law, model, channels, counts, start_box)
 
 
@@ -1326,7 +1363,8 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
             use_spin_down: bool = True, langer: bool = True, lattice: bool = True,
             linear_noise: bool = True, escape_drain: bool = False, kept_lag: bool = False,
             ghost_phase: bool = True, exit_drop: float | None = EXIT_DROP,
-            barrier_nodes: bool = True, passage_blend: bool = True) -> RunLaw:
+            barrier_nodes: bool = True, passage_blend: bool = True,
+            passage_on_drain: bool = False) -> RunLaw:
     """The part of `run_log_likelihood` that does not depend on the counts (only on their
     total P): equilibria, escape laws, drains, spin-down, widths and outcome
     probabilities, as a `RunLaw`."""
@@ -1339,6 +1377,9 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
     first_line = channels.line(model, 0)
     laws = _per_channel(model, channels, lambda line: _channel_law(line, P, B, clustered_start, langer,
                                                                    ghost_phase, exit_drop, passage_blend))
+    if passage_on_drain:
+        laws = _per_channel(model, channels,
+                            lambda line, law: passage_on_drain_law(model, line, law, B, S, clustered_start, 0.5 / P), laws)
     # Cumulative hazards at S, per box of each channel; a uniform start's channels compete.
     log_H = [law.log_cumulative_hazard(S) for law in laws]
     log_H_total = logsumexp(jnp.stack([jnp.log(float(m)) + h for m, h in zip(sizes, log_H)]))
