@@ -35,9 +35,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv=None) -> int:
+def main(argv=None, *, fresh_process: bool = False) -> int:
+    """Run one action; `fresh_process=True` (the console script) also makes the start-up
+    choices that only hold before JAX starts its backend (`prefer_fast_compilation`): a
+    test or script that calls `main(argv)` in its own process keeps its environment."""
     from ._common import (check_output_file, describe_error, enable_compilation_cache, enable_x64,
-                          runs_only_granjax_laws)
+                          prefer_fast_compilation, runs_only_granjax_laws)
 
     enable_x64()
     parser = build_parser()
@@ -48,6 +51,8 @@ def main(argv=None) -> int:
     except SystemExit as done:  # argparse has printed its one line (or --help)
         return int(done.code or 0) if not isinstance(done.code, str) else 2
     debug = args.debug or os.environ.get("GRANJAX_DEBUG", "") not in ("", "0")
+    if fresh_process:
+        prefer_fast_compilation(args.action)
     try:
         if getattr(args, "plot", None):
             check_output_file(args.plot, "--plot")
@@ -101,7 +106,7 @@ def entry() -> None:
     closed synchronously before `main` returns. argparse exits propagate normally;
     `main(argv)` itself (used by tests and scripts) never exits.
     """
-    code = main()
+    code = main(fresh_process=True)
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)

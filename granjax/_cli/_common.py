@@ -284,6 +284,28 @@ def runs_only_granjax_laws(args) -> bool:
     return all(law.strip() in GRANJAX_FLUX_LAWS for law in laws if law and law.strip())
 
 
+# Actions whose programs XLA compiles at backend optimisation level 0: many small loops
+# (continuation, Newton, eigenvalues), each run a few times, where the optimiser's time is
+# not paid back. `granjax bifurcation --boxes 3 --json`, new process, empty cache, 2 cores
+# (2026-12-25, level 2 and 0 alternately, twice): 8.56, 8.88 -> 7.22, 6.36 s; repeated
+# 1.6-1.9 s either way; every number in its JSON within 5e-14. Not the sweep (its warm lanes are the point, and one of 4096 elements settled
+# differently at level 0), nor the fit (its likelihood runs thousands of times).
+FAST_COMPILE_ACTIONS = ("bifurcation",)
+FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0"
+
+
+def prefer_fast_compilation(action: str) -> None:
+    """Before JAX starts its backend: XLA's optimisation level 0 for `FAST_COMPILE_ACTIONS`
+    (a user's own XLA_FLAGS setting of the level wins). A start-up choice of the console
+    script (it sets the environment, which child processes inherit); the library
+    compiles at XLA's default."""
+    import os
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if action in FAST_COMPILE_ACTIONS and "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE_FLAG}".strip()
+
+
 def enable_compilation_cache(*, exported: bool = True, compiler_options: dict | None = None) -> None:
     # The command line runs the same few programs again and again: a persistent XLA cache
     # turns their compile time (seconds) into a load on every call after the first.

@@ -1,6 +1,7 @@
 """`granjax bifurcation` and `granjax sensitivity`: JSON contents against independent values."""
 
 import json
+import os
 
 import jax
 import mpmath as mp
@@ -175,3 +176,36 @@ def test_console_script_exits_fast_with_the_actions_status(tmp_path):
                          capture_output=True, text=True, timeout=300, env=env)
     assert bad.returncode == 2
     assert "--B-range expects START:STOP, got '1.0'" in bad.stderr
+
+
+def test_fast_compilation_is_chosen_per_action_and_a_users_setting_wins(monkeypatch):
+    from granjax._cli._common import FAST_COMPILE_FLAG, prefer_fast_compilation
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=false")
+    prefer_fast_compilation("sweep")
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_enable_fast_math=false"
+    prefer_fast_compilation("bifurcation")
+    assert os.environ["XLA_FLAGS"] == f"--xla_cpu_enable_fast_math=false {FAST_COMPILE_FLAG}"
+    monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=3")
+    prefer_fast_compilation("bifurcation")
+    assert os.environ["XLA_FLAGS"] == "--xla_backend_optimization_level=3"
+    # In-process `main(argv)` (tests, scripts) leaves the environment alone.
+    monkeypatch.delenv("XLA_FLAGS")
+    assert main(["bifurcation", "--B-range", "1.0", "--json"]) == 2
+    assert "XLA_FLAGS" not in os.environ
+
+
+@pytest.mark.slow  # two new processes that compile the diagram (~10 s each)
+def test_console_script_diagram_at_optimisation_level_0_matches_xla_default():
+    import subprocess
+    import sys
+
+    def call(flags):
+        done = subprocess.run([sys.executable, "-m", "granjax", "bifurcation", "--boxes", "3", "--json"],
+                              capture_output=True, text=True, timeout=600,
+                              env=dict(os.environ, GRANJAX_CACHE_DIR="", XLA_FLAGS=flags))
+        assert done.returncode == 0, done.stderr
+        return json.loads(done.stdout)
+
+    # "": the console script's own choice (level 0); level 2 is XLA's default.
+    assert _numbers_close(call(""), call("--xla_backend_optimization_level=2"), tol=1e-10)
