@@ -40,7 +40,7 @@ def main(argv=None, *, fresh_process: bool = False) -> int:
     choices that only hold before JAX starts its backend (`prefer_fast_compilation`): a
     test or script that calls `main(argv)` in its own process keeps its environment."""
     from ._common import (check_output_file, describe_error, enable_compilation_cache, enable_x64,
-                          prefer_fast_compilation, runs_only_granjax_laws)
+                          fast_compile_program_options, prefer_fast_compilation, runs_only_granjax_laws)
 
     enable_x64()
     parser = build_parser()
@@ -60,10 +60,13 @@ def main(argv=None, *, fresh_process: bool = False) -> int:
         # or FILE.py:NAME, in fit, posterior, design) is code the exported programs' keys
         # do not hash: with one, only the XLA cache (keyed on the compiled program itself).
         # The loaded programs get the options the library compiles its own with, so a
-        # program from the cache and one compiled in-process are the same program.
+        # program from the cache and one compiled in-process are the same program, except
+        # the few compiled at XLA's optimisation level 0 (`FAST_COMPILE_PROGRAMS`: the same
+        # results to rounding).
         from granjax._core import compile_options
 
-        enable_compilation_cache(exported=runs_only_granjax_laws(args), compiler_options=compile_options())
+        enable_compilation_cache(exported=runs_only_granjax_laws(args), compiler_options=compile_options(),
+                                 program_options=fast_compile_program_options())
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print(f"granjax {args.action}: interrupted", file=sys.stderr)

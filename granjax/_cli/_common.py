@@ -292,6 +292,24 @@ def runs_only_granjax_laws(args) -> bool:
 # differently at level 0), nor the fit (its likelihood runs thousands of times).
 FAST_COMPILE_ACTIONS = ("bifurcation",)
 FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0"
+# Programs of other actions compiled at level 0 on their own (by the program cache):
+# `flow`'s equilibria on the symmetry lines and its separatrices, each run once per call
+# (in-process, 2 cores: compile 2.25 -> 1.50 s and 3.58 -> 2.46 s, results to rounding);
+# not its basin lattice, whose settling runs twice as long at level 0 (0.32 -> 0.65 s).
+FAST_COMPILE_PROGRAMS = ("granjax._phase_plane._lines._triangle_equilibria",
+                         "granjax._phase_plane._separatrix._separatrices")
+
+
+def fast_compile_program_options() -> dict:
+    """{program: {"xla_backend_optimization_level": 0}} for `FAST_COMPILE_PROGRAMS` on a
+    CPU, none where the user's XLA_FLAGS set the level."""
+    import os
+
+    import jax
+
+    if jax.default_backend() != "cpu" or "xla_backend_optimization_level" in os.environ.get("XLA_FLAGS", ""):
+        return {}
+    return {name: {"xla_backend_optimization_level": 0} for name in FAST_COMPILE_PROGRAMS}
 
 
 def prefer_fast_compilation(action: str) -> None:
@@ -306,7 +324,8 @@ def prefer_fast_compilation(action: str) -> None:
         os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE_FLAG}".strip()
 
 
-def enable_compilation_cache(*, exported: bool = True, compiler_options: dict | None = None) -> None:
+def enable_compilation_cache(*, exported: bool = True, compiler_options: dict | None = None,
+                             program_options: dict | None = None) -> None:
     # The command line runs the same few programs again and again: a persistent XLA cache
     # turns their compile time (seconds) into a load on every call after the first.
     # `exported=False`: the XLA cache only (keyed on the compiled program itself, so always
@@ -334,4 +353,4 @@ def enable_compilation_cache(*, exported: bool = True, compiler_options: dict | 
     except Exception:  # an old jax without the option: just compile
         pass
     if exported:
-        _exported.enable(path, compiler_options=compiler_options)
+        _exported.enable(path, compiler_options=compiler_options, program_options=program_options)

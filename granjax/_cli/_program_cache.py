@@ -40,12 +40,17 @@ _REPORTED: list[str] = []
 # jitted callers of each artifact under them.
 _OPTIONS: tuple = ()
 _CALLERS: dict[tuple, object] = {}
+# Extra XLA options per program ("module.qualname" of the `compiled` function), on top
+# of _OPTIONS (`enable(program_options=...)`).
+_PROGRAM_OPTIONS: dict[str, dict] = {}
 
 
-def enable(path: str, *, compiler_options: dict | None = None) -> None:
+def enable(path: str, *, compiler_options: dict | None = None, program_options: dict | None = None) -> None:
     """Store and load exported programs under `path`/exported; compile them with the XLA
-    `compiler_options` given (e.g. {"xla_cpu_use_fusion_emitters": False}), if any."""
-    global _DIR, _OPTIONS
+    `compiler_options` given (e.g. {"xla_cpu_use_fusion_emitters": False}), if any, and
+    the programs named in `program_options` ({"module.qualname": options}) with those
+    options added."""
+    global _DIR, _OPTIONS, _PROGRAM_OPTIONS
     try:
         directory = pathlib.Path(path) / "exported"
         directory.mkdir(parents=True, exist_ok=True)
@@ -54,13 +59,15 @@ def enable(path: str, *, compiler_options: dict | None = None) -> None:
         return
     _DIR = directory
     _OPTIONS = tuple(sorted((compiler_options or {}).items()))
+    _PROGRAM_OPTIONS = dict(program_options or {})
     set_program_compiler(exported_jit)
 
 
 def disable() -> None:
-    global _DIR, _OPTIONS
+    global _DIR, _OPTIONS, _PROGRAM_OPTIONS
     _DIR = None
     _OPTIONS = ()
+    _PROGRAM_OPTIONS = {}
     set_program_compiler(None)
 
 
@@ -114,9 +121,11 @@ def exported_jit(fn):
         exported = _MEMORY[key]
         if exported is None:
             return jitted(*args)
-        caller = _CALLERS.get((key, _OPTIONS))
+        options = tuple(sorted({**dict(_OPTIONS),
+                                **_PROGRAM_OPTIONS.get(f"{fn.__module__}.{fn.__qualname__}", {})}.items()))
+        caller = _CALLERS.get((key, options))
         if caller is None:
-            caller = _CALLERS[(key, _OPTIONS)] = jax.jit(exported.call, compiler_options=dict(_OPTIONS) or None)
+            caller = _CALLERS[(key, options)] = jax.jit(exported.call, compiler_options=dict(options) or None)
         return _from_plain(caller(*leaves))
 
     return call

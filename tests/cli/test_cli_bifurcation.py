@@ -209,3 +209,33 @@ def test_console_script_diagram_at_optimisation_level_0_matches_xla_default():
 
     # "": the console script's own choice (level 0); level 2 is XLA's default.
     assert _numbers_close(call(""), call("--xla_backend_optimization_level=2"), tol=1e-10)
+
+
+def test_program_options_compile_one_program_at_level_0_with_the_same_results(tmp_path, monkeypatch):
+    # `enable(program_options=...)` adds options to the named program only; the flow's
+    # symmetry-line equilibria at level 0 against plain jit (level 2) to rounding.
+    import jax.numpy as jnp
+
+    import granjax as gj
+    from granjax._cli import _program_cache as _exported
+    from granjax._cli._common import FAST_COMPILE_PROGRAMS
+    from granjax._phase_plane import _lines
+
+    name = "granjax._phase_plane._lines._triangle_equilibria"
+    assert name in FAST_COMPILE_PROGRAMS
+    model = gj.GranularModel(gj.Topology.cyclic(3))
+    B = jnp.asarray(0.78)
+    reference = jax.device_get(_lines._triangle_equilibria(model, B))
+    monkeypatch.setattr(_exported, "_MEMORY", {})
+    monkeypatch.setattr(_exported, "_CALLERS", {})
+    _exported.enable(str(tmp_path), compiler_options={"xla_cpu_use_fusion_emitters": False},
+                     program_options={name: {"xla_backend_optimization_level": 0}})
+    try:
+        out = jax.device_get(_exported.exported_jit(_lines._triangle_equilibria.__wrapped__)(model, B))
+    finally:
+        _exported.disable()
+    (options,) = [dict(opts) for _, opts in _exported._CALLERS]
+    assert options == {"xla_cpu_use_fusion_emitters": False, "xla_backend_optimization_level": 0}
+    valid = np.asarray(reference.valid)
+    np.testing.assert_array_equal(np.asarray(out.valid), valid)
+    np.testing.assert_allclose(np.asarray(out.n)[valid], np.asarray(reference.n)[valid], rtol=0, atol=1e-13)
