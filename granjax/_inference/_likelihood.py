@@ -1037,8 +1037,12 @@ def passage_on_drain_law(model, line: ReactionLine, law: ChannelLaw, B, S, clust
     if line.invariant:
         return law
     N = line.N
-    # The full drain over the line's own passage time (it is the faster of the two).
-    horizon = jnp.clip(jnp.exp(law.log_T1), 1.0, 1e4)
+    # The full drain over the line's own passage time (it is the faster of the two),
+    # clipped to [1, 1e4] in the log by a select: over a barrier T1 is inf, and clip's
+    # derivative (a mask times the tangent, 0 * inf) gave NaN gradients on the ring of 4
+    # above its fold, where a fit then stayed at its start.
+    log_max = jnp.log(1e4)
+    horizon = jnp.exp(jnp.where(law.log_T1 < log_max, jnp.maximum(law.log_T1, 0.0), log_max))
     path = drain_path(model, model.clustered_state(line.box), B, horizon)
     times = jnp.linspace(0.0, 1.0, path.shape[0]) * horizon
     progress = jax.lax.cummax((1 - path[:, line.box]) / (N - 1))

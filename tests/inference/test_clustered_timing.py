@@ -120,6 +120,28 @@ def test_passage_on_drain_changes_nothing_on_an_invariant_line_and_is_differenti
     np.testing.assert_allclose(float(jax.jacfwd(on)(B)), fd, rtol=1e-2)
 
 
+@pytest.mark.slow  # ~40 s: two run_log_likelihood compiles and their jacfwd
+@pytest.mark.parametrize("B", [0.834, 1.15])
+def test_passage_on_drain_over_a_barrier_changes_nothing_and_keeps_finite_gradients(B):
+    # Ring of 4 far above its fold (B_sn = 0.489): Kramers' T1 is inf and the barrier
+    # weight 1, so the full drain's clock is phased out entirely. (Its horizon from
+    # exp(T1) clipped had given NaN gradients there, and a fit stuck at its start.)
+    model = gj.GranularModel(gj.Topology.cyclic(4), gj.EggersFlux(A=1.0))
+    channels = Channels.of(model.topology)
+    counts = jnp.asarray([580, 8, 4, 8])
+
+    def f(b, on):
+        return L.run_log_likelihood(model, channels, counts, b, True, 0, 120.0, 0.5, 2.0,
+                                    escape_drain=True, kept_lag=True, passage_on_drain=on)
+
+    # (Forward mode, as the likelihood is differentiated.)
+    on, off = (jax.jit(lambda b, flag=flag: jax.jvp(lambda x: f(x, flag), (b,), (1.0,))) for flag in (True, False))
+    (v_on, g_on), (v_off, g_off) = on(B), off(B)
+    assert np.isfinite(float(g_on))
+    assert float(v_on) == float(v_off)
+    np.testing.assert_allclose(float(g_on), float(g_off), rtol=1e-12)
+
+
 # Measured 2026-12-25 (key 1, 800 runs, no spin-down, T = 120): row of 3, B = 0.655, total
 # variation of the timing reading 0.191 -> 0.075 with the passage on the full drain.
 @pytest.mark.slow  # ~40 s: a jump-process batch and two compiled run laws
