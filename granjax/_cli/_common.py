@@ -291,7 +291,8 @@ def runs_only_granjax_laws(args) -> bool:
 # 1.6-1.9 s either way; every number in its JSON within 5e-14. Not the sweep (its warm lanes are the point, and one of 4096 elements settled
 # differently at level 0), nor the fit (its likelihood runs thousands of times).
 FAST_COMPILE_ACTIONS = ("bifurcation",)
-FAST_COMPILE_FLAG = "--xla_backend_optimization_level=0"
+OPTIMISATION_LEVEL = "xla_backend_optimization_level"
+FAST_COMPILE_FLAG = f"--{OPTIMISATION_LEVEL}=0"
 # Programs of other actions compiled at level 0 on their own (by the program cache):
 # `flow`'s equilibria on the symmetry lines and its separatrices, each run once per call
 # (in-process, 2 cores: compile 2.25 -> 1.50 s and 3.58 -> 2.46 s, results to rounding);
@@ -301,15 +302,12 @@ FAST_COMPILE_PROGRAMS = ("granjax._phase_plane._lines._triangle_equilibria",
 
 
 def fast_compile_program_options() -> dict:
-    """{program: {"xla_backend_optimization_level": 0}} for `FAST_COMPILE_PROGRAMS` on a
-    CPU, none where the user's XLA_FLAGS set the level."""
-    import os
+    """{program: {level: 0}} for `FAST_COMPILE_PROGRAMS` on a CPU, none where the user's
+    XLA_FLAGS set the level (`granjax._core.cpu_options_unless_set`)."""
+    from granjax._core import cpu_options_unless_set
 
-    import jax
-
-    if jax.default_backend() != "cpu" or "xla_backend_optimization_level" in os.environ.get("XLA_FLAGS", ""):
-        return {}
-    return {name: {"xla_backend_optimization_level": 0} for name in FAST_COMPILE_PROGRAMS}
+    options = cpu_options_unless_set({OPTIMISATION_LEVEL: 0})
+    return {name: options for name in FAST_COMPILE_PROGRAMS} if options else {}
 
 
 def prefer_fast_compilation(action: str) -> None:
@@ -319,8 +317,10 @@ def prefer_fast_compilation(action: str) -> None:
     compiles at XLA's default."""
     import os
 
+    # (Not `cpu_options_unless_set`: asking for the backend would start it, and XLA
+    # reads XLA_FLAGS only then.)
     flags = os.environ.get("XLA_FLAGS", "")
-    if action in FAST_COMPILE_ACTIONS and "xla_backend_optimization_level" not in flags:
+    if action in FAST_COMPILE_ACTIONS and OPTIMISATION_LEVEL not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE_FLAG}".strip()
 
 

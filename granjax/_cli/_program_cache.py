@@ -97,6 +97,7 @@ def _source_hash() -> str:
 def exported_jit(fn):
     """`eqx.filter_jit(fn)`, which after `enable` loads or stores an exported program."""
     jitted = eqx.filter_jit(fn)
+    name = f"{fn.__module__}.{fn.__qualname__}"  # its key in `program_options`
 
     @functools.wraps(fn)
     def call(*args):
@@ -121,8 +122,7 @@ def exported_jit(fn):
         exported = _MEMORY[key]
         if exported is None:
             return jitted(*args)
-        options = tuple(sorted({**dict(_OPTIONS),
-                                **_PROGRAM_OPTIONS.get(f"{fn.__module__}.{fn.__qualname__}", {})}.items()))
+        options = tuple(sorted({**dict(_OPTIONS), **_PROGRAM_OPTIONS.get(name, {})}.items()))
         caller = _CALLERS.get((key, options))
         if caller is None:
             caller = _CALLERS[(key, options)] = jax.jit(exported.call, compiler_options=dict(options) or None)

@@ -36,4 +36,5 @@ from ._roots import (
     newton_system as newton_system,
 )
 from ._programs import (CPU_COMPILE_OPTIONS as CPU_COMPILE_OPTIONS, compile_options as compile_options, compiled as compiled,
+                        cpu_options_unless_set as cpu_options_unless_set,
                         set_program_compiler as set_program_compiler)

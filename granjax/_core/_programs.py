@@ -31,13 +31,18 @@ _COMPILER: Callable | None = None
 CPU_COMPILE_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
-def compile_options() -> dict:
-    """The XLA options granjax compiles its programs with (`CPU_COMPILE_OPTIONS` on a CPU,
-    less any the user's XLA_FLAGS sets; none on an accelerator)."""
+def cpu_options_unless_set(options: dict) -> dict:
+    """`options` on a CPU, less any the user's XLA_FLAGS sets; none on an accelerator."""
     if jax.default_backend() != "cpu":
         return {}
     user = os.environ.get("XLA_FLAGS", "")
-    return {k: v for k, v in CPU_COMPILE_OPTIONS.items() if k not in user}
+    return {k: v for k, v in options.items() if k not in user}
+
+
+def compile_options() -> dict:
+    """The XLA options granjax compiles its programs with (`cpu_options_unless_set` of
+    `CPU_COMPILE_OPTIONS`)."""
+    return cpu_options_unless_set(CPU_COMPILE_OPTIONS)
 
 
 def set_program_compiler(compiler: Callable | None) -> None:

@@ -938,7 +938,7 @@ class ChannelLaw(eqx.Module):
     @property
     def barrier_weight(self):
         r"""$1 - e^{-P\Delta\Phi}$: 1 deep in Kramers' regime, 0 without a barrier."""
-        return -jnp.expm1(-self.barrier_depth)
+        return weight_of_barrier(self.barrier_depth)
 
     def log_cumulative_hazard(self, t):
         """log of the passage's cumulative hazard -ln P(T > t) at t > 0: the Weibull's
@@ -957,10 +957,21 @@ def _barrier_depth(line: ReactionLine, x_saddle, x_well, B, P, ok):
     return jnp.where(ok, jnp.maximum(depth, 0.0), 0.0)
 
 
+def weight_of_barrier(depth):
+    r"""$1 - e^{-P\Delta\Phi}$ of a barrier's depth $P\Delta\Phi$: 1 deep in Kramers'
+    regime, 0 without a barrier, smooth in between."""
+    return -jnp.expm1(-depth)
+
+
 def _barrier_weight(line: ReactionLine, x_saddle, x_well, B, P, ok):
-    r"""$1 - e^{-P\Delta\Phi}$ (`_barrier_depth`): 1 deep in Kramers' regime, 0 without a
-    barrier, smooth in between."""
-    return -jnp.expm1(-_barrier_depth(line, x_saddle, x_well, B, P, ok))
+    r"""`weight_of_barrier` of `_barrier_depth`."""
+    return weight_of_barrier(_barrier_depth(line, x_saddle, x_well, B, P, ok))
+
+
+def _clustered_passage_start(P):
+    # Where a clustered start's passage along its line begins: half a bead out of the
+    # full box (the line's h vanishes with the low boxes' mobility at x = 0).
+    return 0.5 / P
 
 
 def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, exit_drop=EXIT_DROP,
@@ -983,7 +994,7 @@ def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, e
     phase = bottleneck_phase(line, roots, B) if ghost_phase else jnp.where(roots.bottleneck, 1.0, 0.0)
     x_escape = jnp.where(roots.bottleneck, escape_point(line, roots, B, delta), x_c + delta)
     x_return = jnp.minimum(phase * x_escape + (1 - phase) * (uniform - delta), uniform)
-    x_from = jnp.where(clustered_start, 0.5 / P, uniform)
+    x_from = jnp.where(clustered_start, _clustered_passage_start(P), uniform)
     x_to = jnp.where(clustered_start, x_return, x_exit)
     log_T1, log_T2 = passage_time_moments(line, B, P, x_from, x_to)
     shape, log_scale = passage_time_law(log_T1, log_T2)
@@ -999,7 +1010,7 @@ def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, e
         x_saddle = jnp.where(saddle_ok, x_s, jnp.where(exists, x_c, uniform))
         x_well = jnp.where(clustered_start, x_c, uniform)
         depth = _barrier_depth(line, x_saddle, x_well, B, P, saddle_ok)
-        weight = -jnp.expm1(-depth)  # (`_barrier_weight`; the depth is kept for ln(1 - w))
+        weight = weight_of_barrier(depth)  # (the depth is kept for ln(1 - w))
         # (On an invariant line the line is the unstable direction: R = 1 exactly.)
         R = 1.0 if line.invariant else growth_rate_ratio(line, line.state(x_saddle), B)
         g_well = soft_floor_curvature(curvature(line, x_well, B))
@@ -1019,7 +1030,7 @@ def _channel_law(line, counts_P, B, clustered_start, langer, ghost_phase=True, e
                       jnp.where(clustered_start, 0.0, x_exit), depth, x_return, x_exit)
 
 
-def passage_on_drain_law(model, line: ReactionLine, law: ChannelLaw, B, S, clustered_start, law_start) -> ChannelLaw:
+def passage_on_drain_law(model, line: ReactionLine, law: ChannelLaw, B, S, clustered_start, P) -> ChannelLaw:
     r"""A clustered start's passage law with its time scale taken from the full N-box
     drain: mean and scale times $r = t_\mathrm{ODE}(x^*)/t_\mathrm{line}(x^*)$, the CV kept,
     phased out over a barrier by $1 - w$ (Kramers' time has nothing to do with the
@@ -1031,8 +1042,8 @@ def passage_on_drain_law(model, line: ReactionLine, law: ChannelLaw, B, S, clust
     flow from a full box does not follow it, and the line's passage below the fold is
     slower than the drain's (row of 3, end box, B = 0.655: T1 = 209 against the full
     drain's 118 to the same escape point; ring of 4 at 0.9 B_sn: 136 against 100).
-    `law_start`: where the line's passage starts (0.5/P: the line's h vanishes with the
-    low boxes' mobility at x = 0). Part of the clustered-timing reading
+    `P`: the number of beads (the line's passage starts half a bead out of the full box,
+    as in `_channel_law`). Part of the clustered-timing reading
     (`fit(..., clustered_timing=True)`), off by default (docs/likelihood.md)."""
     if line.invariant:
         return law
@@ -1049,11 +1060,13 @@ def passage_on_drain_law(model, line: ReactionLine, law: ChannelLaw, B, S, clust
     x_star = jnp.minimum(law.x_return, progress[-1])
     t_ode = jnp.interp(x_star, progress, times)
     attractor = jnp.where(law.exists, law.x_c, 1.0 / N)
-    # From the line's own start (0.5/P: h vanishes with the low boxes' mobility at x = 0).
-    t_line = line_drain_clock(line, B, _sqrt_spaced(jnp.asarray(law_start), x_star, SWITCH_NODES), attractor)[-1]
+    # From the line's own start (`_clustered_passage_start`).
+    start = jnp.asarray(_clustered_passage_start(P), jnp.float64)
+    t_line = line_drain_clock(line, B, _sqrt_spaced(start, x_star, SWITCH_NODES), attractor)[-1]
     ok = (t_ode > 0) & (t_line > 0) & (t_line < 1e250)
     log_r = jnp.where(ok, jnp.log(jnp.where(ok, t_ode, 1.0)) - jnp.log(jnp.where(ok, t_line, 1.0)), 0.0)
-    log_r = jnp.where(clustered_start, (1 - law.barrier_weight) * log_r, 0.0)
+    # (1 - w = e^{-P ΔΦ} exactly, as in `_kept_or_switched`.)
+    log_r = jnp.where(clustered_start, jnp.exp(-law.barrier_depth) * log_r, 0.0)
     return eqx.tree_at(lambda l: (l.log_T1, l.log_T2, l.log_scale), law,
                        (law.log_T1 + log_r, law.log_T2 + 2 * log_r, law.log_scale + log_r))
 
@@ -1379,11 +1392,11 @@ def run_law(model, channels: Channels, P, B, clustered_start, A_T, A_t_off, gamm
     # (Each channel's own line is built inside `_per_channel`; the first one also
     # serves the pair's closed forms and the uniform state's precision.)
     first_line = channels.line(model, 0)
-    laws = _per_channel(model, channels, lambda line: _channel_law(line, P, B, clustered_start, langer,
-                                                                   ghost_phase, exit_drop, passage_blend))
-    if passage_on_drain:
-        laws = _per_channel(model, channels,
-                            lambda line, law: passage_on_drain_law(model, line, law, B, S, clustered_start, 0.5 / P), laws)
+    def channel_law(line):
+        law = _channel_law(line, P, B, clustered_start, langer, ghost_phase, exit_drop, passage_blend)
+        return passage_on_drain_law(model, line, law, B, S, clustered_start, P) if passage_on_drain else law
+
+    laws = _per_channel(model, channels, channel_law)
     # Cumulative hazards at S, per box of each channel; a uniform start's channels compete.
     log_H = [law.log_cumulative_hazard(S) for law in laws]
     log_H_total = logsumexp(jnp.stack([jnp.log(float(m)) + h for m, h in zip(sizes, log_H)]))

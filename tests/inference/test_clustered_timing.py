@@ -81,7 +81,7 @@ def test_passage_on_drain_takes_the_full_drains_time_where_the_line_is_not_invar
     assert not line.invariant
     law = L._channel_law(line, float(P), B, True, True)
     assert not bool(law.exists) and float(law.barrier_weight) == 0.0  # below the fold: no barrier
-    moved = L.passage_on_drain_law(model, line, law, B, 120.0, True, 0.5 / P)
+    moved = L.passage_on_drain_law(model, line, law, B, 120.0, True, float(P))
     t_full = _full_drain_time_to(model, 0, B, float(law.x_return))
     # The law's mean (noise shortens the passage through the ghost a little) against the
     # deterministic full drain: within 10%, where the line's own was 1.5-1.8 times longer.
@@ -91,7 +91,7 @@ def test_passage_on_drain_takes_the_full_drains_time_where_the_line_is_not_invar
     np.testing.assert_allclose(float(moved.log_T2 - 2 * moved.log_T1), float(law.log_T2 - 2 * law.log_T1), rtol=1e-12)
     # A uniform start's law is left alone.
     uniform_law = L._channel_law(line, float(P), B, False, True)
-    kept = L.passage_on_drain_law(model, line, uniform_law, B, 120.0, False, 0.5 / P)
+    kept = L.passage_on_drain_law(model, line, uniform_law, B, 120.0, False, float(P))
     assert float(kept.log_T1) == float(uniform_law.log_T1)
 
 
@@ -103,7 +103,7 @@ def test_passage_on_drain_changes_nothing_on_an_invariant_line_and_is_differenti
     line = channels.line(model, middle)
     assert line.invariant
     law = L._channel_law(line, float(P), 0.69, True, True)
-    assert L.passage_on_drain_law(model, line, law, 0.69, 120.0, True, 0.5 / P) is law
+    assert L.passage_on_drain_law(model, line, law, 0.69, 120.0, True, float(P)) is law
     # ln P(counts) of a run started in the end box (the channel it moves), under jit and
     # forward-mode autodiff, against central differences. (h = 1e-4: the timing reading
     # is rough at the 1e-5 level in B, docs/likelihood.md; ln P curves fast here, -537/B.)
