@@ -3,7 +3,8 @@ from granjax's exact jump process (P = 600 beads, both starts, 10 frequencies x 
 repetitions spread over each geometry's hysteresis band and a little beyond, spin-down
 on, T = 120 s; the clustered start fills box 1, recorded in `start_box`), fit each, and
 print the table: kappa within 5% and beta within 0.15 of the truth, and whether the 95%
-profile intervals cover it.
+profile intervals cover it (and beta's Wald intervals, with the curvature's and with the
+robust, sandwich, standard error; the median ratio of the two).
 
     python experiments/fit_geometries.py [--geometry row3 ring4 ...] [--seeds 10]
         [--first-seed 100] [--starts 4] [--repetitions 3] [--no-langer] [--clustered-timing]
@@ -103,6 +104,11 @@ def fit_row(geometry, topology, seed, args, truth=TRUTH, **simulate_kw):
     for name in ("kappa", "beta", "rate", "spin_down"):
         row[name] = r.parameters[name]
         row[name + "_stderr"] = r.stderr.get(name, float("nan"))
+        row[name + "_robust_stderr"] = r.robust_stderr.get(name, float("nan"))
+    for name in ("kappa", "beta"):  # Wald intervals, curvature's and the sandwich's
+        for kind in ("", "robust_"):
+            se = row[f"{name}_{kind}stderr"]
+            row[f"{name}_{kind}wald_covers"] = bool(abs(row[name] - truth[name]) <= 1.96 * se) if np.isfinite(se) else None
     for name, (lo, hi) in r.profile_intervals.items():
         row[name + "_profile"] = [lo, hi]
         row[name + "_covers"] = bool(lo <= truth[name] <= hi) if np.isfinite(lo) and np.isfinite(hi) else None
@@ -112,6 +118,7 @@ def fit_row(geometry, topology, seed, args, truth=TRUTH, **simulate_kw):
 
 def table(rows):
     lines = [f"{'geometry':>10} {'seeds':>5} {'within 5%/0.15':>14} {'kappa covered':>13} {'beta covered':>12} "
+             f"{'beta Wald':>9} {'beta robust':>11} {'robust/se beta':>14} "
              f"{'max |dk/k|':>10} {'max |db|':>8} {'fit s':>6}"]
     for g in dict.fromkeys(r["geometry"] for r in rows):
         ok = [r for r in rows if r["geometry"] == g and "failed" not in r]
@@ -122,6 +129,8 @@ def table(rows):
         lines.append(
             f"{g:>10} {len(ok):>5} {sum(r['within_targets'] for r in ok):>14} "
             f"{sum(bool(r.get('kappa_covers')) for r in ok):>13} {sum(bool(r.get('beta_covers')) for r in ok):>12} "
+            f"{sum(bool(r.get('beta_wald_covers')) for r in ok):>9} {sum(bool(r.get('beta_robust_wald_covers')) for r in ok):>11} "
+            f"{np.median([r['beta_robust_stderr'] / r['beta_stderr'] for r in ok]):>14.2f} "
             f"{max(abs(r['kappa'] / TRUTH['kappa'] - 1) for r in ok):>10.3f} "
             f"{max(abs(r['beta'] - TRUTH['beta']) for r in ok):>8.3f} {np.mean([r['fit_s'] for r in ok]):>6.0f}"
             + (f"  ({failed} failed)" if failed else ""))

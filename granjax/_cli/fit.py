@@ -212,7 +212,10 @@ def run(args) -> int:
         "topology": topology.name,
         "wall_factors": [float(c) for c in np.asarray(topology.wall_factors)],
         "runs": len(dataset),
-        "parameters": {name: {"value": p[name], "stderr": result.stderr.get(name)} for name in result.free},
+        # stderr from the likelihood's curvature; robust_stderr the sandwich's (see `notes`
+        # where they differ by more than 1.5 times)
+        "parameters": {name: {"value": p[name], "stderr": result.stderr.get(name),
+                              "robust_stderr": result.robust_stderr.get(name)} for name in result.free},
         "fixed": {name: p[name] for name in names if name not in result.free},
         "flux": {"law": args.flux, "class": type(law).__name__,
                  "parameters": list(flux_parameter_names(law))},
@@ -237,9 +240,11 @@ def run(args) -> int:
         emit_json(payload)
     else:
         for name, entry in payload["parameters"].items():
-            print(f"{name:>10} = {entry['value']:.6g} ± {entry['stderr']:.2g}")
+            print(f"{name:>10} = {entry['value']:.6g} ± {entry['stderr']:.2g} (robust ± {entry['robust_stderr']:.2g})")
         print(f"B_sn = {B_sn:.6g} (f = {payload['f_sn_hz']:.4g} Hz), B_bif = {B_bif:.6g} "
               f"(f = {payload['f_bif_hz']:.4g} Hz), loss = {result.loss:.6g}, converged = {result.converged}")
+        for note in result.notes:
+            print(f"note: {note}")
     if args.plot:
         _plot(args.plot, dataset, p, line, B_sn, B_bif, line_equilibria)
     return 0

@@ -259,10 +259,19 @@ def _nll_forward(theta, problem):
 
 
 def _value_and_forward_gradient(theta, problem):
+    values, scores = run_scores(theta, problem)
+    return -jnp.sum(values), -jnp.sum(scores, axis=0)
+
+
+def run_scores(theta, problem: Problem):
+    """(log p(counts_i | θ) of each run (runs,), its θ-derivatives s_i (runs, p)): one
+    forward-mode JVP per coordinate of θ. The scores sum to minus the gradient of
+    `negative_log_likelihood`; their spread over the runs is the fit's robust
+    (sandwich) covariance's middle, J = Σ_i s_i s_iᵀ."""
     basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
-    value, tangents = jax.vmap(lambda v: jax.jvp(lambda t: _negative_log_likelihood(t, problem),
-                                                 (theta,), (v,)), out_axes=(None, 0))(basis)
-    return value, tangents
+    values, tangents = jax.vmap(lambda v: jax.jvp(lambda t: run_log_likelihoods(t, problem),
+                                                  (theta,), (v,)), out_axes=(None, 0))(basis)
+    return values, tangents.T
 
 
 def _nll_backward(residual, cotangent):
@@ -279,8 +288,10 @@ _negative_log_likelihood_theta.defvjp(_nll_forward, _nll_backward)
 
 class FitResult(eqx.Module):
     parameters: dict
-    stderr: dict
-    covariance: np.ndarray
+    stderr: dict  # from the likelihood's curvature (the inverse Hessian)
+    covariance: np.ndarray  # internal coordinates of `free`; NaN for non-identifiable parameters
+    robust_stderr: dict  # from `robust_covariance` (sandwich): honest where the model is not
+    robust_covariance: np.ndarray
     free: tuple
     loss: float
     converged: bool
@@ -439,8 +450,11 @@ def guess_kappa(dataset, gamma, B_bif=1.0):
 # store it as an exported program, so that a repeated `granjax fit` skips tracing it).
 @compiled
 def _batched_value_and_grad(thetas, problem: Problem):
-    """(values (k,), gradients (k, p)) of `negative_log_likelihood` at the rows of `thetas`."""
-    return jax.vmap(jax.value_and_grad(negative_log_likelihood), in_axes=(0, None))(thetas, problem)
+    """(values (k,), gradients (k, p), each run's scores (k, runs, p)) of
+    `negative_log_likelihood` at the rows of `thetas` (`run_scores`: the gradient is their
+    sum, so the scores cost one more output, not another program)."""
+    values, scores = jax.vmap(run_scores, in_axes=(0, None))(thetas, problem)
+    return -jnp.sum(values, axis=1), -jnp.sum(scores, axis=1), scores
 
 
 def host_workers() -> int:
@@ -478,10 +492,15 @@ class Evaluator:
         self._pool = None
 
     def _one(self, rows):
-        v, g = _batched_value_and_grad(jnp.asarray(rows), self.problem)
-        return np.asarray(v), np.asarray(g)
+        return tuple(np.asarray(a) for a in _batched_value_and_grad(jnp.asarray(rows), self.problem))
 
     def __call__(self, thetas):
+        """(values (k,), gradients (k, p)) at the rows of `thetas`."""
+        values, grads, _ = self.with_run_scores(thetas)
+        return values, grads
+
+    def with_run_scores(self, thetas):
+        """(values, gradients, each run's scores (k, runs, p)) at the rows of `thetas`."""
         thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
         k = thetas.shape[0]
         rows = round_up(k, self.batch)
@@ -496,7 +515,7 @@ class Evaluator:
                 self._pool = concurrent.futures.ThreadPoolExecutor(self.workers, thread_name_prefix="granjax-fit")
             results += list(self._pool.map(self._one, pieces))
         self.calls += len(results)
-        return (np.concatenate([v for v, _ in results])[:k], np.concatenate([g for _, g in results])[:k])
+        return tuple(np.concatenate([r[i] for r in results])[:k] for i in range(3))
 
 
 def _with_pins(evaluate, pins):
@@ -748,12 +767,24 @@ def fit(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_do
     covariance = np.full_like(H, np.nan)
     if keep.any():
         covariance[np.ix_(keep, keep)] = np.linalg.inv(H[np.ix_(keep, keep)])
+    _, _, scores = evaluate.with_run_scores(theta)
+    robust = robust_covariance(covariance, scores[0])
     phys = problem.parameters(jnp.asarray(theta))
     parameters = {k: float(v) for k, v in phys.items()}
-    stderr = {}
-    for i, name in enumerate(free):
-        se = float(np.sqrt(covariance[i, i])) if np.isfinite(covariance[i, i]) and covariance[i, i] > 0 else float("nan")
-        stderr[name] = _physical_stderr(name, float(theta[i]), se)
+
+    def physical_stderrs(cov):
+        return {name: _physical_stderr(name, float(theta[i]), float(np.sqrt(cov[i, i]))
+                                       if np.isfinite(cov[i, i]) and cov[i, i] > 0 else float("nan"))
+                for i, name in enumerate(free)}
+
+    stderr, robust_stderr = physical_stderrs(covariance), physical_stderrs(robust)
+    wide = {name: robust_stderr[name] / stderr[name] for name in free
+            if np.isfinite(robust_stderr[name] / stderr[name]) and robust_stderr[name] > ROBUST_NOTE_RATIO * stderr[name]}
+    if wide:
+        notes.append(
+            "the runs' scores scatter more than the likelihood's curvature says (robust over curvature standard "
+            f"error: {', '.join(f'{n} {r:.2g}x' for n, r in wide.items())}): the model misses something these runs "
+            "show, or a few runs carry these parameters; robust_stderr is the safer uncertainty")
     wanted = [free.index(n) for n in profile
               if n in free and n not in non_identifiable and np.isfinite(stderr[n])]
     intervals = profile_intervals(evaluate, free, theta, value, wanted, H, covariance) if wanted else {}
@@ -773,12 +804,39 @@ def fit(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_do
     law = problem.model(phys).flux
     if any(f.name == "A" for f in dataclasses.fields(law)):
         law = law_with(law, {"A": parameters["rate"]})
-    return FitResult(parameters=parameters, stderr=stderr, covariance=covariance, free=free, flux=law,
+    return FitResult(parameters=parameters, stderr=stderr, covariance=covariance, robust_stderr=robust_stderr,
+                     robust_covariance=robust, free=free, flux=law,
                      loss=value, converged=converged, non_identifiable=tuple(non_identifiable),
                      starts_losses=tuple(float(v) for v in values), starts_at_optimum=at_optimum,
                      profile_intervals=intervals, interval_notes=interval_notes, notes=tuple(notes),
                      iterations=adam_steps + used, gradient_norm=gnorm,
                      starts_parameters=tuple(tuple(float(x) for x in t) for t in thetas))
+
+
+# A robust standard error this many times the curvature's is worth a note: below it the
+# two agree within the noise of a sandwich from 60-90 runs (on data simulated by the exact
+# process, row of 3, 10 seeds: 0.8-1.5).
+ROBUST_NOTE_RATIO = 1.5
+
+
+def robust_covariance(covariance, scores):
+    r"""The sandwich (Huber-White) covariance $H^{-1} J H^{-1}$, $J = \frac{n}{n-p}
+    \sum_i s_i s_i^T$ over the n runs' scores $s_i$ (`run_scores` at the optimum; p the
+    parameters the data pin down, the rows of `covariance` that are not NaN). It holds
+    where the likelihood is not the data's law: the curvature's $H^{-1}$ assumes it is,
+    so where the runs scatter more than the model says, the sandwich is the wider one.
+    With a few runs carrying a parameter it is itself noisy (its J rests on those runs)."""
+    covariance = np.asarray(covariance, dtype=float)
+    scores = np.asarray(scores, dtype=float)
+    keep = np.isfinite(np.diagonal(covariance))
+    n, p = scores.shape[0], int(keep.sum())
+    out = np.full_like(covariance, np.nan)
+    if p == 0 or n <= p:
+        return out
+    J = scores[:, keep].T @ scores[:, keep] * (n / (n - p))
+    C = covariance[np.ix_(keep, keep)]
+    out[np.ix_(keep, keep)] = C @ J @ C
+    return out
 
 
 def explain_intervals(intervals: dict, non_identifiable) -> dict:

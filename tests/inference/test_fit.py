@@ -150,6 +150,12 @@ def test_cli_fit_recovers_shipped_truth(tmp_path, capsys):
     # Every start ends at the same optimum.
     assert max(out["start_losses"]) - min(out["start_losses"]) < 1e-6
     assert out["starts_at_optimum"] == len(out["start_losses"]) == 6
+    # Data simulated by the exact process, which the likelihood nearly is: the sandwich
+    # agrees with the curvature (the information equality) within the noise of 60 runs
+    # (2026-12-25: 0.96, 0.92, 0.91, 0.90 for kappa, beta, rate, spin_down), and no note.
+    for name, entry in out["parameters"].items():
+        assert 0.67 < entry["robust_stderr"] / entry["stderr"] < 1.5, name
+    assert not any("scatter" in note for note in out["notes"])
 
 
 @pytest.mark.slow

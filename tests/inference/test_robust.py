@@ -1,0 +1,87 @@
+"""The fit's robust (sandwich) covariance and the per-run scores it rests on."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import granjax as gj
+from granjax.inference import Evaluator, build_problem, robust_covariance, run_log_likelihoods
+from helpers import central_difference
+
+
+def _least_squares_replicates(sigma_of_x, replicates=4000, n=80, seed=0):
+    """Straight-line fits y = a + b x by the likelihood of unit Gaussian noise, to data
+    whose noise has the sd sigma_of_x(x): each replicate's estimate, curvature inverse
+    (X^T X)^-1 and scores x_i (y_i - x_i . beta)."""
+    rng = np.random.default_rng(seed)
+    x = np.linspace(-1.0, 2.0, n)
+    X = np.stack([np.ones(n), x], axis=1)
+    H_inv = np.linalg.inv(X.T @ X)
+    estimates, sandwiches = [], []
+    for _ in range(replicates):
+        y = 0.3 + 1.2 * x + sigma_of_x(x) * rng.normal(size=n)
+        b = H_inv @ X.T @ y
+        scores = X * (y - X @ b)[:, None]
+        estimates.append(b)
+        sandwiches.append(robust_covariance(H_inv, scores))
+    return np.array(estimates), np.mean(sandwiches, axis=0), H_inv
+
+
+def test_sandwich_is_the_scatter_of_the_estimates_when_the_likelihood_is_wrong():
+    # Monte Carlo against the formula: noise whose sd grows with x (0.2 to 2.6) read with
+    # a unit-noise likelihood. The curvature's (X^T X)^-1 is then wrong by factors of ~3
+    # in the slope's variance, the sandwich's average is the estimates' own covariance.
+    estimates, sandwich, curvature = _least_squares_replicates(lambda x: 0.2 + 0.8 * (x + 1.0))
+    scatter = np.cov(estimates.T)
+    np.testing.assert_allclose(np.diag(sandwich), np.diag(scatter), rtol=0.08)
+    np.testing.assert_allclose(sandwich[0, 1], scatter[0, 1], rtol=0.12)
+    assert np.diag(scatter)[1] > 2.0 * np.diag(curvature)[1]  # the case is a real test
+    # Well specified (unit noise): the sandwich, the curvature and the scatter agree.
+    estimates, sandwich, curvature = _least_squares_replicates(lambda x: np.ones_like(x), seed=1)
+    np.testing.assert_allclose(np.diag(sandwich), np.diag(curvature), rtol=0.05)
+    np.testing.assert_allclose(np.diag(np.cov(estimates.T)), np.diag(curvature), rtol=0.08)
+
+
+def test_robust_covariance_leaves_unpinned_parameters_out():
+    # A non-identifiable parameter's NaN row and column stay NaN, the others are the
+    # sandwich over the pinned ones alone; fewer runs than parameters give no sandwich.
+    rng = np.random.default_rng(3)
+    scores = rng.normal(size=(30, 3))
+    C = np.array([[2.0, 0.3, np.nan], [0.3, 1.0, np.nan], [np.nan, np.nan, np.nan]])
+    out = robust_covariance(C, scores)
+    J = scores[:, :2].T @ scores[:, :2] * 30 / 28
+    np.testing.assert_allclose(out[:2, :2], C[:2, :2] @ J @ C[:2, :2], rtol=1e-12)
+    assert np.isnan(out[2]).all() and np.isnan(out[:, 2]).all()
+    assert np.isnan(robust_covariance(C, scores[:2])).all()
+
+
+def _dataset():
+    f = np.array([22.0, 26.0, 30.0, 22.0, 26.0, 30.0])
+    counts = np.array([[7, 586, 7], [200, 198, 202], [201, 200, 199], [590, 5, 5], [585, 8, 7], [199, 201, 200]])
+    return gj.CountsDataset.from_arrays(frequency_hz=f, start=["uniform"] * 3 + ["clustered"] * 3,
+                                        counts=counts, shake_time_s=np.full(6, 120.0))
+
+
+@pytest.mark.slow(seconds=60)  # two likelihood compilations
+def test_run_scores_are_each_runs_derivatives():
+    # The fit's batched program returns each run's score: against central differences of
+    # that run's log-likelihood (a separately compiled plain function), row by row of a
+    # batch, and summing to minus the program's own gradient.
+    problem = build_problem(_dataset())
+    thetas = np.array([[np.log(640.0), 2.05, np.log(0.8), np.sqrt(0.6)],
+                       [np.log(600.0), 1.95, np.log(1.1), np.sqrt(1.2)]])
+    values, grads, scores = Evaluator(problem, batch=2, workers=1).with_run_scores(thetas)
+    assert scores.shape == (2, 6, 4)
+    per_run = jax.jit(run_log_likelihoods)
+    # Steps per coordinate: a clustered start near the fold is sharply curved in log kappa
+    # (at 1e-5 the difference's truncation error is 4e-5 of the score, at 1e-6 4e-7); in
+    # log A the fixed-step flow's step count jumps with A T, noise that wants a long step.
+    steps = (1e-6, 1e-5, 1e-4, 1e-5)
+    for row, theta in enumerate(thetas):
+        np.testing.assert_allclose(-np.sum(scores[row], axis=0), grads[row], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(-np.sum(per_run(jnp.asarray(theta), problem)), values[row], rtol=1e-12)
+        for j in range(4):
+            fd = central_difference(lambda t: np.asarray(per_run(jnp.asarray(theta).at[j].set(t), problem)),
+                                    float(theta[j]), rel_step=steps[j])
+            np.testing.assert_allclose(scores[row, :, j], fd, rtol=2e-5, atol=1e-6)
