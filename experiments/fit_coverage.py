@@ -1,7 +1,8 @@
 """Coverage of the fit's 95% intervals: simulate many datasets with known truth (exact
 jump process, as for the shipped data: P = 600, N = 3 ring, both starts, 10 frequencies
 x 3 repetitions, kappa = 625 Hz^2, A = 1/s, T = 120 s, t_off = 0.5 s), fit each, and count
-how often the truth lies inside the reported intervals (profile and Wald ±1.96 s.e.).
+how often the truth lies inside the reported intervals (profile, and Wald ±1.96 s.e. with the
+curvature's and with the robust, sandwich, standard error).
 
     python experiments/fit_coverage.py [--seeds 20] [--starts 6] [--out FILE]
     python experiments/fit_coverage.py --protocols all [--seeds 20]
@@ -106,6 +107,10 @@ def coverage(seeds, first_seed, starts, *, kappa=TRUTH["kappa"], shake_time_s=SH
             row[name] = value
             row[name + "_stderr"] = se
             row[name + "_wald_covers"] = covers((value - 1.959964 * se, value + 1.959964 * se), truth[name])
+            robust = r.robust_stderr.get(name, float("nan"))  # the sandwich's standard error
+            row[name + "_robust_stderr"] = robust
+            row[name + "_robust_wald_covers"] = covers((value - 1.959964 * robust, value + 1.959964 * robust),
+                                                       truth[name])
         for name, (lo, hi) in r.profile_intervals.items():
             row[name + "_profile"] = [lo, hi]
             row[name + "_profile_covers"] = covers((lo, hi), truth[name])
@@ -134,7 +139,8 @@ def coverage(seeds, first_seed, starts, *, kappa=TRUTH["kappa"], shake_time_s=SH
         "within_targets": int(sum(abs(r["kappa"] / truth["kappa"] - 1) < 0.05 and abs(r["beta"] - truth["beta"]) < 0.15
                                   for r in rows_ok)),
         "coverage": {k: rate(k) for k in ("kappa_profile_covers", "beta_profile_covers", "kappa_wald_covers",
-                                          "beta_wald_covers", "rate_wald_covers", "spin_down_wald_covers")},
+                                          "beta_wald_covers", "rate_wald_covers", "spin_down_wald_covers",
+                                          "kappa_robust_wald_covers", "beta_robust_wald_covers")},
         "runs": rows,
     }
 
@@ -167,8 +173,9 @@ def main():
                                   spin_down=spin_down, label=name))
         out.write_text(json.dumps(summaries, indent=1) + "\n")
     print("| protocol | kappa | T (s) | t_off (s) | fits | within 5%/0.15 | kappa profile | beta profile | "
-          "kappa Wald | beta Wald | rate Wald | t_off Wald | max abs dkappa/kappa | max abs dbeta |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "kappa Wald | beta Wald | rate Wald | t_off Wald | kappa robust Wald | beta robust Wald | "
+          "max abs dkappa/kappa | max abs dbeta |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for s in summaries:
         c = s["coverage"]
         cell = {k: f"{v['covered']}/{v['of']}" for k, v in c.items()}
@@ -177,6 +184,7 @@ def main():
               f"{ok}/{s['seeds']} | {s['within_targets']} | {cell['kappa_profile_covers']} | "
               f"{cell['beta_profile_covers']} | {cell['kappa_wald_covers']} | {cell['beta_wald_covers']} | "
               f"{cell['rate_wald_covers']} | {cell['spin_down_wald_covers']} | "
+              f"{cell['kappa_robust_wald_covers']} | {cell['beta_robust_wald_covers']} | "
               f"{s['kappa_relative_error'].get('max_abs', float('nan')):.3f} | "
               f"{s['beta_error'].get('max_abs', float('nan')):.3f} |")
 

@@ -12,7 +12,9 @@ side (the explorer), then a damped Newton finish on all starts in lockstep
 (Levenberg–Marquardt steps; the Hessian from central differences of the exact gradient
 at the first iterate, then BFGS updates), the covariance from the difference Hessian at
 the optimum, and profile-likelihood intervals for κ and β (quadratic pins re-optimised
-by the same Newton, started from the Hessian's conditional optimum).
+by the same Newton, started from the Hessian's conditional optimum). The same program
+also returns each run's score, from which the robust (sandwich) covariance
+$H^{-1} J H^{-1}$, $J = \frac{n}{n-p}\sum_i s_i s_i^T$, is formed (`robust_covariance`).
 """
 
 from __future__ import annotations
