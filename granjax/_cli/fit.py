@@ -231,6 +231,9 @@ def run(args) -> int:
         # Why an interval end is null (open) or an interval missing; empty when all closed.
         "profile_interval_notes": dict(result.interval_notes),
         "notes": list(result.notes),
+        # Runs whose removal would move the estimate by more than one standard error (the
+        # one-step Cook's distance, granjax.inference.run_influence), the largest first.
+        "influential_runs": _influential_runs(dataset, result.run_influence),
         "start_losses": list(result.starts_losses),
         "starts_at_optimum": result.starts_at_optimum,
         "gradient_norm": result.gradient_norm,
@@ -248,6 +251,16 @@ def run(args) -> int:
     if args.plot:
         _plot(args.plot, dataset, p, line, B_sn, B_bif, line_equilibria)
     return 0
+
+
+def _influential_runs(dataset, influence):
+    import numpy as np
+    from granjax.inference import INFLUENCE_NOTE
+
+    order = [int(i) for i in np.argsort(-np.nan_to_num(influence, nan=-1.0)) if influence[i] > INFLUENCE_NOTE**2]
+    return [{"run": i + 1, "line": None if dataset.lines is None else int(dataset.lines[i]),
+             "frequency_hz": float(dataset.frequency_hz[i]), "start": dataset.start[i],
+             "shift_stderr": float(np.sqrt(influence[i]))} for i in order]
 
 
 def _topology(args, dataset, fit_topology):

@@ -1,4 +1,4 @@
-"""Calibration: maximum likelihood fit of the drive map and flux shape to end counts.
+r"""Calibration: maximum likelihood fit of the drive map and flux shape to end counts.
 
 Unconstrained coordinates (what the optimiser moves): log κ, γ, the flux law's shape
 parameters (α, β for the power family $F = A n^\alpha e^{-N^2 B n^\beta}$, or the scalar
@@ -294,6 +294,7 @@ class FitResult(eqx.Module):
     covariance: np.ndarray  # internal coordinates of `free`; NaN for non-identifiable parameters
     robust_stderr: dict  # from `robust_covariance` (sandwich): honest where the model is not
     robust_covariance: np.ndarray
+    run_influence: np.ndarray  # (runs,) `run_influence`: each run's one-step Cook's distance
     free: tuple
     loss: float
     converged: bool
@@ -787,6 +788,16 @@ def fit(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_do
             "the runs' scores scatter more than the likelihood's curvature says (robust over curvature standard "
             f"error: {', '.join(f'{n} {r:.2g}x' for n, r in wide.items())}): the model misses something these runs "
             "show, or a few runs carry these parameters; robust_stderr is the safer uncertainty")
+    influence = run_influence(covariance, scores[0])
+    leaning = np.flatnonzero(influence > INFLUENCE_NOTE**2)
+    if leaning.size:
+        leaning = leaning[np.argsort(-influence[leaning])]
+        notes.append(
+            "the fit leans on single runs: dropping "
+            + "; ".join(f"{_run_label(dataset, i)} would move the estimate by about {np.sqrt(influence[i]):.2g} "
+                        "standard errors" for i in leaning[:5])
+            + (f" (and {leaning.size - 5} more)" if leaning.size > 5 else "")
+            + " (one-step Cook's distance, run_influence): check those runs")
     wanted = [free.index(n) for n in profile
               if n in free and n not in non_identifiable and np.isfinite(stderr[n])]
     intervals = profile_intervals(evaluate, free, theta, value, wanted, H, covariance) if wanted else {}
@@ -807,7 +818,7 @@ def fit(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_do
     if any(f.name == "A" for f in dataclasses.fields(law)):
         law = law_with(law, {"A": parameters["rate"]})
     return FitResult(parameters=parameters, stderr=stderr, covariance=covariance, robust_stderr=robust_stderr,
-                     robust_covariance=robust, free=free, flux=law,
+                     robust_covariance=robust, run_influence=influence, free=free, flux=law,
                      loss=value, converged=converged, non_identifiable=tuple(non_identifiable),
                      starts_losses=tuple(float(v) for v in values), starts_at_optimum=at_optimum,
                      profile_intervals=intervals, interval_notes=interval_notes, notes=tuple(notes),
@@ -839,6 +850,36 @@ def robust_covariance(covariance, scores):
     C = covariance[np.ix_(keep, keep)]
     out[np.ix_(keep, keep)] = C @ J @ C
     return out
+
+
+# A run whose removal would move the estimate by more than this many standard errors (to
+# first order: sqrt of its Cook's distance) is named in the fit's notes and the CLI's JSON.
+INFLUENCE_NOTE = 1.0
+
+
+def run_influence(covariance, scores):
+    r"""Each run's one-step Cook's distance $D_i = s_i^T H^{-1} s_i$ (shape (runs,)): to
+    first order, dropping run i moves the estimate by $\delta_i = -H^{-1} s_i$, and $D_i =
+    \delta_i^T H \delta_i$ is that shift squared in the curvature's own metric, so
+    $\sqrt{D_i}$ is it in standard errors (along the direction it moves). The $D_i$ sum to
+    tr$(H^{-1} J)$, about the number of parameters: a run with $D_i \gtrsim 1$ carries as
+    much as a whole parameter's worth of the fit. Over the parameters the data pin down
+    (the rows of `covariance` that are not NaN); NaN where there are none. (The exact
+    leave-one-out shift is larger, by $1/(1 - h_i)$ in a linear model, $h_i$ the run's
+    leverage.)"""
+    covariance = np.asarray(covariance, dtype=float)
+    scores = np.asarray(scores, dtype=float)
+    keep = np.isfinite(np.diagonal(covariance))
+    if not keep.any():
+        return np.full(scores.shape[0], np.nan)
+    S = scores[:, keep]
+    return np.einsum("ij,jk,ik->i", S, covariance[np.ix_(keep, keep)], S)
+
+
+def _run_label(dataset, i):
+    """Run i as a person finds it: its line in the file (or its index), frequency, start."""
+    where = f"line {dataset.lines[i]} of {dataset.source}" if dataset.lines is not None else f"run {i + 1}"
+    return f"{where} ({float(dataset.frequency_hz[i]):.4g} Hz, {dataset.start[i]} start)"
 
 
 def explain_intervals(intervals: dict, non_identifiable) -> dict:

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 import granjax as gj
-from granjax.inference import Evaluator, build_problem, robust_covariance, run_log_likelihoods
+from granjax.inference import (Evaluator, build_problem, robust_covariance, run_influence, run_log_likelihoods,
+                               to_internal)
 from helpers import central_difference
 
 
@@ -56,6 +57,29 @@ def test_robust_covariance_leaves_unpinned_parameters_out():
     assert np.isnan(robust_covariance(C, scores[:2])).all()
 
 
+def test_run_influence_is_the_leave_one_out_shift_to_first_order():
+    # Brute force: refit a straight line without each run in turn. Its exact shift
+    # theta_{-i} - theta is -H^-1 s_i / (1 - h_i), h_i the hat matrix's diagonal, so the
+    # one-step Cook's distance is the exact one times (1 - h_i)^2; and an outlying run is
+    # the one named.
+    rng = np.random.default_rng(5)
+    x = np.linspace(0.0, 3.0, 25)
+    X = np.stack([np.ones_like(x), x], axis=1)
+    y = 1.0 + 0.5 * x + 0.3 * rng.normal(size=x.size)
+    y[-1] += 3.0  # an outlier at the end, where leverage is high
+    H = X.T @ X / 0.3**2  # the Gaussian likelihood's curvature, noise sd 0.3
+    b = np.linalg.solve(X.T @ X, X.T @ y)
+    scores = X * ((y - X @ b) / 0.3**2)[:, None]
+    D = run_influence(np.linalg.inv(H), scores)
+    hat = np.einsum("ij,jk,ik->i", X, np.linalg.inv(X.T @ X), X)
+    for i in range(x.size):
+        keep = np.arange(x.size) != i
+        shift = np.linalg.lstsq(X[keep], y[keep], rcond=None)[0] - b
+        np.testing.assert_allclose(D[i], shift @ H @ shift * (1 - hat[i]) ** 2, rtol=1e-9)
+    assert np.argmax(D) == x.size - 1 and np.sqrt(D[-1]) > 1.0
+    assert np.isnan(run_influence(np.full((2, 2), np.nan), scores)).all()
+
+
 def _dataset():
     f = np.array([22.0, 26.0, 30.0, 22.0, 26.0, 30.0])
     counts = np.array([[7, 586, 7], [200, 198, 202], [201, 200, 199], [590, 5, 5], [585, 8, 7], [199, 201, 200]])
@@ -85,3 +109,30 @@ def test_run_scores_are_each_runs_derivatives():
             fd = central_difference(lambda t: np.asarray(per_run(jnp.asarray(theta).at[j].set(t), problem)),
                                     float(theta[j]), rel_step=steps[j])
             np.testing.assert_allclose(scores[row, :, j], fd, rtol=2e-5, atol=1e-6)
+
+
+@pytest.mark.slow(seconds=120)  # two fits of the shipped design (one compilation)
+def test_a_planted_outlier_is_named_and_its_pull_predicted(tmp_path):
+    # The shipped ring of 3 with one uniform start at 27.7 Hz (B = 0.81, where its two
+    # neighbours stayed uniform) rewritten as clustered: the fit names that run among those
+    # it leans on, and the one-step Cook's distance predicts how far the outlier pulled the
+    # fit (in the curvature's metric) against the fit of the clean data: dropping the run
+    # and restoring its real counts differ by the clean run's own small pull.
+    clean = gj.load_counts("data/seed_N3_simulated.csv")
+    lines = open("data/seed_N3_simulated.csv").read().splitlines()
+    row = 16  # line 18: 27.67 Hz, uniform, counts 194/163/243
+    cells = lines[row + 1].split(",")
+    assert cells[1] == "uniform" and abs(float(cells[0]) - 27.667) < 1e-3
+    cells[2:5] = ["560", "20", "20"]
+    lines[row + 1] = ",".join(cells)
+    (tmp_path / "outlier.csv").write_text("\n".join(lines) + "\n")
+    planted = gj.load_counts(str(tmp_path / "outlier.csv"))
+    fit_clean = gj.fit(clean, progress=False)
+    fit_planted = gj.fit(planted, progress=False)
+    assert fit_planted.run_influence[row] > 1.0 > fit_clean.run_influence[row]
+    assert any(f"line {row + 2} of" in note for note in fit_planted.notes)
+    names = fit_planted.free
+    shift = np.array([to_internal(n, fit_clean.parameters[n]) - to_internal(n, fit_planted.parameters[n])
+                      for n in names])
+    pulled = np.sqrt(shift @ np.linalg.inv(fit_planted.covariance) @ shift)
+    assert 0.6 < np.sqrt(fit_planted.run_influence[row]) / pulled < 1.6, (pulled, fit_planted.run_influence[row])
