@@ -130,7 +130,7 @@ def table(rows):
             f"{g:>10} {len(ok):>5} {sum(r['within_targets'] for r in ok):>14} "
             f"{sum(bool(r.get('kappa_covers')) for r in ok):>13} {sum(bool(r.get('beta_covers')) for r in ok):>12} "
             f"{sum(bool(r.get('beta_wald_covers')) for r in ok):>9} {sum(bool(r.get('beta_robust_wald_covers')) for r in ok):>11} "
-            f"{np.median([r['beta_robust_stderr'] / r['beta_stderr'] for r in ok]):>14.2f} "
+            f"{np.nanmedian([r['beta_robust_stderr'] / r['beta_stderr'] for r in ok]):>14.2f} "
             f"{max(abs(r['kappa'] / TRUTH['kappa'] - 1) for r in ok):>10.3f} "
             f"{max(abs(r['beta'] - TRUTH['beta']) for r in ok):>8.3f} {np.mean([r['fit_s'] for r in ok]):>6.0f}"
             + (f"  ({failed} failed)" if failed else ""))

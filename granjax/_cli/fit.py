@@ -231,9 +231,11 @@ def run(args) -> int:
         # Why an interval end is null (open) or an interval missing; empty when all closed.
         "profile_interval_notes": dict(result.interval_notes),
         "notes": list(result.notes),
-        # Runs whose removal would move the estimate by more than one standard error (the
-        # one-step Cook's distance, granjax.inference.run_influence), the largest first.
-        "influential_runs": _influential_runs(dataset, result.run_influence),
+        # Runs whose removal would move the estimate by more than one standard error in
+        # some combination of the parameters, to first order (granjax.inference's
+        # run_influence; each parameter's own shift in its standard errors, run_shifts),
+        # the largest first. "row": the 1-based data row; "line": its line in the file.
+        "influential_runs": _influential_runs(dataset, result),
         "start_losses": list(result.starts_losses),
         "starts_at_optimum": result.starts_at_optimum,
         "gradient_norm": result.gradient_norm,
@@ -247,20 +249,24 @@ def run(args) -> int:
         print(f"B_sn = {B_sn:.6g} (f = {payload['f_sn_hz']:.4g} Hz), B_bif = {B_bif:.6g} "
               f"(f = {payload['f_bif_hz']:.4g} Hz), loss = {result.loss:.6g}, converged = {result.converged}")
         for note in result.notes:
-            print(f"note: {note}")
+            print(f"granjax fit: note: {note}", file=sys.stderr)
     if args.plot:
         _plot(args.plot, dataset, p, line, B_sn, B_bif, line_equilibria)
     return 0
 
 
-def _influential_runs(dataset, influence):
+def _influential_runs(dataset, result):
     import numpy as np
     from granjax.inference import INFLUENCE_NOTE
 
+    influence = result.run_influence
     order = [int(i) for i in np.argsort(-np.nan_to_num(influence, nan=-1.0)) if influence[i] > INFLUENCE_NOTE**2]
-    return [{"run": i + 1, "line": None if dataset.lines is None else int(dataset.lines[i]),
+    return [{"row": i + 1, "line": None if dataset.lines is None else int(dataset.lines[i]),
+             "run_id": None if dataset.runs is None else dataset.runs[i],
              "frequency_hz": float(dataset.frequency_hz[i]), "start": dataset.start[i],
-             "shift_stderr": float(np.sqrt(influence[i]))} for i in order]
+             "max_shift_stderr": float(np.sqrt(influence[i])),
+             "shift_stderr": {name: float(result.run_shifts[i, j]) for j, name in enumerate(result.free)}}
+            for i in order]
 
 
 def _topology(args, dataset, fit_topology):

@@ -268,8 +268,8 @@ def _value_and_forward_gradient(theta, problem):
 def run_scores(theta, problem: Problem):
     """(log p(counts_i | θ) of each run (runs,), its θ-derivatives s_i (runs, p)): one
     forward-mode JVP per coordinate of θ. The scores sum to minus the gradient of
-    `negative_log_likelihood`; their spread over the runs is the fit's robust
-    (sandwich) covariance's middle, J = Σ_i s_i s_iᵀ."""
+    `negative_log_likelihood`; their spread over the runs, Σ_i s_i s_iᵀ, is the middle of
+    the fit's robust (sandwich) covariance (`robust_covariance`)."""
     basis = jnp.eye(theta.shape[0], dtype=theta.dtype)
     values, tangents = jax.vmap(lambda v: jax.jvp(lambda t: run_log_likelihoods(t, problem),
                                                   (theta,), (v,)), out_axes=(None, 0))(basis)
@@ -293,8 +293,9 @@ class FitResult(eqx.Module):
     stderr: dict  # from the likelihood's curvature (the inverse Hessian)
     covariance: np.ndarray  # internal coordinates of `free`; NaN for non-identifiable parameters
     robust_stderr: dict  # from `robust_covariance` (sandwich): honest where the model is not
-    robust_covariance: np.ndarray
+    robust_covariance: np.ndarray  # internal coordinates, as `covariance`
     run_influence: np.ndarray  # (runs,) `run_influence`: each run's one-step Cook's distance
+    run_shifts: np.ndarray  # (runs, free) `run_shifts`: each parameter's shift, in its standard errors
     free: tuple
     loss: float
     converged: bool
@@ -453,9 +454,9 @@ def guess_kappa(dataset, gamma, B_bif=1.0):
 # store it as an exported program, so that a repeated `granjax fit` skips tracing it).
 @compiled
 def _batched_value_and_grad(thetas, problem: Problem):
-    """(values (k,), gradients (k, p), each run's scores (k, runs, p)) of
-    `negative_log_likelihood` at the rows of `thetas` (`run_scores`: the gradient is their
-    sum, so the scores cost one more output, not another program)."""
+    """(values (k,), gradients (k, p)) of `negative_log_likelihood` at the rows of `thetas`,
+    and each run's score s_i = ∂ log p(counts_i)/∂θ (k, runs, p; `run_scores`: the gradient
+    is minus their sum, so the scores cost one more output, not another program)."""
     values, scores = jax.vmap(run_scores, in_axes=(0, None))(thetas, problem)
     return -jnp.sum(values, axis=1), -jnp.sum(scores, axis=1), scores
 
@@ -503,7 +504,8 @@ class Evaluator:
         return values, grads
 
     def with_run_scores(self, thetas):
-        """(values, gradients, each run's scores (k, runs, p)) at the rows of `thetas`."""
+        """(values, gradients, each run's scores s_i = ∂ log p(counts_i)/∂θ (k, runs, p),
+        which sum to minus the gradient) at the rows of `thetas`."""
         thetas = np.atleast_2d(np.asarray(thetas, dtype=float))
         k = thetas.shape[0]
         rows = round_up(k, self.batch)
@@ -789,15 +791,20 @@ def fit(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_do
             f"error: {', '.join(f'{n} {r:.2g}x' for n, r in wide.items())}): the model misses something these runs "
             "show, or a few runs carry these parameters; robust_stderr is the safer uncertainty")
     influence = run_influence(covariance, scores[0])
+    shifts = run_shifts(covariance, scores[0])
     leaning = np.flatnonzero(influence > INFLUENCE_NOTE**2)
     if leaning.size:
         leaning = leaning[np.argsort(-influence[leaning])]
+
+        def moves(i):
+            return ", ".join(f"{name} {shifts[i, j]:+.2g}" for j, name in enumerate(free) if np.isfinite(shifts[i, j]))
+
         notes.append(
             "the fit leans on single runs: dropping "
-            + "; ".join(f"{_run_label(dataset, i)} would move the estimate by about {np.sqrt(influence[i]):.2g} "
-                        "standard errors" for i in leaning[:5])
+            + "; ".join(f"{_run_label(dataset, i)} would move it by up to {np.sqrt(influence[i]):.2g} standard "
+                        f"errors ({moves(i)})" for i in leaning[:5])
             + (f" (and {leaning.size - 5} more)" if leaning.size > 5 else "")
-            + " (one-step Cook's distance, run_influence): check those runs")
+            + " (to first order: run_influence, run_shifts): check those runs")
     wanted = [free.index(n) for n in profile
               if n in free and n not in non_identifiable and np.isfinite(stderr[n])]
     intervals = profile_intervals(evaluate, free, theta, value, wanted, H, covariance) if wanted else {}
@@ -818,7 +825,7 @@ def fit(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_do
     if any(f.name == "A" for f in dataclasses.fields(law)):
         law = law_with(law, {"A": parameters["rate"]})
     return FitResult(parameters=parameters, stderr=stderr, covariance=covariance, robust_stderr=robust_stderr,
-                     robust_covariance=robust, run_influence=influence, free=free, flux=law,
+                     robust_covariance=robust, run_influence=influence, run_shifts=shifts, free=free, flux=law,
                      loss=value, converged=converged, non_identifiable=tuple(non_identifiable),
                      starts_losses=tuple(float(v) for v in values), starts_at_optimum=at_optimum,
                      profile_intervals=intervals, interval_notes=interval_notes, notes=tuple(notes),
@@ -861,12 +868,15 @@ def run_influence(covariance, scores):
     r"""Each run's one-step Cook's distance $D_i = s_i^T H^{-1} s_i$ (shape (runs,)): to
     first order, dropping run i moves the estimate by $\delta_i = -H^{-1} s_i$, and $D_i =
     \delta_i^T H \delta_i$ is that shift squared in the curvature's own metric, so
-    $\sqrt{D_i}$ is it in standard errors (along the direction it moves). The $D_i$ sum to
-    tr$(H^{-1} J)$, about the number of parameters: a run with $D_i \gtrsim 1$ carries as
-    much as a whole parameter's worth of the fit. Over the parameters the data pin down
-    (the rows of `covariance` that are not NaN); NaN where there are none. (The exact
-    leave-one-out shift is larger, by $1/(1 - h_i)$ in a linear model, $h_i$ the run's
-    leverage.)"""
+    $\sqrt{D_i}$ is the largest shift, in standard errors, of any combination of the
+    parameters (each parameter's own shift, `run_shifts`, is at most that, and with
+    correlated parameters can be much less). The $D_i$ sum to tr$(H^{-1} \sum_i s_i s_i^T)$,
+    about the number of parameters p, so each run carries p/n on average: a run with $D_i
+    \gtrsim 1$ carries a whole parameter's worth of the fit, and with few runs (n of order
+    p) that is the rule, not a warning. Over the parameters the data pin down (the rows of
+    `covariance` that are not NaN); NaN where there are none. (The exact leave-one-out shift
+    is larger, by $1/(1 - h_i)$ in a linear model, $h_i$ the run's leverage: a run that
+    alone pins a parameter has a small score and a small $D_i$.)"""
     covariance = np.asarray(covariance, dtype=float)
     scores = np.asarray(scores, dtype=float)
     keep = np.isfinite(np.diagonal(covariance))
@@ -874,6 +884,21 @@ def run_influence(covariance, scores):
         return np.full(scores.shape[0], np.nan)
     S = scores[:, keep]
     return np.einsum("ij,jk,ik->i", S, covariance[np.ix_(keep, keep)], S)
+
+
+def run_shifts(covariance, scores):
+    r"""(runs, p): to first order, how far dropping run i moves each parameter, in that
+    parameter's standard errors, $(-H^{-1} s_i)_j / \sqrt{(H^{-1})_{jj}}$ (internal
+    coordinates: log κ, sqrt t_off, ...; NaN columns for the parameters the data do not
+    pin down)."""
+    covariance = np.asarray(covariance, dtype=float)
+    scores = np.asarray(scores, dtype=float)
+    keep = np.isfinite(np.diagonal(covariance))
+    out = np.full(scores.shape, np.nan)
+    if keep.any():
+        C = covariance[np.ix_(keep, keep)]
+        out[:, keep] = -(scores[:, keep] @ C) / np.sqrt(np.diagonal(C))
+    return out
 
 
 def _run_label(dataset, i):

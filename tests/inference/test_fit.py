@@ -156,12 +156,10 @@ def test_cli_fit_recovers_shipped_truth(tmp_path, capsys):
     for name, entry in out["parameters"].items():
         assert 0.67 < entry["robust_stderr"] / entry["stderr"] < 1.5, name
     assert not any("scatter" in note for note in out["notes"])
-    # Runs named as influential are those that move the fit by more than one standard
-    # error, largest first, each with its line in the file.
-    shifts = [r["shift_stderr"] for r in out["influential_runs"]]
-    assert all(s > 1.0 for s in shifts) and shifts == sorted(shifts, reverse=True)
-    assert all(r["line"] == r["run"] + 1 for r in out["influential_runs"])  # (header = line 1)
-    assert bool(shifts) == any("leans on single runs" in note for note in out["notes"])
+    # Simulated by the exact process: no single run moves this fit by a standard error
+    # (2026-12-25: none above 0.8; test_robust.py plants one that does).
+    assert out["influential_runs"] == []
+    assert not any("leans on single runs" in note for note in out["notes"])
 
 
 @pytest.mark.slow

@@ -1,5 +1,7 @@
 """The fit's robust (sandwich) covariance and the per-run scores it rests on."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,7 +9,7 @@ import pytest
 
 import granjax as gj
 from granjax.inference import (Evaluator, build_problem, robust_covariance, run_influence, run_log_likelihoods,
-                               to_internal)
+                               run_shifts, to_internal)
 from helpers import central_difference
 
 
@@ -76,6 +78,9 @@ def test_run_influence_is_the_leave_one_out_shift_to_first_order():
         keep = np.arange(x.size) != i
         shift = np.linalg.lstsq(X[keep], y[keep], rcond=None)[0] - b
         np.testing.assert_allclose(D[i], shift @ H @ shift * (1 - hat[i]) ** 2, rtol=1e-9)
+        # Each parameter's own shift in its standard errors, likewise.
+        se = np.sqrt(np.diagonal(np.linalg.inv(H)))
+        np.testing.assert_allclose(run_shifts(np.linalg.inv(H), scores)[i], shift * (1 - hat[i]) / se, rtol=1e-9, atol=1e-10)
     assert np.argmax(D) == x.size - 1 and np.sqrt(D[-1]) > 1.0
     assert np.isnan(run_influence(np.full((2, 2), np.nan), scores)).all()
 
@@ -91,11 +96,11 @@ def _dataset():
 def test_run_scores_are_each_runs_derivatives():
     # The fit's batched program returns each run's score: against central differences of
     # that run's log-likelihood (a separately compiled plain function), row by row of a
-    # batch, and summing to minus the program's own gradient.
+    # batch; its value against that plain function's.
     problem = build_problem(_dataset())
     thetas = np.array([[np.log(640.0), 2.05, np.log(0.8), np.sqrt(0.6)],
                        [np.log(600.0), 1.95, np.log(1.1), np.sqrt(1.2)]])
-    values, grads, scores = Evaluator(problem, batch=2, workers=1).with_run_scores(thetas)
+    values, _, scores = Evaluator(problem, batch=2, workers=1).with_run_scores(thetas)
     assert scores.shape == (2, 6, 4)
     per_run = jax.jit(run_log_likelihoods)
     # Steps per coordinate: a clustered start near the fold is sharply curved in log kappa
@@ -103,7 +108,6 @@ def test_run_scores_are_each_runs_derivatives():
     # log A the fixed-step flow's step count jumps with A T, noise that wants a long step.
     steps = (1e-6, 1e-5, 1e-4, 1e-5)
     for row, theta in enumerate(thetas):
-        np.testing.assert_allclose(-np.sum(scores[row], axis=0), grads[row], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(-np.sum(per_run(jnp.asarray(theta), problem)), values[row], rtol=1e-12)
         for j in range(4):
             fd = central_difference(lambda t: np.asarray(per_run(jnp.asarray(theta).at[j].set(t), problem)),
@@ -112,7 +116,7 @@ def test_run_scores_are_each_runs_derivatives():
 
 
 @pytest.mark.slow(seconds=120)  # two fits of the shipped design (one compilation)
-def test_a_planted_outlier_is_named_and_its_pull_predicted(tmp_path):
+def test_a_planted_outlier_is_named_and_its_pull_predicted(tmp_path, capsys):
     # The shipped ring of 3 with one uniform start at 27.7 Hz (B = 0.81, where its two
     # neighbours stayed uniform) rewritten as clustered: the fit names that run among those
     # it leans on, and the one-step Cook's distance predicts how far the outlier pulled the
@@ -136,3 +140,18 @@ def test_a_planted_outlier_is_named_and_its_pull_predicted(tmp_path):
                       for n in names])
     pulled = np.sqrt(shift @ np.linalg.inv(fit_planted.covariance) @ shift)
     assert 0.6 < np.sqrt(fit_planted.run_influence[row]) / pulled < 1.6, (pulled, fit_planted.run_influence[row])
+    # beta's own pull, in its standard errors (the larger part of it), predicted likewise.
+    b = names.index("beta")
+    actual = shift[b] / np.sqrt(fit_planted.covariance[b, b])
+    assert abs(actual) > 0.5 and 0.6 < fit_planted.run_shifts[row, b] / actual < 1.6, (actual, fit_planted.run_shifts[row])
+    # The command line names it: row, file line, run id, each parameter's shift, none
+    # larger than the largest over all combinations (Cauchy-Schwarz).
+    from granjax._cli import main
+
+    assert main(["fit", str(tmp_path / "outlier.csv"), "--json", "--quiet"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    named = {r["line"]: r for r in out["influential_runs"]}
+    entry = named[row + 2]
+    assert (entry["row"], entry["run_id"], entry["start"]) == (row + 1, cells[5], "uniform")
+    assert set(entry["shift_stderr"]) == set(names)
+    assert all(abs(v) <= entry["max_shift_stderr"] + 1e-12 for v in entry["shift_stderr"].values())
