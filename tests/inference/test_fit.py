@@ -157,7 +157,7 @@ def test_cli_fit_recovers_shipped_truth(tmp_path, capsys):
         assert 0.67 < entry["robust_stderr"] / entry["stderr"] < 1.5, name
     assert not any("scatter" in note for note in out["notes"])
     # Simulated by the exact process: no single run moves this fit by a standard error
-    # (2026-12-25: none above 0.8; test_robust.py plants one that does).
+    # (test_robust.py plants one that does).
     assert out["influential_runs"] == []
     assert not any("leans on single runs" in note for note in out["notes"])
 

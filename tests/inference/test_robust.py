@@ -92,7 +92,7 @@ def _dataset():
                                         counts=counts, shake_time_s=np.full(6, 120.0))
 
 
-@pytest.mark.slow(seconds=60)  # two likelihood compilations
+@pytest.mark.slow(seconds=80)  # two likelihood compilations
 def test_run_scores_are_each_runs_derivatives():
     # The fit's batched program returns each run's score: against central differences of
     # that run's log-likelihood (a separately compiled plain function), row by row of a
@@ -115,7 +115,7 @@ def test_run_scores_are_each_runs_derivatives():
             np.testing.assert_allclose(scores[row, :, j], fd, rtol=2e-5, atol=1e-6)
 
 
-@pytest.mark.slow(seconds=120)  # two fits of the shipped design (one compilation)
+@pytest.mark.slow(seconds=200)  # three fits of the shipped design (one compilation)
 def test_a_planted_outlier_is_named_and_its_pull_predicted(tmp_path, capsys):
     # The shipped ring of 3 with one uniform start at 27.7 Hz (B = 0.81, where its two
     # neighbours stayed uniform) rewritten as clustered: the fit names that run among those
