@@ -43,7 +43,7 @@ NAMESPACES = {
                    "simulate_langevin", "simulate_runs", "spin_down_schedule", "start_counts", "state_space",
                    "switched_fraction", "switching_probability"},
     "inference": {"CountsDataset", "DRIVE_PARAMETERS", "DataError", "FitResult", "ReactionLine", "Channels", "line_of", "run_log_likelihood", "RunLaw", "run_law", "clustered_start_fullest_box", "fit_topology",
-                  "run_log_likelihoods", "run_scores", "robust_covariance", "run_influence", "run_shifts", "INFLUENCE_NOTE", "to_internal", "coordinate_name",
+                  "run_log_likelihoods", "run_scores", "robust_covariance", "run_influence", "influential_runs", "run_shifts", "INFLUENCE_NOTE", "to_internal", "coordinate_name",
                   "K_WARN", "Elpd", "fit_generalized_pareto", "psis_log_weights", "psis_loo", "waic", "compare",
                   "TARGETS", "Design", "design_runs", "run_information", "problem_with_runs", "greedy_runs",
                   "cross_fitted_sd",

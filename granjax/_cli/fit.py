@@ -257,16 +257,15 @@ def run(args) -> int:
 
 def _influential_runs(dataset, result):
     import numpy as np
-    from granjax.inference import INFLUENCE_NOTE
+    from granjax.inference import influential_runs
 
     influence = result.run_influence
-    order = [int(i) for i in np.argsort(-np.nan_to_num(influence, nan=-1.0)) if influence[i] > INFLUENCE_NOTE**2]
     return [{"row": i + 1, "line": None if dataset.lines is None else int(dataset.lines[i]),
              "run_id": None if dataset.runs is None else dataset.runs[i],
              "frequency_hz": float(dataset.frequency_hz[i]), "start": dataset.start[i],
              "max_shift_stderr": float(np.sqrt(influence[i])),
              "shift_stderr": {name: float(result.run_shifts[i, j]) for j, name in enumerate(result.free)}}
-            for i in order]
+            for i in (int(k) for k in influential_runs(influence))]
 
 
 def _topology(args, dataset, fit_topology):

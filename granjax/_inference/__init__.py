@@ -7,7 +7,7 @@ from .._core import lazy_exports
 
 EXPORTS = {  # module -> names; granjax.inference re-exports them all
     "._data": ("STARTS", "REQUIRED_COLUMNS", "OPTIONAL_COLUMNS", "DataError", "CountsDataset", "load_counts", "write_counts",),
-    "._fit": ("DRIVE_PARAMETERS", "TIME_PARAMETERS", "flux_parameter_names", "unfittable_note", "parameter_names", "law_with", "negative_log_likelihood", "FitResult", "default_free", "build_problem", "Evaluator", "fit", "fit_topology", "run_log_likelihoods", "run_scores", "robust_covariance", "run_influence", "run_shifts", "INFLUENCE_NOTE", "to_internal", "coordinate_name",),
+    "._fit": ("DRIVE_PARAMETERS", "TIME_PARAMETERS", "flux_parameter_names", "unfittable_note", "parameter_names", "law_with", "negative_log_likelihood", "FitResult", "default_free", "build_problem", "Evaluator", "fit", "fit_topology", "run_log_likelihoods", "run_scores", "robust_covariance", "run_influence", "influential_runs", "run_shifts", "INFLUENCE_NOTE", "to_internal", "coordinate_name",),
     "._comparison": ("K_WARN", "Elpd", "fit_generalized_pareto", "psis_log_weights", "psis_loo", "waic", "compare",),
     "._design": ("TARGETS", "Design", "design_runs", "run_information", "problem_with_runs", "greedy_runs", "cross_fitted_sd",),
     "._posterior": ("MAX_R_HAT", "MIN_ESS_PER_CHAIN", "Prior", "default_prior", "Posterior", "PosteriorCheckError", "sample_posterior", "run_nuts", "split_r_hat", "effective_sample_size", "check_diagnostics", "derived_draws", "pointwise_log_likelihood", "summarize",),
@@ -43,6 +43,7 @@ if TYPE_CHECKING:
         run_scores as run_scores,
         robust_covariance as robust_covariance,
         run_influence as run_influence,
+        influential_runs as influential_runs,
         run_shifts as run_shifts,
         INFLUENCE_NOTE as INFLUENCE_NOTE,
         to_internal as to_internal,

@@ -792,9 +792,8 @@ def fit(dataset, *, flux=None, topology=None, free=None, fixed=None, use_spin_do
             "show, or a few runs carry these parameters; robust_stderr is the safer uncertainty")
     influence = run_influence(covariance, scores[0])
     shifts = run_shifts(covariance, scores[0])
-    leaning = np.flatnonzero(influence > INFLUENCE_NOTE**2)
+    leaning = influential_runs(influence)
     if leaning.size:
-        leaning = leaning[np.argsort(-influence[leaning])]
 
         def moves(i):
             return ", ".join(f"{name} {shifts[i, j]:+.2g}" for j, name in enumerate(free) if np.isfinite(shifts[i, j]))
@@ -846,17 +845,21 @@ def robust_covariance(covariance, scores):
     where the likelihood is not the data's law: the curvature's $H^{-1}$ assumes it is,
     so where the runs scatter more than the model says, the sandwich is the wider one.
     With a few runs carrying a parameter it is itself noisy (its J rests on those runs)."""
-    covariance = np.asarray(covariance, dtype=float)
-    scores = np.asarray(scores, dtype=float)
-    keep = np.isfinite(np.diagonal(covariance))
-    n, p = scores.shape[0], int(keep.sum())
-    out = np.full_like(covariance, np.nan)
+    keep, C, S = _pinned(covariance, scores)
+    n, p = S.shape
+    out = np.full((keep.size, keep.size), np.nan)
     if p == 0 or n <= p:
         return out
-    J = scores[:, keep].T @ scores[:, keep] * (n / (n - p))
-    C = covariance[np.ix_(keep, keep)]
-    out[np.ix_(keep, keep)] = C @ J @ C
+    out[np.ix_(keep, keep)] = C @ (S.T @ S * (n / (n - p))) @ C
     return out
+
+
+def _pinned(covariance, scores):
+    """(which parameters the data pin down (the finite diagonal of `covariance`), the
+    covariance over them, the runs' scores over them) as float arrays."""
+    covariance = np.asarray(covariance, dtype=float)
+    keep = np.isfinite(np.diagonal(covariance))
+    return keep, covariance[np.ix_(keep, keep)], np.asarray(scores, dtype=float)[:, keep]
 
 
 # A run whose removal would move the estimate by more than this many standard errors (to
@@ -877,13 +880,19 @@ def run_influence(covariance, scores):
     `covariance` that are not NaN); NaN where there are none. (The exact leave-one-out shift
     is larger, by $1/(1 - h_i)$ in a linear model, $h_i$ the run's leverage: a run that
     alone pins a parameter has a small score and a small $D_i$.)"""
-    covariance = np.asarray(covariance, dtype=float)
-    scores = np.asarray(scores, dtype=float)
-    keep = np.isfinite(np.diagonal(covariance))
+    keep, C, S = _pinned(covariance, scores)
     if not keep.any():
-        return np.full(scores.shape[0], np.nan)
-    S = scores[:, keep]
-    return np.einsum("ij,jk,ik->i", S, covariance[np.ix_(keep, keep)], S)
+        return np.full(S.shape[0], np.nan)
+    return np.einsum("ij,jk,ik->i", S, C, S)
+
+
+def influential_runs(influence):
+    """Indices of the runs whose `run_influence` exceeds `INFLUENCE_NOTE`² (removing one
+    would move the estimate by more than that many standard errors), the largest first;
+    NaN influence is never listed."""
+    influence = np.asarray(influence, dtype=float)
+    above = np.flatnonzero(influence > INFLUENCE_NOTE**2)
+    return above[np.argsort(-influence[above], kind="stable")]
 
 
 def run_shifts(covariance, scores):
@@ -891,13 +900,10 @@ def run_shifts(covariance, scores):
     parameter's standard errors, $(-H^{-1} s_i)_j / \sqrt{(H^{-1})_{jj}}$ (internal
     coordinates: log κ, sqrt t_off, ...; NaN columns for the parameters the data do not
     pin down)."""
-    covariance = np.asarray(covariance, dtype=float)
-    scores = np.asarray(scores, dtype=float)
-    keep = np.isfinite(np.diagonal(covariance))
-    out = np.full(scores.shape, np.nan)
+    keep, C, S = _pinned(covariance, scores)
+    out = np.full((S.shape[0], keep.size), np.nan)
     if keep.any():
-        C = covariance[np.ix_(keep, keep)]
-        out[:, keep] = -(scores[:, keep] @ C) / np.sqrt(np.diagonal(C))
+        out[:, keep] = -(S @ C) / np.sqrt(np.diagonal(C))
     return out
 
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import granjax as gj
-from granjax.inference import (Evaluator, build_problem, robust_covariance, run_influence, run_log_likelihoods,
-                               run_shifts, to_internal)
+from granjax.inference import (Evaluator, build_problem, influential_runs, robust_covariance, run_influence,
+                               run_log_likelihoods, run_shifts, to_internal)
 from helpers import central_difference
 
 
@@ -82,6 +82,9 @@ def test_run_influence_is_the_leave_one_out_shift_to_first_order():
         se = np.sqrt(np.diagonal(np.linalg.inv(H)))
         np.testing.assert_allclose(run_shifts(np.linalg.inv(H), scores)[i], shift * (1 - hat[i]) / se, rtol=1e-9, atol=1e-10)
     assert np.argmax(D) == x.size - 1 and np.sqrt(D[-1]) > 1.0
+    # The runs named: those above one standard error, largest first, never a NaN.
+    named = influential_runs(np.concatenate([D, [np.nan]]))
+    assert named[0] == x.size - 1 and list(named) == sorted(np.flatnonzero(D > 1.0), key=lambda i: -D[i])
     assert np.isnan(run_influence(np.full((2, 2), np.nan), scores)).all()
 
 
